@@ -1,0 +1,5 @@
+import sys
+
+from tello_npe.cli import main
+
+sys.exit(main())

@@ -1,0 +1,70 @@
+"""The non-expert teacher: an artificial potential field (REFERENCE §1).
+
+It reads the true obstacle layout (never the camera), so it is cheap and
+often right, and stalls in local minima: good enough to guide early
+learning, not good enough to deploy. Pure functions of their inputs.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from tello_npe.fuzzy import discretise_forward, discretise_lateral
+from tello_npe.geometry import nearest_obstacle, world_to_body
+
+
+@dataclass(frozen=True)
+class APFParams:
+    attraction_gain: float = 1.0
+    attraction_radius: float = 2.0  # m: proportional to the offset inside, constant outside
+    attraction_far_magnitude: float = 2.0  # force magnitude beyond attraction_radius
+    repulsion_gain: float = 1.0
+    influence_radius: float = 5.0  # m (rho_0): obstacles farther than this exert nothing
+    max_force: float = 1.0  # the summed force is clipped to this norm
+    mass: float = 1.48  # kg, the authors' hector_quadrotor
+    output_gain: float = 1.8  # body velocity = gain * force / mass
+    min_distance: float = 0.05  # m: floor for the repulsion's 1/d terms
+
+
+def apf_force(drone_xy, goal_xy, obstacles, params: APFParams = APFParams()) -> tuple[float, float]:
+    """World-frame horizontal force on the drone."""
+    dx, dy = goal_xy[0] - drone_xy[0], goal_xy[1] - drone_xy[1]
+    dist = math.hypot(dx, dy)
+    if dist <= params.attraction_radius:
+        fx, fy = params.attraction_gain * dx, params.attraction_gain * dy
+    else:
+        k = params.attraction_gain * params.attraction_far_magnitude / dist
+        fx, fy = k * dx, k * dy
+
+    # Repulsion from the nearest obstacle only; distance to its surface.
+    _, point, d = nearest_obstacle(drone_xy, obstacles)
+    if point is not None and d < params.influence_radius:
+        d = max(d, params.min_distance)
+        rx, ry = drone_xy[0] - point[0], drone_xy[1] - point[1]
+        norm = math.hypot(rx, ry)
+        if norm > 1e-9:
+            magnitude = params.repulsion_gain * 0.5 * (1.0 / d - 1.0 / params.influence_radius) / (d * d)
+            fx += magnitude * rx / norm
+            fy += magnitude * ry / norm
+
+    f = math.hypot(fx, fy)
+    if f > params.max_force:
+        fx, fy = fx * params.max_force / f, fy * params.max_force / f
+    return fx, fy
+
+
+def apf_velocity(drone_xy, yaw: float, goal_xy, obstacles,
+                 params: APFParams = APFParams()) -> tuple[float, float]:
+    """The teacher's continuous body-frame velocity (vx forward, vy left), m/s."""
+    fx, fy = apf_force(drone_xy, goal_xy, obstacles, params)
+    bx, by = world_to_body(fx, fy, yaw)
+    k = params.output_gain / params.mass
+    return k * bx, k * by
+
+
+def apf_action(drone_xy, yaw: float, goal_xy, obstacles, max_speed: float = 1.0,
+               params: APFParams = APFParams()) -> tuple[int, int]:
+    """The teacher's discrete action (forward level index, lateral level index)."""
+    vx, vy = apf_velocity(drone_xy, yaw, goal_xy, obstacles, params)
+    return discretise_forward(vx, max_speed), discretise_lateral(vy, max_speed)

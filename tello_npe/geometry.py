@@ -1,0 +1,118 @@
+"""Geometry in the world frame (right-handed, z up, metres) and the body frame
+(x forward along the camera, y left, z up). Pure functions, no state.
+
+Obstacles are the arena's `Cylinder` and `Box` (vertical extrusions from the
+floor), so every distance here is exact and analytic: the twin's collision
+test, the APF teacher and the flight's clearance report all use these.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Iterable
+
+import numpy as np
+
+
+def wrap_angle(angle: float) -> float:
+    """Wrap an angle in radians to [-pi, pi]."""
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def body_to_world(vx: float, vy: float, yaw: float) -> tuple[float, float]:
+    """Rotate a body-frame horizontal vector (x forward, y left) into the world frame."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return c * vx - s * vy, s * vx + c * vy
+
+
+def world_to_body(wx: float, wy: float, yaw: float) -> tuple[float, float]:
+    """Rotate a world-frame horizontal vector into the body frame."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    return c * wx + s * wy, -s * wx + c * wy
+
+
+def goal_vector(drone_xy, yaw: float, goal_xy) -> tuple[float, float]:
+    """(distance in m, bearing in rad from the body x axis, CCW positive, wrapped)."""
+    dx = float(goal_xy[0]) - float(drone_xy[0])
+    dy = float(goal_xy[1]) - float(drone_xy[1])
+    return math.hypot(dx, dy), wrap_angle(math.atan2(dy, dx) - yaw)
+
+
+def yaw_from_quaternion(qx: float, qy: float, qz: float, qw: float) -> float:
+    """Yaw (rotation about world z) of a unit quaternion, z-up world."""
+    return math.atan2(2.0 * (qw * qz + qx * qy), 1.0 - 2.0 * (qy * qy + qz * qz))
+
+
+def quaternion_from_yaw(yaw: float) -> tuple[float, float, float, float]:
+    """Quaternion (x, y, z, w) of a pure rotation about z."""
+    return 0.0, 0.0, math.sin(yaw / 2.0), math.cos(yaw / 2.0)
+
+
+def _box_local(px: float, py: float, box) -> tuple[float, float]:
+    """A world point in the box's own horizontal frame (centred, unrotated)."""
+    return world_to_body(px - box.x, py - box.y, box.yaw)
+
+
+def horizontal_nearest_point(px: float, py: float, obstacle) -> tuple[float, float, float]:
+    """Nearest point of an obstacle's footprint to (px, py): (x, y, signed distance).
+
+    The distance is negative inside the footprint (its depth of penetration).
+    """
+    if obstacle.shape == "cylinder":
+        dx, dy = px - obstacle.x, py - obstacle.y
+        r = math.hypot(dx, dy)
+        if r < 1e-12:
+            return obstacle.x + obstacle.radius, obstacle.y, -obstacle.radius
+        k = obstacle.radius / r
+        return obstacle.x + dx * k, obstacle.y + dy * k, r - obstacle.radius
+    hx, hy = obstacle.size[0] / 2.0, obstacle.size[1] / 2.0
+    lx, ly = _box_local(px, py, obstacle)
+    cx, cy = min(max(lx, -hx), hx), min(max(ly, -hy), hy)
+    if abs(lx) <= hx and abs(ly) <= hy:  # inside: nearest face
+        gaps = (hx - lx, hx + lx, hy - ly, hy + ly)
+        i = int(np.argmin(gaps))
+        cx, cy = ((hx, ly), (-hx, ly), (lx, hy), (lx, -hy))[i]
+        wx, wy = body_to_world(cx, cy, obstacle.yaw)
+        return obstacle.x + wx, obstacle.y + wy, -gaps[i]
+    wx, wy = body_to_world(cx, cy, obstacle.yaw)
+    return obstacle.x + wx, obstacle.y + wy, math.hypot(lx - cx, ly - cy)
+
+
+def distance_to_obstacle(point, obstacle) -> float:
+    """Exact distance from a 3-D point to a vertical obstacle (negative inside)."""
+    px, py, pz = float(point[0]), float(point[1]), float(point[2])
+    _, _, horizontal = horizontal_nearest_point(px, py, obstacle)
+    above = pz - obstacle.height
+    below = -pz
+    vertical = max(above, below)  # > 0 when outside the slab 0..height
+    if horizontal <= 0.0 and vertical <= 0.0:
+        return max(horizontal, vertical)
+    return math.hypot(max(horizontal, 0.0), max(vertical, 0.0))
+
+
+def clearance(point, obstacles: Iterable, body_radius: float = 0.0) -> float:
+    """Smallest distance from a sphere of `body_radius` at `point` to any obstacle (inf if none)."""
+    best = math.inf
+    for obstacle in obstacles:
+        best = min(best, distance_to_obstacle(point, obstacle))
+    return best - body_radius
+
+
+def nearest_obstacle(point_xy, obstacles: Iterable):
+    """The obstacle whose footprint is nearest to a horizontal point: (obstacle, (x, y), distance).
+
+    Returns (None, None, inf) when there are none.
+    """
+    px, py = float(point_xy[0]), float(point_xy[1])
+    best = (None, None, math.inf)
+    for obstacle in obstacles:
+        x, y, d = horizontal_nearest_point(px, py, obstacle)
+        if d < best[2]:
+            best = (obstacle, (x, y), d)
+    return best
+
+
+def distance_to_bounds(point, bounds_min, bounds_max) -> float:
+    """Distance from a point to the nearest face of the bounds box (negative outside)."""
+    p = np.asarray(point, dtype=float)[: len(bounds_min)]
+    return float(np.min(np.minimum(p - np.asarray(bounds_min), np.asarray(bounds_max) - p)))

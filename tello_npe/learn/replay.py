@@ -1,0 +1,179 @@
+"""Replay memory that stores every camera frame once.
+
+A transition (s, a_agent, a_teacher, r, s', done) of a frame-stacked
+observation would cost 2 * stack frames if stored naively. Here the memory
+is a ring of single frames, one per environment step, with the goal vector,
+the actions and the reward of the step that *left* that frame:
+
+    slot t:  frame_t, goal_t, a_t, teacher_t, r_t, terminated_t, has_next_t, episode_start_t
+
+The stack of an observation is rebuilt from the `stack` frames ending at its
+slot. Frames before the episode's first frame are not part of the episode:
+they are replaced by that first frame, which is what `FrameStack.reset`
+does (it fills the stack with the first frame). s' is the stack ending one
+slot later. Positions are absolute step counters (slot = position % capacity),
+so wrap-around is just arithmetic: a transition is valid while its oldest
+needed frame and its s' are still in the ring.
+
+Augmentation (brightness and Gaussian noise per frame) is applied when a
+batch is sampled, never to what is stored.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass
+class Batch:
+    """A sampled minibatch; images are uint8 (B, stack*3, S, S) unless augmented (then float32 in 0..255)."""
+
+    obs_image: np.ndarray
+    obs_goal: np.ndarray
+    action: np.ndarray  # int64 (B, 2)
+    teacher: np.ndarray  # int64 (B, 2)
+    reward: np.ndarray  # float32 (B,)
+    next_image: np.ndarray
+    next_goal: np.ndarray
+    terminated: np.ndarray  # float32 (B,), 1 when s' is terminal (no bootstrap)
+    positions: np.ndarray  # int64 (B,), absolute positions of s (for tests and debugging)
+
+
+class FrameReplay:
+    """Ring of single uint8 frames with episode boundaries; see the module docstring."""
+
+    def __init__(self, capacity: int, frame_shape: tuple[int, int, int], stack: int, goal_dim: int = 2,
+                 n_heads: int = 2):
+        if capacity < stack + 2:
+            raise ValueError(f"FrameReplay: capacity {capacity} must exceed the stack {stack} + 1")
+        self.capacity = int(capacity)
+        self.stack = int(stack)
+        self.frame_shape = tuple(frame_shape)
+        self.frames = np.zeros((capacity, *frame_shape), dtype=np.uint8)
+        self.goals = np.zeros((capacity, goal_dim), dtype=np.float32)
+        self.actions = np.zeros((capacity, n_heads), dtype=np.int64)
+        self.teacher = np.zeros((capacity, n_heads), dtype=np.int64)
+        self.rewards = np.zeros(capacity, dtype=np.float32)
+        self.terminated = np.zeros(capacity, dtype=np.bool_)
+        self.has_next = np.zeros(capacity, dtype=np.bool_)
+        self.episode_start = np.zeros(capacity, dtype=np.int64)  # absolute position of the episode's first frame
+        self.next_pos = 0  # absolute position the next frame goes to
+        self._episode_first = -1  # absolute position of the current episode's first frame
+        self._open = False  # a frame is waiting for the step that leaves it
+
+    # -- writing -------------------------------------------------------------------------------
+
+    def _write_frame(self, frame: np.ndarray, goal: np.ndarray) -> None:
+        if frame.shape != self.frame_shape or frame.dtype != np.uint8:
+            raise ValueError(f"FrameReplay: frame must be uint8 {self.frame_shape}, got {frame.dtype} {frame.shape}")
+        slot = self.next_pos % self.capacity
+        self.frames[slot] = frame
+        self.goals[slot] = goal
+        self.has_next[slot] = False
+        self.terminated[slot] = False
+        self.episode_start[slot] = self._episode_first
+        self.next_pos += 1
+        self._open = True
+
+    def start_episode(self, frame: np.ndarray, goal: np.ndarray) -> None:
+        """The first observation of an episode: its newest frame (3, S, S) and goal features."""
+        self._episode_first = self.next_pos
+        self._write_frame(frame, goal)
+
+    def add_step(self, action, teacher, reward: float, next_frame: np.ndarray, next_goal: np.ndarray,
+                 terminated: bool) -> None:
+        """The step that left the last frame: actions taken, reward, and the newest frame of s'.
+
+        `terminated` is true only for a real end (goal, collision); a time limit is not terminal.
+        """
+        if not self._open:
+            raise RuntimeError("FrameReplay: add_step before start_episode")
+        slot = (self.next_pos - 1) % self.capacity
+        self.actions[slot] = action
+        self.teacher[slot] = teacher
+        self.rewards[slot] = reward
+        self.terminated[slot] = bool(terminated)
+        self._write_frame(next_frame, next_goal)
+        self.has_next[slot] = True  # after the write: the s' slot is never the s slot (capacity > 1)
+
+    # -- reading -------------------------------------------------------------------------------
+
+    def __len__(self) -> int:
+        """Frames held (not transitions)."""
+        return min(self.next_pos, self.capacity)
+
+    def stack_indices(self, positions: np.ndarray) -> np.ndarray:
+        """Absolute positions (B, stack) of the frames of the observations at `positions`, oldest first."""
+        positions = np.asarray(positions, dtype=np.int64)
+        offsets = np.arange(-self.stack + 1, 1, dtype=np.int64)
+        idx = positions[:, None] + offsets[None, :]
+        first = self.episode_start[positions % self.capacity]
+        return np.maximum(idx, first[:, None])
+
+    def stacks(self, positions: np.ndarray) -> np.ndarray:
+        """uint8 (B, stack*3, S, S): the frame stacks of the observations at `positions`."""
+        idx = self.stack_indices(positions) % self.capacity
+        frames = self.frames[idx]  # (B, stack, 3, S, S)
+        b = frames.shape[0]
+        return frames.reshape(b, self.stack * self.frame_shape[0], *self.frame_shape[1:])
+
+    def valid(self, positions: np.ndarray) -> np.ndarray:
+        """Whether a transition from each absolute position can be sampled."""
+        positions = np.asarray(positions, dtype=np.int64)
+        oldest_held = self.next_pos - self.capacity
+        slots = positions % self.capacity
+        in_ring = (positions >= max(oldest_held, 0)) & (positions + 1 < self.next_pos)
+        first = self.episode_start[slots]
+        oldest_needed = np.maximum(positions - self.stack + 1, first)
+        return in_ring & self.has_next[slots] & (oldest_needed >= oldest_held)
+
+    def num_transitions(self) -> int:
+        lo = max(self.next_pos - self.capacity, 0)
+        return int(self.valid(np.arange(lo, self.next_pos)).sum())
+
+    def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
+        lo = max(self.next_pos - self.capacity, 0)
+        hi = self.next_pos - 1  # the newest frame has no transition yet
+        if hi <= lo:
+            raise ValueError("FrameReplay: nothing to sample yet")
+        chosen = np.empty(0, dtype=np.int64)
+        for _ in range(100):
+            cand = rng.integers(lo, hi, size=2 * batch_size)
+            chosen = np.concatenate([chosen, cand[self.valid(cand)]])
+            if len(chosen) >= batch_size:
+                break
+        else:
+            raise ValueError("FrameReplay: too few valid transitions to sample a batch")
+        pos = chosen[:batch_size]
+        slots = pos % self.capacity
+        nxt = pos + 1
+        return Batch(
+            obs_image=self.stacks(pos),
+            obs_goal=self.goals[slots].copy(),
+            action=self.actions[slots].copy(),
+            teacher=self.teacher[slots].copy(),
+            reward=self.rewards[slots].copy(),
+            next_image=self.stacks(nxt),
+            next_goal=self.goals[nxt % self.capacity].copy(),
+            terminated=self.terminated[slots].astype(np.float32),
+            positions=pos,
+        )
+
+
+def augment(images: np.ndarray, rng: np.random.Generator, stack: int, brightness: tuple[float, float] = (0.7, 1.3),
+            noise_std: float = 5.0) -> np.ndarray:
+    """Per-frame brightness x U(lo, hi) and Gaussian noise (std in 0..255 units); float32 in [0, 255].
+
+    `images` is uint8 (B, stack*3, S, S); each of the `stack` frames of each sample gets its own factor.
+    """
+    b, c, h, w = images.shape
+    x = images.astype(np.float32).reshape(b, stack, c // stack, h, w)
+    lo, hi = brightness
+    if hi > lo or lo != 1.0:
+        x *= rng.uniform(lo, hi, size=(b, stack, 1, 1, 1)).astype(np.float32)
+    if noise_std > 0:
+        x += rng.standard_normal(size=x.shape, dtype=np.float32) * np.float32(noise_std)
+    np.clip(x, 0.0, 255.0, out=x)
+    return x.reshape(b, c, h, w)

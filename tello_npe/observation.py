@@ -1,0 +1,94 @@
+"""What the policy sees: a stack of recent camera frames and the goal vector.
+
+The training environment and the flight both build observations here, so a
+real Tello frame goes through exactly the steps a twin frame went through.
+
+Image: RGB uint8, resized to size x size (the Tello's 4:3 frame is squashed,
+as the twin's camera renders 4:3 optics into a square image), stacked
+channels-first oldest to newest: (depth * 3, size, size). Scaling to [0, 1]
+happens inside the network, so memory and the flight keep uint8.
+"""
+
+from __future__ import annotations
+
+import collections
+import math
+
+import cv2
+import numpy as np
+
+DEFAULT_DISTANCE_SCALE = 10.0  # m: goal distance is fed to the network as distance / scale
+
+
+def preprocess_frame(rgb: np.ndarray, size: int) -> np.ndarray:
+    """One RGB frame (H, W, 3) uint8 to (3, size, size) uint8."""
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
+        raise ValueError(f"expected an RGB uint8 frame (H, W, 3), got {rgb.dtype} {rgb.shape}")
+    if rgb.shape[0] != size or rgb.shape[1] != size:
+        rgb = cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
+    return np.ascontiguousarray(rgb.transpose(2, 0, 1))
+
+
+class FrameStack:
+    """The `depth` newest frames, one per policy step (training: one per env step)."""
+
+    def __init__(self, depth: int, size: int):
+        self.depth, self.size = depth, size
+        self._frames: collections.deque[np.ndarray] = collections.deque(maxlen=depth)
+
+    def reset(self, rgb: np.ndarray) -> np.ndarray:
+        """Start a new episode: the first frame fills every slot."""
+        frame = preprocess_frame(rgb, self.size)
+        self._frames.clear()
+        self._frames.extend([frame] * self.depth)
+        return self.stacked()
+
+    def push(self, rgb: np.ndarray) -> np.ndarray:
+        if not self._frames:
+            return self.reset(rgb)
+        self._frames.append(preprocess_frame(rgb, self.size))
+        return self.stacked()
+
+    def stacked(self) -> np.ndarray:
+        return np.concatenate(list(self._frames), axis=0)
+
+
+class TimedFrameStack:
+    """A frame stack for a loop faster than the policy's training step.
+
+    The flight decides at the video rate (30 Hz) but the policy was trained on
+    frames one step (e.g. 0.3 s) apart. This keeps a short history of
+    preprocessed frames and stacks the newest frame at or before t, t - dt,
+    t - 2 dt, ... so that the spacing matches training.
+    """
+
+    def __init__(self, depth: int, size: int, interval: float, max_fps: float = 60.0):
+        self.depth, self.size, self.interval = depth, size, interval
+        self._history: collections.deque[tuple[float, np.ndarray]] = collections.deque(
+            maxlen=int(math.ceil(depth * interval * max_fps)) + 2)
+
+    def push(self, t: float, rgb: np.ndarray) -> None:
+        self._history.append((t, preprocess_frame(rgb, self.size)))
+
+    def __len__(self) -> int:
+        return len(self._history)
+
+    def stacked(self, t: float | None = None) -> np.ndarray:
+        if not self._history:
+            raise ValueError("no frame yet")
+        t = self._history[-1][0] if t is None else t
+        frames = []
+        for k in range(self.depth - 1, -1, -1):  # oldest first
+            target = t - k * self.interval
+            chosen = self._history[0][1]
+            for stamp, frame in reversed(self._history):
+                if stamp <= target + 1e-9:
+                    chosen = frame
+                    break
+            frames.append(chosen)
+        return np.concatenate(frames, axis=0)
+
+
+def goal_features(distance: float, bearing: float, distance_scale: float = DEFAULT_DISTANCE_SCALE) -> np.ndarray:
+    """The goal vector as the network takes it: [distance / scale, bearing / pi]."""
+    return np.array([distance / distance_scale, bearing / math.pi], dtype=np.float32)

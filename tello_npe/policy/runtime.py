@@ -1,0 +1,216 @@
+"""The policy the flight runs: an ONNX model checked against its JSON card, run with onnxruntime.
+
+Nothing here imports torch (or anything of `tello_npe.learn`), and nothing is
+ever unpickled: the model is an ONNX protobuf, the card plain JSON.
+
+Before a model is used, the card must describe exactly the file beside it:
+
+- the file's sha256 equals the card's `sha256`;
+- the graph's inputs and outputs have the names, element types and shapes
+  the card lists (batch dimension free);
+- the card's `image_size`, `frame_stack` and `action_levels` agree with
+  those shapes.
+
+Anything else raises `ModelCardError`, whose message names the file and
+the field. A policy then maps one observation (the frame stack and the goal
+features, exactly as `tello_npe.observation` makes them) to the Q-values of
+each head and the greedy action.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+CARD_FORMAT = "tello-npe/model-card/1"
+"""Value of the card's `format` field that this runtime reads."""
+
+HEAD_NAMES = ("forward", "lateral")
+"""Action heads, in the order the graph outputs them."""
+
+_ORT_TYPES = {"uint8": "tensor(uint8)", "float32": "tensor(float)"}
+_REQUIRED = ("format", "sha256", "inputs", "outputs", "image_size", "frame_stack", "action_levels", "max_speed",
+             "goal_features")
+
+
+class ModelCardError(ValueError):
+    """A model and its card do not match, or the card is malformed; the message names file and field."""
+
+
+def sha256_file(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def card_path_for(model_path: str | Path) -> Path:
+    """models/NAME.onnx -> models/NAME.json"""
+    return Path(model_path).with_suffix(".json")
+
+
+def load_card(card_path: str | Path) -> dict:
+    card_path = Path(card_path)
+    try:
+        text = card_path.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ModelCardError(f"{card_path}: model card not found (expected beside the .onnx file)") from None
+    try:
+        card = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ModelCardError(f"{card_path}: not valid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
+    if not isinstance(card, dict):
+        raise ModelCardError(f"{card_path}: top level must be an object")
+    for key in _REQUIRED:
+        if key not in card:
+            raise ModelCardError(f"{card_path}: missing field '{key}'")
+    if card["format"] != CARD_FORMAT:
+        raise ModelCardError(f"{card_path}: field 'format' is {card['format']!r}, this runtime reads {CARD_FORMAT!r}")
+    return card
+
+
+def _dims_match(card_shape: list, graph_shape: list) -> bool:
+    """Compare shapes ignoring the batch dimension (first), which is free in both."""
+    if len(card_shape) != len(graph_shape):
+        return False
+    return all(int(c) == g for c, g in zip(card_shape[1:], graph_shape[1:]))
+
+
+@dataclass(frozen=True)
+class Action:
+    """The greedy action: a level index per head and the Q-values it came from."""
+
+    forward: int
+    lateral: int
+    q_forward: np.ndarray
+    q_lateral: np.ndarray
+
+
+class Policy:
+    """An exported NPE-DRL policy. `Policy.load("models/NAME.onnx")` checks the card and opens the session."""
+
+    def __init__(self, model_path: str | Path, card_path: str | Path | None = None, threads: int = 1):
+        self.model_path = Path(model_path)
+        self.card_path = Path(card_path) if card_path is not None else card_path_for(self.model_path)
+        self.card = load_card(self.card_path)
+        try:
+            blob = self.model_path.read_bytes()
+        except FileNotFoundError:
+            raise ModelCardError(f"{self.model_path}: model file not found") from None
+        digest = hashlib.sha256(blob).hexdigest()
+        if digest != self.card["sha256"]:
+            raise ModelCardError(
+                f"{self.card_path}: field 'sha256' is {self.card['sha256']} but {self.model_path} hashes to {digest}; "
+                "the card does not describe this file (re-export the model)"
+            )
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.inter_op_num_threads = 1
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        options.log_severity_level = 3
+        try:
+            self.session = ort.InferenceSession(blob, sess_options=options, providers=["CPUExecutionProvider"])
+        except Exception as e:  # onnxruntime raises its own exception types
+            raise ModelCardError(f"{self.model_path}: onnxruntime cannot load the model: {e}") from None
+        self._check_graph()
+        self._output_names = [self.card["outputs"][h]["name"] for h in HEAD_NAMES]
+        self._image_name = self.card["inputs"]["image"]["name"]
+        self._goal_name = self.card["inputs"]["goal"]["name"]
+        self.image_shape = tuple(int(d) for d in self.card["inputs"]["image"]["shape"][1:])
+        self.goal_shape = tuple(int(d) for d in self.card["inputs"]["goal"]["shape"][1:])
+
+    @classmethod
+    def load(cls, model_path: str | Path, **kwargs) -> "Policy":
+        return cls(model_path, **kwargs)
+
+    # -- checks ------------------------------------------------------------------------------------
+
+    def _fail(self, field: str, problem: str) -> None:
+        raise ModelCardError(f"{self.card_path}: field '{field}' {problem} (model {self.model_path})")
+
+    def _check_graph(self) -> None:
+        card = self.card
+        graph_inputs = {i.name: i for i in self.session.get_inputs()}
+        graph_outputs = {o.name: o for o in self.session.get_outputs()}
+        for key in ("image", "goal"):
+            spec = card["inputs"].get(key)
+            if not isinstance(spec, dict) or not {"name", "shape", "dtype"} <= set(spec):
+                self._fail(f"inputs.{key}", "must be an object with name, shape and dtype")
+            node = graph_inputs.get(spec["name"])
+            if node is None:
+                self._fail(f"inputs.{key}.name", f"is {spec['name']!r}, graph inputs are {sorted(graph_inputs)}")
+            if _ORT_TYPES.get(spec["dtype"]) != node.type:
+                self._fail(f"inputs.{key}.dtype", f"is {spec['dtype']!r}, graph input has {node.type}")
+            if not _dims_match(spec["shape"], node.shape):
+                self._fail(f"inputs.{key}.shape", f"is {spec['shape']}, graph input has {node.shape}")
+        if len(graph_inputs) != 2:
+            self._fail("inputs", f"lists image and goal, the graph has inputs {sorted(graph_inputs)}")
+        n_levels = len(card["action_levels"])
+        for head in HEAD_NAMES:
+            spec = card["outputs"].get(head)
+            if not isinstance(spec, dict) or "name" not in spec:
+                self._fail(f"outputs.{head}", "must be an object with a name")
+            node = graph_outputs.get(spec["name"])
+            if node is None:
+                self._fail(f"outputs.{head}.name", f"is {spec['name']!r}, graph outputs are {sorted(graph_outputs)}")
+            if node.shape[-1] != n_levels:
+                self._fail("action_levels", f"has {n_levels} levels, output {spec['name']} has shape {node.shape}")
+        image_shape = card["inputs"]["image"]["shape"]
+        expected = [3 * int(card["frame_stack"]), int(card["image_size"]), int(card["image_size"])]
+        if [int(d) for d in image_shape[1:]] != expected:
+            self._fail("inputs.image.shape", f"is {image_shape}, image_size/frame_stack say [batch, {expected}]")
+
+    # -- inference ---------------------------------------------------------------------------------
+
+    def q_values(self, image: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Q-values (5,) per head for one observation: image uint8 (stack*3, S, S), goal float32 (2,).
+
+        A batch (B, stack*3, S, S) / (B, 2) gives (B, 5) per head.
+        """
+        single = image.ndim == len(self.image_shape)
+        if single:
+            image = image[None]
+            goal = np.asarray(goal, dtype=np.float32)[None]
+        if image.shape[1:] != self.image_shape or image.dtype != np.uint8:
+            raise ValueError(f"Policy: image must be uint8 (.., {self.image_shape}), got {image.dtype} {image.shape}")
+        goal = np.asarray(goal, dtype=np.float32)
+        if goal.shape[1:] != self.goal_shape:
+            raise ValueError(f"Policy: goal must be float32 (.., {self.goal_shape}), got {goal.shape}")
+        q_fwd, q_lat = self.session.run(self._output_names, {self._image_name: image, self._goal_name: goal})
+        if single:
+            return q_fwd[0], q_lat[0]
+        return q_fwd, q_lat
+
+    def act(self, image: np.ndarray, goal: np.ndarray) -> Action:
+        """The greedy action (forward level index, lateral level index) for one observation."""
+        q_fwd, q_lat = self.q_values(image, goal)
+        return Action(int(np.argmax(q_fwd)), int(np.argmax(q_lat)), q_fwd, q_lat)
+
+    # -- what the flight needs from the card -------------------------------------------------------
+
+    @property
+    def image_size(self) -> int:
+        return int(self.card["image_size"])
+
+    @property
+    def frame_stack(self) -> int:
+        return int(self.card["frame_stack"])
+
+    @property
+    def action_levels(self) -> tuple[float, ...]:
+        return tuple(float(v) for v in self.card["action_levels"])
+
+    @property
+    def max_speed(self) -> float:
+        return float(self.card["max_speed"])
+
+    @property
+    def goal_features(self) -> dict:
+        return dict(self.card["goal_features"])
