@@ -1,0 +1,604 @@
+"""`tello-npe train`: NPE-DRL (D3QN guided by the non-expert APF teacher) in the twin.
+
+One algorithm, top to bottom (REFERENCE.md §1):
+
+- The agent acts from its own dueling double-DQN (epsilon-greedy); the APF
+  teacher's discretised action is recorded beside it in every transition,
+  (s, a_agent, a_teacher, r, s', terminated). Whether the teacher ever acts
+  is a setting (`teacher_act_start` .. `teacher_act_end`); the paper's
+  teacher never acts.
+- loss = alpha * TD + (1 - alpha) * imitation, where TD is the MSE to the
+  double-DQN target summed over both heads, and imitation the cross-entropy
+  of each head's Q-values (as logits) against the teacher's level, summed
+  over heads. alpha follows `AlphaSchedule` (paper: 0.1, +0.05 every 500
+  gradient steps, cap 0.9). `--method d3qn` fixes alpha at 1: no teacher.
+- Frames are stored once in `FrameReplay`; brightness and noise
+  augmentation happen when a batch is sampled.
+
+A run directory holds run.json (settings, command, progress), curves.csv
+and curves.png (learning curves), train.log when started with nohup,
+checkpoint.pt + state.json (resume), best.pt (best validation success) and
+policy.pt (final weights, what `tello-npe export` reads by default).
+Checkpoints are plain tensors loaded with weights_only=True.
+
+Episodes reset with seed `seed * 100_000 + episode`, validation uses seeds
+from 5,000,000 and `tello-npe eval` from 10,000,000, so the layouts of the
+three never overlap.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import copy
+import csv
+import dataclasses
+import inspect
+import json
+import math
+import os
+import random
+import shlex
+import sys
+import time
+from collections import deque
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from tello_npe.learn.network import NetworkConfig, QNetwork
+from tello_npe.learn.replay import FrameReplay, augment
+from tello_npe.learn.schedule import AlphaSchedule, linear
+
+TRAIN_SEED_STRIDE = 100_000
+VALIDATION_SEED_BASE = 5_000_000
+EVAL_SEED_BASE = 10_000_000
+
+
+def train_layout_seed(seed: int, episode: int) -> int:
+    return seed * TRAIN_SEED_STRIDE + episode
+
+
+@dataclass
+class Settings:
+    """Everything a training run depends on; a run is reproduced by these and the seed."""
+
+    method: str = "npe"
+    """npe: alpha schedule with the APF teacher's imitation loss; d3qn: alpha fixed at 1, no teacher"""
+    arena: str = "simple"
+    """arena name or TOML path; several separated by commas are trained in turn, episode by episode"""
+    episodes: int = 600
+    """training episodes"""
+    seed: int = 0
+    """seeds torch, numpy, Python and the layouts of the training episodes"""
+    max_minutes: float = 0.0
+    """stop (and save) after this many minutes of wall clock; 0 = no limit"""
+
+    image_size: int = 64
+    """side of the square camera frames fed to the network, pixels (the paper: 224)"""
+    frame_stack: int = 4
+    """frames stacked per observation (the paper: 4)"""
+    conv_channels: str = "32,64"
+    """conv encoder output channels per layer"""
+    conv_kernels: str = "8,4"
+    """conv encoder kernel sizes"""
+    conv_strides: str = "4,3"
+    """conv encoder strides"""
+    goal_hidden: int = 64
+    """units of the goal-vector layer"""
+    hidden: str = "256,256"
+    """units of the layers after the concatenation"""
+
+    max_steps: int = 200
+    """episode time limit in steps (the paper: 200 in training)"""
+    step_seconds: float = 0.3
+    """simulated seconds per step"""
+    max_speed: float = 1.0
+    """m/s of the outer action level"""
+
+    learning_rate: float = 1e-4
+    """Adam learning rate (the paper: 1e-4)"""
+    batch_size: int = 64
+    """minibatch size (the paper: 64)"""
+    gamma: float = 0.99
+    """discount"""
+    buffer_size: int = 30_000
+    """replay capacity in frames (= transitions); the paper's code 10,000"""
+    learning_starts: int = 1_000
+    """environment steps before the first update"""
+    train_frequency: int = 1
+    """environment steps per update round (the paper: 1)"""
+    gradient_steps: int = 1
+    """gradient steps per update round"""
+    target_update_interval: int = 4
+    """gradient steps between hard copies of the online network into the target (the paper: 4)"""
+    max_grad_norm: float = 10.0
+    """gradient-norm clip; 0 = none"""
+    td_loss: str = "mse"
+    """mse (the paper) or huber"""
+
+    alpha_start: float = 0.1
+    """alpha at gradient step 0 (loss = alpha TD + (1 - alpha) imitation)"""
+    alpha_increment: float = 0.05
+    """alpha added every alpha_interval gradient steps"""
+    alpha_interval: int = 500
+    """gradient steps between alpha increments"""
+    alpha_cap: float = 0.9
+    """largest alpha"""
+
+    eps_start: float = 1.0
+    """epsilon of the epsilon-greedy agent at step 0"""
+    eps_end: float = 0.05
+    """final epsilon"""
+    eps_steps: int = 20_000
+    """environment steps over which epsilon falls linearly"""
+    teacher_act_start: float = 0.0
+    """probability that the teacher's action is executed instead of the agent's, at step 0 (the paper: 0)"""
+    teacher_act_end: float = 0.0
+    """that probability after teacher_act_steps"""
+    teacher_act_steps: int = 10_000
+    """environment steps over which the teacher's probability falls linearly"""
+
+    augment: bool = True
+    """brightness x U(0.7, 1.3) per frame and Gaussian noise on sampled batches"""
+    brightness_low: float = 0.7
+    """lower brightness factor"""
+    brightness_high: float = 1.3
+    """upper brightness factor"""
+    noise_std: float = 5.0
+    """Gaussian noise std in 0..255 units"""
+
+    threads: int = 2
+    """torch intra-op threads (the machine has 2 cores)"""
+    checkpoint_every: int = 25
+    """episodes between checkpoints"""
+    eval_every: int = 50
+    """episodes between greedy validation runs (best.pt keeps the best); 0 = none"""
+    eval_episodes: int = 20
+    """validation episodes per arena"""
+    success_window: int = 50
+    """episodes in the recent success rate"""
+    log_every: float = 10.0
+    """seconds between progress lines"""
+
+    def network_config(self) -> NetworkConfig:
+        ints = lambda s: tuple(int(v) for v in str(s).split(",") if v.strip())  # noqa: E731
+        return NetworkConfig(image_size=self.image_size, frame_stack=self.frame_stack,
+                             conv_channels=ints(self.conv_channels), conv_kernels=ints(self.conv_kernels),
+                             conv_strides=ints(self.conv_strides), goal_hidden=self.goal_hidden,
+                             hidden=ints(self.hidden))
+
+    def alpha_schedule(self) -> AlphaSchedule:
+        if self.method == "d3qn":
+            return AlphaSchedule.constant(1.0)
+        return AlphaSchedule(self.alpha_start, self.alpha_increment, self.alpha_interval, self.alpha_cap)
+
+    def arenas(self) -> list[str]:
+        return [a.strip() for a in self.arena.split(",") if a.strip()]
+
+
+def _field_docs(cls) -> dict[str, str]:
+    """The docstring under each dataclass field (CleanRL's habit), read from the source."""
+    docs: dict[str, str] = {}
+    body = ast.parse(inspect.getsource(cls)).body[0].body
+    for node, nxt in zip(body, body[1:]):
+        if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
+            docs[node.target.id] = str(nxt.value.value)
+    return docs
+
+
+def add_settings_arguments(parser: argparse.ArgumentParser, cls=Settings) -> None:
+    docs = _field_docs(cls)
+    for f in dataclasses.fields(cls):
+        flag = "--" + f.name.replace("_", "-")
+        help_text = f"{docs.get(f.name, '')} (default {f.default})"
+        if f.type in (bool, "bool"):
+            parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=None,
+                                help=help_text)
+        else:
+            typ = {"int": int, "float": float, "str": str}.get(f.type if isinstance(f.type, str) else f.type.__name__)
+            kw = {"choices": ["npe", "d3qn"]} if f.name == "method" else {}
+            if f.name == "td_loss":
+                kw = {"choices": ["mse", "huber"]}
+            parser.add_argument(flag, dest=f.name, type=typ, default=None, help=help_text, **kw)
+
+
+def settings_from_args(args: argparse.Namespace, base: Settings | None = None) -> Settings:
+    base = base or Settings()
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Settings)
+             if getattr(args, f.name, None) is not None}
+    return dataclasses.replace(base, **given)
+
+
+# -- the environment ----------------------------------------------------------------------------
+
+
+def make_env(arena: str, s: Settings, max_steps: int | None = None):
+    from sim.envs import TelloNPEEnv  # PyBullet and the twin load only for training and evaluation
+
+    return TelloNPEEnv(arena=arena, image_size=s.image_size, frame_stack=s.frame_stack,
+                       max_steps=max_steps or s.max_steps, step_seconds=s.step_seconds, max_speed=s.max_speed)
+
+
+def env_description(env, s: Settings) -> dict:
+    """What the model card needs from the environment: actions, speed, goal-feature scaling."""
+    from tello_npe import actions, observation
+
+    scale = None
+    for name in ("distance_scale", "goal_distance_scale"):
+        scale = getattr(env.unwrapped, name, None)
+        if scale is not None:
+            break
+    if scale is None:
+        scale = observation.DEFAULT_DISTANCE_SCALE
+    return {
+        "action_levels": list(actions.LEVELS),
+        "max_speed": s.max_speed,
+        "step_seconds": s.step_seconds,
+        "max_steps": s.max_steps,
+        "goal_features": {
+            "function": "tello_npe.observation.goal_features(distance, bearing, distance_scale)",
+            "features": ["distance / distance_scale", "bearing / pi"],
+            "distance_scale": float(scale),
+            "bearing_scale": 1.0 / math.pi,
+            "bearing": "rad from the body x axis, counter-clockwise positive, wrapped to [-pi, pi]",
+        },
+    }
+
+
+def newest_frame(image: np.ndarray) -> np.ndarray:
+    """The newest RGB frame (3, S, S) of a stack (stack*3, S, S), oldest first."""
+    return np.ascontiguousarray(image[-3:])
+
+
+# -- the learner --------------------------------------------------------------------------------
+
+
+class Learner:
+    """Online and target networks, optimiser and the NPE-DRL loss."""
+
+    def __init__(self, s: Settings):
+        self.s = s
+        self.online = QNetwork(s.network_config())
+        self.target = copy.deepcopy(self.online)
+        self.target.requires_grad_(False)
+        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=s.learning_rate)
+        self.alpha = s.alpha_schedule()
+        self.grad_steps = 0
+
+    @torch.no_grad()
+    def greedy(self, image: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        qs = self.online(torch.from_numpy(image[None]), torch.from_numpy(np.asarray(goal, np.float32)[None]))
+        return np.array([int(q[0].argmax()) for q in qs], dtype=np.int64)
+
+    def update(self, batch, rng: np.random.Generator) -> dict:
+        s = self.s
+        if s.augment:
+            lohi = (s.brightness_low, s.brightness_high)
+            x = augment(batch.obs_image, rng, s.frame_stack, lohi, s.noise_std)
+            x2 = augment(batch.next_image, rng, s.frame_stack, lohi, s.noise_std)
+        else:
+            x, x2 = batch.obs_image, batch.next_image
+        x, x2 = torch.from_numpy(x), torch.from_numpy(x2)
+        g, g2 = torch.from_numpy(batch.obs_goal), torch.from_numpy(batch.next_goal)
+        a = torch.from_numpy(batch.action)
+        teacher = torch.from_numpy(batch.teacher)
+        r = torch.from_numpy(batch.reward)
+        not_done = 1.0 - torch.from_numpy(batch.terminated)
+        n = x.shape[0]
+
+        # one pass of the online network over s and s' together (s' only picks the argmax: double DQN)
+        q_all = self.online(torch.cat([x, x2]), torch.cat([g, g2]))
+        with torch.no_grad():
+            q_target_next = self.target(x2, g2)
+        alpha = self.alpha(self.grad_steps)
+        td = torch.zeros(())
+        imitation = torch.zeros(())
+        for h, (qh, qt) in enumerate(zip(q_all, q_target_next)):
+            q, q_next_online = qh[:n], qh[n:].detach()
+            best = q_next_online.argmax(dim=1, keepdim=True)
+            y = r + s.gamma * not_done * qt.gather(1, best).squeeze(1)
+            q_taken = q.gather(1, a[:, h:h + 1]).squeeze(1)
+            if s.td_loss == "huber":
+                td = td + F.smooth_l1_loss(q_taken, y)
+            else:
+                td = td + F.mse_loss(q_taken, y)
+            if alpha < 1.0:
+                imitation = imitation + F.cross_entropy(q, teacher[:, h])
+        loss = alpha * td + (1.0 - alpha) * imitation if alpha < 1.0 else td
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        if s.max_grad_norm > 0:
+            torch.nn.utils.clip_grad_norm_(self.online.parameters(), s.max_grad_norm)
+        self.optimizer.step()
+        self.grad_steps += 1
+        if self.grad_steps % s.target_update_interval == 0:
+            self.target.load_state_dict(self.online.state_dict())
+        return {"loss": loss.item(), "td": td.item(), "imitation": imitation.item(), "alpha": alpha}
+
+
+# -- validation ---------------------------------------------------------------------------------
+
+
+def run_episodes(act, env, seeds, use_teacher: bool = False) -> list[dict]:
+    """Greedy episodes on the given layout seeds; `act(image, goal) -> (fwd, lat)`."""
+    results = []
+    for seed in seeds:
+        obs, info = env.reset(seed=int(seed))
+        min_clear = float(info.get("clearance", math.inf))
+        while True:
+            action = np.asarray(info["teacher_action"]) if use_teacher else act(obs["image"], obs["goal"])
+            obs, _, terminated, truncated, info = env.step(np.asarray(action, dtype=np.int64))
+            min_clear = min(min_clear, float(info.get("clearance", math.inf)))
+            if terminated or truncated:
+                break
+        outcome = info.get("outcome") or ("timeout" if truncated else "unknown")
+        results.append({"seed": int(seed), "outcome": outcome, "steps": int(info.get("steps", 0)),
+                        "path_length": float(info.get("path_length", float("nan"))),
+                        "energy": float(info.get("energy", float("nan"))), "min_clearance": min_clear})
+    return results
+
+
+# -- curves -------------------------------------------------------------------------------------
+
+CURVE_FIELDS = ["episode", "arena", "outcome", "return", "steps", "env_steps", "grad_steps", "wall_seconds",
+                "alpha", "epsilon", "loss", "td", "imitation", "success_recent", "validation_success"]
+
+
+def plot_curves(csv_path: Path, png_path: Path, window: int = 50) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = list(csv.DictReader(open(csv_path)))
+    if not rows:
+        return
+    ep = np.array([int(r["episode"]) for r in rows])
+    succ = np.array([r["outcome"] == "success" for r in rows], dtype=float)
+    coll = np.array([r["outcome"] in ("collision", "out_of_bounds") for r in rows], dtype=float)
+    ret = np.array([float(r["return"]) for r in rows])
+    loss = np.array([float(r["loss"]) if r["loss"] not in ("", "nan") else np.nan for r in rows])
+    alpha = np.array([float(r["alpha"]) for r in rows])
+    roll = lambda v: np.array([v[max(0, i - window + 1): i + 1].mean() for i in range(len(v))])  # noqa: E731
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7))
+    ax = axes[0, 0]
+    ax.plot(ep, roll(succ), label=f"success ({window}-episode mean)")
+    ax.plot(ep, roll(coll), label="collision / out of bounds")
+    val = [(int(r["episode"]), float(r["validation_success"])) for r in rows if r["validation_success"] not in ("",)]
+    if val:
+        ax.plot(*zip(*val), "o-", label="greedy validation success")
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_xlabel("episode")
+    ax.legend(fontsize=8)
+    axes[0, 1].plot(ep, roll(ret))
+    axes[0, 1].set_title("return (rolling mean)")
+    axes[1, 0].plot(ep, loss)
+    axes[1, 0].set_yscale("log")
+    axes[1, 0].set_title("loss (episode mean)")
+    axes[1, 1].plot(ep, alpha)
+    axes[1, 1].set_title("alpha")
+    for a in axes.flat:
+        a.set_xlabel("episode")
+    fig.suptitle(csv_path.parent.name)
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=90)
+    plt.close(fig)
+
+
+# -- the loop -----------------------------------------------------------------------------------
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+
+
+def _save_checkpoint(out: Path, learner: Learner, state: dict, rng: np.random.Generator) -> None:
+    tmp = out / "checkpoint.pt.tmp"
+    torch.save({"online": learner.online.state_dict(), "target": learner.target.state_dict(),
+                "optimizer": learner.optimizer.state_dict(), "torch_rng": torch.get_rng_state()}, tmp)
+    os.replace(tmp, out / "checkpoint.pt")
+    state = dict(state, grad_steps=learner.grad_steps, numpy_rng=rng.bit_generator.state)
+    (out / "state.json.tmp").write_text(json.dumps(state))
+    os.replace(out / "state.json.tmp", out / "state.json")
+
+
+def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: bool = False) -> dict:
+    """Train; returns the final progress record (also in out/run.json)."""
+    out.mkdir(parents=True, exist_ok=True)
+    torch.set_num_threads(max(1, s.threads))
+    try:
+        torch.set_num_interop_threads(1)
+    except RuntimeError:  # only settable once per process, before any parallel work
+        pass
+    seed_everything(s.seed)
+    rng = np.random.default_rng(s.seed)
+    arenas = s.arenas()
+    envs = {a: make_env(a, s) for a in arenas}
+    learner = Learner(s)
+    cfg = learner.online.config
+    replay = FrameReplay(s.buffer_size, (3, cfg.image_size, cfg.image_size), cfg.frame_stack)
+
+    state = {"episodes": 0, "env_steps": 0, "wall_seconds": 0.0, "best_validation": -1.0}
+    curves_path = out / "curves.csv"
+    if resume:
+        if not (out / "checkpoint.pt").exists():
+            raise FileNotFoundError(f"{out}/checkpoint.pt: nothing to resume")
+        ck = torch.load(out / "checkpoint.pt", map_location="cpu", weights_only=True)
+        learner.online.load_state_dict(ck["online"])
+        learner.target.load_state_dict(ck["target"])
+        learner.optimizer.load_state_dict(ck["optimizer"])
+        torch.set_rng_state(ck["torch_rng"])
+        saved = json.loads((out / "state.json").read_text())
+        rng.bit_generator.state = saved.pop("numpy_rng")
+        learner.grad_steps = saved.pop("grad_steps")
+        state.update(saved)
+        if curves_path.exists():  # drop curve rows written after the checkpoint
+            rows = [r for r in csv.DictReader(open(curves_path)) if int(r["episode"]) <= state["episodes"]]
+            with open(curves_path, "w", newline="") as f:
+                w = csv.DictWriter(f, CURVE_FIELDS)
+                w.writeheader()
+                w.writerows(rows)
+    else:
+        with open(curves_path, "w", newline="") as f:
+            csv.DictWriter(f, CURVE_FIELDS).writeheader()
+
+    record = {
+        "method": s.method,
+        "arena": s.arena,
+        "seed": s.seed,
+        "command": command,
+        "settings": dataclasses.asdict(s),
+        "network": cfg.to_dict(),
+        "env": env_description(next(iter(envs.values())), s),
+        "torch": torch.__version__,
+    }
+
+    def write_record(status: str) -> None:
+        record["status"] = status
+        record["progress"] = {k: state[k] for k in ("episodes", "env_steps", "wall_seconds", "best_validation")}
+        record["progress"]["grad_steps"] = learner.grad_steps
+        (out / "run.json").write_text(json.dumps(record, indent=2) + "\n")
+
+    write_record("training")
+    recent = deque(maxlen=s.success_window)
+    if resume and curves_path.exists():
+        for r in list(csv.DictReader(open(curves_path)))[-s.success_window:]:
+            recent.append(r["outcome"] == "success")
+    steps_since_start = 0
+    t_start = time.monotonic() - state["wall_seconds"]
+    t_log, steps_at_log = time.monotonic(), state["env_steps"]
+    rate = 0.0
+    last = {"loss": math.nan, "td": math.nan, "imitation": math.nan, "alpha": learner.alpha(learner.grad_steps)}
+    curve_file = open(curves_path, "a", newline="")
+    curve_writer = csv.DictWriter(curve_file, CURVE_FIELDS)
+    stop_reason = "done"
+    try:
+        while state["episodes"] < s.episodes:
+            if s.max_minutes > 0 and time.monotonic() - t_start > 60 * s.max_minutes:
+                stop_reason = "time limit"
+                break
+            ep = state["episodes"]
+            arena = arenas[ep % len(arenas)]
+            env = envs[arena]
+            obs, info = env.reset(seed=train_layout_seed(s.seed, ep))
+            replay.start_episode(newest_frame(obs["image"]), obs["goal"])
+            teacher = np.asarray(info["teacher_action"], dtype=np.int64)
+            ep_return, ep_steps, losses = 0.0, 0, []
+            while True:
+                t = state["env_steps"]
+                eps = linear(s.eps_start, s.eps_end, s.eps_steps, t)
+                p_teacher = linear(s.teacher_act_start, s.teacher_act_end, s.teacher_act_steps, t)
+                u = rng.random()
+                if u < p_teacher:
+                    action = teacher.copy()
+                elif u < p_teacher + (1 - p_teacher) * eps:
+                    action = rng.integers(0, cfg.n_levels, size=cfg.n_heads)
+                else:
+                    action = learner.greedy(obs["image"], obs["goal"])
+                obs, reward, terminated, truncated, info = env.step(action)
+                replay.add_step(action, teacher, reward, newest_frame(obs["image"]), obs["goal"], terminated)
+                teacher = np.asarray(info["teacher_action"], dtype=np.int64)
+                ep_return += float(reward)
+                ep_steps += 1
+                state["env_steps"] += 1
+                steps_since_start += 1
+                if steps_since_start >= s.learning_starts and state["env_steps"] % s.train_frequency == 0:
+                    for _ in range(s.gradient_steps):
+                        last = learner.update(replay.sample(s.batch_size, rng), rng)
+                        losses.append((last["loss"], last["td"], last["imitation"]))
+                now = time.monotonic()
+                if now - t_log >= s.log_every:
+                    rate = (state["env_steps"] - steps_at_log) / (now - t_log)
+                    t_log, steps_at_log = now, state["env_steps"]
+                    if not quiet:
+                        sr = np.mean(recent) if recent else float("nan")
+                        print(f"ep {ep}/{s.episodes} | success({len(recent)}) {sr:.2f} | alpha {last['alpha']:.2f} "
+                              f"| loss {last['loss']:.4f} | eps {eps:.2f} | {rate:.0f} steps/s | "
+                              f"{state['env_steps']} steps | {(now - t_start) / 60:.1f} min", flush=True)
+                if terminated or truncated:
+                    break
+            outcome = info.get("outcome") or ("timeout" if truncated else "unknown")
+            recent.append(outcome == "success")
+            state["episodes"] += 1
+            state["wall_seconds"] = time.monotonic() - t_start
+            mean = np.mean(losses, axis=0) if losses else [math.nan] * 3
+            row = {"episode": state["episodes"], "arena": Path(arena).stem, "outcome": outcome,
+                   "return": round(ep_return, 4), "steps": ep_steps, "env_steps": state["env_steps"],
+                   "grad_steps": learner.grad_steps, "wall_seconds": round(state["wall_seconds"], 2),
+                   "alpha": round(learner.alpha(learner.grad_steps), 4), "epsilon": round(eps, 4),
+                   "loss": f"{mean[0]:.6g}", "td": f"{mean[1]:.6g}", "imitation": f"{mean[2]:.6g}",
+                   "success_recent": round(float(np.mean(recent)), 4), "validation_success": ""}
+            if s.eval_every and state["episodes"] % s.eval_every == 0:
+                val = validate(learner, envs, s, state["episodes"])
+                row["validation_success"] = round(val, 4)
+                if not quiet:
+                    print(f"validation after {state['episodes']} episodes: success {val:.2f}", flush=True)
+                if val >= state["best_validation"]:
+                    state["best_validation"] = val
+                    torch.save(learner.online.state_dict(), out / "best.pt")
+            curve_writer.writerow(row)
+            curve_file.flush()
+            if state["episodes"] % s.checkpoint_every == 0:
+                _save_checkpoint(out, learner, state, rng)
+                write_record("training")
+                plot_curves(curves_path, out / "curves.png", s.success_window)
+    finally:
+        curve_file.close()
+    state["wall_seconds"] = time.monotonic() - t_start
+    _save_checkpoint(out, learner, state, rng)
+    torch.save(learner.online.state_dict(), out / "policy.pt")
+    write_record("finished" if stop_reason == "done" else f"stopped ({stop_reason})")
+    plot_curves(curves_path, out / "curves.png", s.success_window)
+    if not quiet:
+        print(f"finished: {state['episodes']} episodes, {state['env_steps']} steps, {learner.grad_steps} updates "
+              f"in {state['wall_seconds'] / 60:.1f} min ({stop_reason}); wrote {out}/policy.pt", flush=True)
+    return record
+
+
+def validate(learner: Learner, envs: dict, s: Settings, episodes_done: int) -> float:
+    """Greedy success rate on fixed validation layouts (disjoint from training and from `tello-npe eval`)."""
+    seeds = [VALIDATION_SEED_BASE + i for i in range(s.eval_episodes)]
+    act = lambda image, goal: learner.greedy(image, goal)  # noqa: E731
+    results = []
+    for env in envs.values():
+        results += run_episodes(act, env, seeds)
+    return float(np.mean([r["outcome"] == "success" for r in results]))
+
+
+# -- CLI ----------------------------------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", required=True, help="run directory (runs/NAME)")
+    parser.add_argument("--resume", action="store_true",
+                        help="continue the run in --out from its checkpoint (its settings; flags given override; "
+                             "the replay memory refills)")
+    parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    add_settings_arguments(parser)
+
+
+def run(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    base = None
+    if args.resume:
+        record_path = out / "run.json"
+        if not record_path.exists():
+            print(f"error: {record_path} not found: nothing to resume", file=sys.stderr)
+            return 2
+        base = Settings(**json.loads(record_path.read_text())["settings"])
+    s = settings_from_args(args, base)
+    if s.method not in ("npe", "d3qn"):
+        print(f"error: --method must be npe or d3qn, got {s.method}", file=sys.stderr)
+        return 2
+    command = "tello-npe " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[0].endswith(
+        ("tello-npe", "__main__.py", "cli.py")) else " ".join(shlex.quote(a) for a in sys.argv)
+    if args.resume:
+        command = json.loads((out / "run.json").read_text())["command"]
+    train(s, out, command, resume=args.resume, quiet=args.quiet)
+    return 0

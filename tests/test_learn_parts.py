@@ -1,0 +1,143 @@
+"""The network, the alpha schedule and the loss, without the environment."""
+
+import numpy as np
+import pytest
+import torch
+
+from tello_npe.learn.network import NetworkConfig, QNetwork
+from tello_npe.learn.replay import FrameReplay
+from tello_npe.learn.schedule import AlphaSchedule, linear
+from tello_npe.learn.train import Learner, Settings, _field_docs
+
+
+def test_alpha_schedule_paper_defaults():
+    a = AlphaSchedule()
+    assert a(0) == pytest.approx(0.1)
+    assert a(499) == pytest.approx(0.1)
+    assert a(500) == pytest.approx(0.15)
+    assert a(1999) == pytest.approx(0.25)
+    assert a(8000) == pytest.approx(0.9)  # 0.1 + 16 * 0.05
+    assert a(7999) == pytest.approx(0.85)
+    assert a(10**6) == pytest.approx(0.9)
+
+
+def test_alpha_schedule_d3qn_and_settings():
+    assert Settings(method="d3qn").alpha_schedule()(0) == 1.0
+    assert Settings(method="d3qn").alpha_schedule()(10**5) == 1.0
+    s = Settings(alpha_start=0.2, alpha_increment=0.1, alpha_interval=100, alpha_cap=0.5)
+    assert [s.alpha_schedule()(t) for t in (0, 100, 250, 1000)] == pytest.approx([0.2, 0.3, 0.4, 0.5])
+    with pytest.raises(ValueError):
+        AlphaSchedule(start=1.5)
+
+
+def test_linear():
+    assert linear(1.0, 0.0, 10, 0) == 1.0
+    assert linear(1.0, 0.0, 10, 5) == pytest.approx(0.5)
+    assert linear(1.0, 0.0, 10, 50) == 0.0
+    assert linear(1.0, 0.2, 0, 3) == 0.2
+
+
+def test_paper_layout_has_20800_features():
+    net = QNetwork(NetworkConfig.paper())
+    assert net.concat_features == 20_800
+    q = net(torch.zeros(2, 12, 224, 224, dtype=torch.uint8), torch.zeros(2, 2))
+    assert [t.shape for t in q] == [(2, 5), (2, 5)]
+
+
+def test_network_scales_uint8_inside():
+    torch.manual_seed(0)
+    net = QNetwork(NetworkConfig(image_size=32, frame_stack=2))
+    img = torch.randint(0, 256, (3, 6, 32, 32), dtype=torch.uint8)
+    goal = torch.randn(3, 2)
+    a = net(img, goal)
+    b = net(img.float(), goal)  # float in 0..255 (augmented batches) goes through the same scaling
+    for x, y in zip(a, b):
+        assert torch.allclose(x, y)
+
+
+def test_dueling_mean_advantage_is_zero_offset():
+    net = QNetwork(NetworkConfig(image_size=32, frame_stack=1))
+    head = net.heads[0]
+    h = torch.randn(4, net.trunk[-2].out_features)
+    q = head(h)
+    assert torch.allclose(q.mean(dim=1, keepdim=True), head.value(h), atol=1e-5)
+
+
+def test_config_round_trip_and_errors():
+    cfg = NetworkConfig(image_size=48, conv_channels=(16, 32), hidden=(128,))
+    assert NetworkConfig.from_dict(cfg.to_dict()) == cfg
+    with pytest.raises(ValueError, match="same length"):
+        NetworkConfig(conv_channels=(1, 2, 3))
+    with pytest.raises(ValueError, match="unknown"):
+        NetworkConfig.from_dict({"image_sise": 3})
+
+
+def _batch(stack=2, size=32, n=40, seed=0):
+    rng = np.random.default_rng(seed)
+    replay = FrameReplay(200, (3, size, size), stack)
+    replay.start_episode(rng.integers(0, 256, (3, size, size), dtype=np.uint8), rng.normal(size=2).astype(np.float32))
+    for k in range(n):
+        replay.add_step(rng.integers(0, 5, 2), np.array([4, 0]), float(rng.normal()),
+                        rng.integers(0, 256, (3, size, size), dtype=np.uint8), rng.normal(size=2).astype(np.float32),
+                        k == n - 1)
+    return replay, rng
+
+
+def test_imitation_only_learns_the_teacher():
+    """With alpha = 0 the loss is pure imitation: the greedy action becomes the teacher's (4, 0)."""
+    torch.manual_seed(0)
+    s = Settings(image_size=32, frame_stack=2, alpha_start=0.0, alpha_increment=0.0, alpha_cap=0.0,
+                 learning_rate=1e-3, batch_size=16, augment=True)
+    learner = Learner(s)
+    replay, rng = _batch()
+    first = learner.update(replay.sample(16, rng), rng)
+    for _ in range(60):
+        last = learner.update(replay.sample(16, rng), rng)
+    assert first["alpha"] == 0.0 and last["imitation"] < 0.25 * first["imitation"]
+    b = replay.sample(8, rng)
+    for i in range(8):
+        assert list(learner.greedy(b.obs_image[i], b.obs_goal[i])) == [4, 0]
+
+
+def test_td_loss_and_target_copies():
+    torch.manual_seed(0)
+    s = Settings(method="d3qn", image_size=32, frame_stack=2, batch_size=8, target_update_interval=3,
+                 augment=False)
+    learner = Learner(s)
+    replay, rng = _batch()
+    out = learner.update(replay.sample(8, rng), rng)
+    assert out["alpha"] == 1.0 and out["imitation"] == 0.0 and out["loss"] == pytest.approx(out["td"])
+    differs = lambda: any(not torch.equal(a, b) for a, b in  # noqa: E731
+                          zip(learner.online.state_dict().values(), learner.target.state_dict().values()))
+    assert differs()  # one update, no copy yet
+    learner.update(replay.sample(8, rng), rng)
+    learner.update(replay.sample(8, rng), rng)
+    assert not differs()  # copied at the third gradient step
+
+
+def test_double_dqn_target_by_hand():
+    """TD on one transition equals (Q(s,a) - (r + g Q_target(s', argmax Q_online(s'))))^2 summed over heads."""
+    torch.manual_seed(0)
+    s = Settings(method="d3qn", image_size=32, frame_stack=2, batch_size=1, augment=False, max_grad_norm=0,
+                 learning_rate=0.0)
+    learner = Learner(s)
+    for p in learner.target.parameters():
+        p.data.add_(0.01 * torch.randn_like(p))  # make target differ from online
+    replay, rng = _batch()
+    b = replay.sample(1, rng)
+    x, g = torch.from_numpy(b.obs_image), torch.from_numpy(b.obs_goal)
+    x2, g2 = torch.from_numpy(b.next_image), torch.from_numpy(b.next_goal)
+    with torch.no_grad():
+        q, qn, qt = learner.online(x, g), learner.online(x2, g2), learner.target(x2, g2)
+    expected = 0.0
+    for h in range(2):
+        y = b.reward[0] + s.gamma * (1 - b.terminated[0]) * qt[h][0, int(qn[h][0].argmax())]
+        expected += float((q[h][0, b.action[0, h]] - y) ** 2)
+    out = learner.update(b, rng)
+    assert out["td"] == pytest.approx(expected, rel=1e-4)
+
+
+def test_every_setting_has_a_docstring():
+    docs = _field_docs(Settings)
+    missing = [f for f in Settings.__dataclass_fields__ if not docs.get(f)]
+    assert not missing

@@ -1,0 +1,164 @@
+"""Export to ONNX + card, and the flight runtime that checks and runs it (no torch on the flight side)."""
+
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from tello_npe.learn import export as export_mod
+from tello_npe.learn.network import NetworkConfig, QNetwork
+from tello_npe.policy.runtime import ModelCardError, Policy, sha256_file
+
+
+def fake_run(tmp_path: Path, cfg: NetworkConfig, seed: int = 0) -> tuple[Path, QNetwork]:
+    """A run directory as `tello-npe train` leaves it, with random weights (no environment needed)."""
+    torch.manual_seed(seed)
+    net = QNetwork(cfg).eval()
+    run = tmp_path / "runs" / "unit"
+    run.mkdir(parents=True)
+    torch.save(net.state_dict(), run / "policy.pt")
+    record = {
+        "method": "npe", "arena": "simple", "seed": seed, "command": "tello-npe train --out runs/unit",
+        "settings": {"episodes": 1}, "network": cfg.to_dict(),
+        "env": {"action_levels": [-1.0, -0.5, 0.0, 0.5, 1.0], "max_speed": 1.0, "step_seconds": 0.3,
+                "max_steps": 200, "goal_features": {"distance_scale": 10.0, "bearing_scale": 1 / np.pi}},
+        "progress": {"episodes": 1, "env_steps": 10, "grad_steps": 0, "wall_seconds": 1.0},
+    }
+    (run / "run.json").write_text(json.dumps(record))
+    return run, net
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("export")
+    cfg = NetworkConfig(image_size=64, frame_stack=4)
+    run, net = fake_run(tmp, cfg)
+    onnx_path, card_path = export_mod.export(run, tmp / "models" / "unit.onnx")
+    return onnx_path, card_path, net
+
+
+def test_runtime_matches_torch(exported):
+    onnx_path, _, net = exported
+    policy = Policy(onnx_path)
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        image = rng.integers(0, 256, (12, 64, 64), dtype=np.uint8)
+        goal = rng.normal(size=2).astype(np.float32)
+        with torch.no_grad():
+            qf, ql = net(torch.from_numpy(image[None]), torch.from_numpy(goal[None]))
+        got = policy.q_values(image, goal)
+        np.testing.assert_allclose(got[0], qf[0].numpy(), rtol=1e-4, atol=1e-5)
+        np.testing.assert_allclose(got[1], ql[0].numpy(), rtol=1e-4, atol=1e-5)
+        action = policy.act(image, goal)
+        assert (action.forward, action.lateral) == (int(qf.argmax()), int(ql.argmax()))
+
+
+def test_card_contents(exported):
+    onnx_path, card_path, _ = exported
+    card = json.loads(card_path.read_text())
+    assert card["sha256"] == sha256_file(onnx_path)
+    assert card["inputs"]["image"] == {"name": "image", "shape": [None, 12, 64, 64], "dtype": "uint8"}
+    assert card["inputs"]["goal"]["shape"] == [None, 2]
+    assert card["frame_stack"] == 4 and card["image_size"] == 64
+    assert card["action_levels"] == [-1.0, -0.5, 0.0, 0.5, 1.0]
+    assert card["goal_features"]["distance_scale"] == 10.0
+    assert card["method"] == "npe" and card["arena"] == "simple"
+    assert card["training"]["seed"] == 0 and card["training"]["command"].startswith("tello-npe train")
+
+
+def _copy(exported, tmp_path, edit_card=None, edit_model=None):
+    onnx_path, card_path, _ = exported
+    blob = onnx_path.read_bytes()
+    card = json.loads(card_path.read_text())
+    if edit_card:
+        edit_card(card)
+    if edit_model:
+        blob = edit_model(blob)
+    m = tmp_path / "m.onnx"
+    m.write_bytes(blob)
+    (tmp_path / "m.json").write_text(json.dumps(card))
+    return m
+
+
+def test_refuses_wrong_sha256(exported, tmp_path):
+    m = _copy(exported, tmp_path, edit_model=lambda b: b + b"\0")
+    with pytest.raises(ModelCardError, match=r"m\.json: field 'sha256'"):
+        Policy(m)
+
+
+def test_refuses_wrong_shapes(exported, tmp_path):
+    def edit(card):
+        card["inputs"]["image"]["shape"] = [None, 9, 64, 64]
+    with pytest.raises(ModelCardError, match=r"m\.json: field 'inputs.image.shape'"):
+        Policy(_copy(exported, tmp_path, edit_card=edit))
+
+
+def test_refuses_inconsistent_frame_stack(exported, tmp_path):
+    def edit(card):
+        card["frame_stack"] = 3
+    with pytest.raises(ModelCardError, match="inputs.image.shape.*image_size/frame_stack"):
+        Policy(_copy(exported, tmp_path, edit_card=edit))
+
+
+def test_refuses_wrong_levels_dtype_and_missing(exported, tmp_path):
+    def levels(card):
+        card["action_levels"] = [-1, 0, 1]
+    with pytest.raises(ModelCardError, match="field 'action_levels'"):
+        Policy(_copy(exported, tmp_path, edit_card=levels))
+
+    def dtype(card):
+        card["inputs"]["image"]["dtype"] = "float32"
+    with pytest.raises(ModelCardError, match="field 'inputs.image.dtype'"):
+        Policy(_copy(exported, tmp_path, edit_card=dtype))
+
+    def missing(card):
+        del card["sha256"]
+    with pytest.raises(ModelCardError, match="missing field 'sha256'"):
+        Policy(_copy(exported, tmp_path, edit_card=missing))
+
+
+def test_refuses_missing_or_broken_card(exported, tmp_path):
+    onnx_path, _, _ = exported
+    lone = tmp_path / "lone.onnx"
+    lone.write_bytes(onnx_path.read_bytes())
+    with pytest.raises(ModelCardError, match=r"lone\.json: model card not found"):
+        Policy(lone)
+    (tmp_path / "lone.json").write_text("{not json")
+    with pytest.raises(ModelCardError, match=r"lone\.json: not valid JSON at line 1"):
+        Policy(lone)
+
+
+def test_bad_observation_is_rejected(exported):
+    policy = Policy(exported[0])
+    with pytest.raises(ValueError, match="uint8"):
+        policy.q_values(np.zeros((12, 64, 64), np.float32), np.zeros(2, np.float32))
+    with pytest.raises(ValueError, match="image must be"):
+        policy.q_values(np.zeros((9, 64, 64), np.uint8), np.zeros(2, np.float32))
+
+
+def test_runtime_imports_no_torch():
+    code = ("import sys, tello_npe.policy.runtime as r; "
+            "bad = [m for m in ('torch', 'tello_npe.learn', 'pybullet', 'sim') if m in sys.modules]; "
+            "print(bad); sys.exit(1 if bad else 0)")
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert done.returncode == 0, done.stdout + done.stderr
+
+
+def test_inference_is_fast(exported):
+    policy = Policy(exported[0])
+    image = np.random.default_rng(0).integers(0, 256, (12, 64, 64), dtype=np.uint8)
+    goal = np.zeros(2, np.float32)
+    for _ in range(20):
+        policy.act(image, goal)
+    n = 200
+    t = time.perf_counter()
+    for _ in range(n):
+        policy.act(image, goal)
+    per_call = (time.perf_counter() - t) / n
+    # well under 1 ms on an idle core; allow for a shared, busy machine
+    assert per_call < 3e-3, per_call
