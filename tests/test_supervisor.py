@@ -1,0 +1,364 @@
+"""The safety supervisor, rule by rule: pure ticks in, decisions out (no sockets, no clocks)."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import pytest
+
+from tello_npe.flight.supervisor import (Action, Geofence, Inputs, State, Supervisor, SupervisorConfig,
+                                         SupervisorConfigError, predicted_position)
+
+BOUNDS_MIN, BOUNDS_MAX = (-4.0, -3.5, 0.0), (4.0, 3.5, 4.0)
+CFG = SupervisorConfig()
+FENCE = Geofence.from_bounds(BOUNDS_MIN, BOUNDS_MAX, CFG.geofence_margin)
+GOAL = (3.0, 0.0, 0.5)
+
+
+def ok(now: float, **kw) -> Inputs:
+    """A healthy tick: fresh pose at the start, fresh video and state, good battery, known goal."""
+    base = dict(now=now, position=(-3.0, 0.0, 1.0), yaw=0.0, pose_age=0.01, video_age=0.03, state_age=0.05,
+                battery=80.0, goal=GOAL, goal_radius=1.0, velocity=(0.5, 0.0, 0.0, 0.0))
+    base.update(kw)
+    return Inputs(**base)
+
+
+def airborne(config: SupervisorConfig = CFG, dry_run: bool = False, t0: float = 0.0) -> Supervisor:
+    """A supervisor that has passed preflight and taken off (now FLYING at t0 + 0.2)."""
+    s = Supervisor(config, Geofence.from_bounds(BOUNDS_MIN, BOUNDS_MAX, config.geofence_margin), dry_run=dry_run)
+    d = s.step(ok(t0, position=(-3.0, 0.0, 0.05)))
+    if dry_run:
+        assert d.state is State.FLYING
+        return s
+    assert d.state is State.TAKING_OFF and d.command.action is Action.TAKEOFF
+    d = s.step(ok(t0 + 0.1, position=(-3.0, 0.0, 0.6)))
+    assert d.state is State.TAKING_OFF and d.command.action is Action.NONE
+    d = s.step(ok(t0 + 0.2, takeoff_result="ok"))
+    assert d.state is State.FLYING
+    return s
+
+
+# -- preflight -----------------------------------------------------------------------------------
+
+
+def test_preflight_passes_and_takes_off_once():
+    s = Supervisor(CFG, FENCE)
+    d = s.step(ok(0.0, position=(-3.0, 0.0, 0.05)))
+    assert d.state is State.TAKING_OFF and d.command.action is Action.TAKEOFF and d.changed
+    d = s.step(ok(0.05, position=(-3.0, 0.0, 0.3)))
+    assert d.command.action is Action.NONE  # the takeoff is in progress, nothing else is sent
+    d = s.step(ok(0.1, takeoff_result="ok"))
+    assert d.state is State.FLYING and d.command.action is Action.HOVER
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(battery=10.0), "battery 10% is below the 25% needed"),
+    (dict(position=(-5.0, 0.0, 0.05)), "outside the geofence"),
+    (dict(goal=(9.0, 0.0, 0.5)), "goal at (9.00, 0.00) is outside the geofence"),
+    (dict(model_error="models/x.json: field 'sha256' mismatch"), "model invalid: models/x.json"),
+    (dict(position=(2.5, 0.0, 0.05)), "already within the goal's radius"),
+])
+def test_preflight_refuses_at_once_with_a_reason(change, message):
+    s = Supervisor(CFG, FENCE)
+    d = s.step(ok(0.0, **change))
+    assert d.state is State.LANDED and d.command.action is Action.NONE
+    assert d.outcome.kind == "refused" and message in d.outcome.reason, d.outcome.reason
+
+
+@pytest.mark.parametrize("change, message", [
+    (dict(pose_age=None, position=None, yaw=None), "no fresh pose of the drone (last never)"),
+    (dict(pose_age=0.5), "no fresh pose of the drone (last 0.50 s ago)"),
+    (dict(video_age=None), "no video"),
+    (dict(video_age=1.5), "no video"),
+    (dict(goal=None), "goal unknown"),
+    (dict(battery=None, state_age=None), "no Tello state"),
+])
+def test_preflight_waits_then_refuses_with_a_reason(change, message):
+    s = Supervisor(CFG, FENCE)
+    for t in (0.0, 5.0, 9.9):
+        d = s.step(ok(t, **change))
+        assert d.state is State.PREFLIGHT and d.command.action is Action.NONE
+        assert any(message in w for w in d.waiting), d.waiting
+    d = s.step(ok(10.0, **change))
+    assert d.state is State.LANDED and d.outcome.kind == "refused" and message in d.outcome.reason
+
+
+def test_preflight_recovers_when_what_it_waits_for_arrives():
+    s = Supervisor(CFG, FENCE)
+    assert s.step(ok(0.0, video_age=None)).state is State.PREFLIGHT
+    assert s.step(ok(3.0)).state is State.TAKING_OFF
+
+
+def test_interrupt_before_takeoff_ends_without_flying():
+    s = Supervisor(CFG, FENCE)
+    s.step(ok(0.0, video_age=None))
+    d = s.step(ok(0.1, video_age=None, signals=("SIGINT",)))
+    assert d.state is State.LANDED and d.outcome.kind == "aborted" and "before takeoff" in d.outcome.reason
+
+
+# -- staleness failsafes ---------------------------------------------------------------------------
+
+
+def test_stale_pose_hovers_then_recovers_then_lost_pose_lands():
+    s = airborne()
+    assert s.step(ok(1.0)).command.action is Action.RC
+    d = s.step(ok(1.1, pose_age=0.31))
+    assert d.state is State.HOLDING and d.command.action is Action.HOVER and "pose stale" in d.reason
+    d = s.step(ok(1.2, pose_age=0.02))
+    assert d.state is State.FLYING and d.command.action is Action.RC
+    d = s.step(ok(1.3, pose_age=1.9))
+    assert d.command.action is Action.HOVER
+    d = s.step(ok(1.4, pose_age=2.01))
+    assert d.state is State.LANDING and d.command.action is Action.LAND and "pose lost" in d.reason
+    assert d.outcome.kind == "aborted"
+
+
+def test_video_stall_hovers_at_1s_and_lands_at_3s():
+    s = airborne()
+    assert s.step(ok(1.0, video_age=0.9)).command.action is Action.RC
+    d = s.step(ok(1.1, video_age=1.05))
+    assert d.state is State.HOLDING and "video stalled" in d.reason and d.command.action is Action.HOVER
+    assert s.step(ok(1.2, video_age=2.9)).command.action is Action.HOVER
+    d = s.step(ok(1.3, video_age=3.05))
+    assert d.state is State.LANDING and "video lost" in d.reason
+
+
+def test_no_tello_state_lands_and_keeps_trying():
+    s = airborne()
+    d = s.step(ok(1.0, state_age=1.2))
+    assert d.state is State.LANDING and d.command.action is Action.LAND and "no Tello state" in d.reason
+    sent = [s.step(ok(1.0 + 0.1 * k, state_age=1.2 + 0.1 * k)).command.action for k in range(1, 41)]
+    assert sent.count(Action.LAND) == 4  # once a second (land_retry) until confirmed
+    d = s.step(ok(6.0, landed=True))
+    assert d.state is State.LANDED and d.outcome.kind == "aborted"
+
+
+def test_landing_confirmed_by_a_low_pose_after_settling():
+    s = airborne()
+    s.step(ok(1.0, signals=("SIGTERM",)))
+    assert s.step(ok(1.5, position=(-3.0, 0.0, 0.1))).state is State.LANDING
+    assert s.step(ok(2.6, position=(-3.0, 0.0, 0.1))).state is State.LANDED
+
+
+def test_landing_gives_up_waiting_after_the_timeout():
+    s = airborne()
+    s.step(ok(1.0, fault="RuntimeError: boom"))
+    d = s.step(ok(1.0 + CFG.landing_timeout + 0.1))
+    assert d.state is State.LANDED and "landing not confirmed" in d.events
+
+
+def test_non_finite_policy_output_hovers_records_and_lands_when_it_persists():
+    s = airborne()
+    d = s.step(ok(1.0, velocity=(math.nan, 0.0, 0.0, 0.0)))
+    assert d.state is State.HOLDING and d.command.action is Action.HOVER and "non-finite" in d.reason
+    assert any("non-finite" in e for e in d.events) and s.nonfinite_count == 1
+    d = s.step(ok(1.1))
+    assert d.state is State.FLYING
+    for k in range(CFG.nonfinite_land_count - 1):
+        d = s.step(ok(2.0 + 0.1 * k, velocity=(0.0, math.inf, 0.0, 0.0)))
+        assert d.state is State.HOLDING
+    d = s.step(ok(3.5, velocity=(0.0, 0.0, -math.inf, 0.0)))
+    assert d.state is State.LANDING and "non-finite" in d.reason
+    assert s.nonfinite_count == 1 + CFG.nonfinite_land_count
+
+
+def test_no_new_decision_keeps_the_last_command_reclamped():
+    s = airborne()
+    d = s.step(ok(1.0, velocity=(0.5, 0.2, 0.0, 0.0)))
+    assert d.command.velocity[:2] == pytest.approx((0.5, 0.2))
+    d = s.step(ok(1.05, velocity=None))
+    assert d.command.action is Action.RC and d.command.velocity[:2] == pytest.approx((0.5, 0.2))
+    d = s.step(ok(1.1, velocity=None, position=(3.6, 0.0, 1.0), goal=(-3.0, 2.0, 0.5)))
+    assert d.command.clamped and predicted_position((3.6, 0.0, 1.0), 0.0, d.command.velocity,
+                                                    CFG.prediction_horizon)[0] <= FENCE.hi[0]
+
+
+# -- goal, limits, signals ---------------------------------------------------------------------------
+
+
+def test_goal_reached_hovers_then_lands_with_success():
+    s = airborne()
+    d = s.step(ok(1.0, position=(2.05, 0.1, 1.0)))  # horizontal distance 0.955 < radius 1.0
+    assert d.state is State.HOLDING and d.reason == "goal reached" and d.command.action is Action.HOVER
+    assert s.step(ok(1.3, position=(2.1, 0.1, 1.0))).command.action is Action.HOVER
+    d = s.step(ok(1.0 + CFG.goal_hold, position=(2.1, 0.1, 1.0)))
+    assert d.state is State.LANDING and d.command.action is Action.LAND and d.outcome.success
+    d = s.step(ok(3.0, landed=True))
+    assert d.state is State.LANDED and d.outcome.success and str(d.outcome) == "success"
+
+
+def test_goal_is_horizontal_only():
+    s = airborne()
+    d = s.step(ok(1.0, position=(3.0, 0.0, 3.0)))  # right above the goal, 2.5 m higher
+    assert d.reason == "goal reached"
+
+
+def test_flight_time_limit_lands():
+    s = airborne()
+    assert s.step(ok(CFG.max_flight_time - 0.1)).state is State.FLYING
+    d = s.step(ok(CFG.max_flight_time + 0.01))
+    assert d.state is State.LANDING and "flight time limit" in d.reason
+
+
+def test_low_battery_in_flight_lands():
+    s = airborne()
+    assert s.step(ok(1.0, battery=13.0)).state is State.FLYING
+    d = s.step(ok(1.1, battery=11.0))
+    assert d.state is State.LANDING and "battery low" in d.reason
+
+
+@pytest.mark.parametrize("signal", ["SIGINT", "SIGTERM"])
+def test_first_signal_lands_second_cuts_the_motors(signal):
+    s = airborne()
+    d = s.step(ok(1.0, signals=(signal,)))
+    assert d.state is State.LANDING and d.command.action is Action.LAND and signal in d.reason
+    d = s.step(ok(1.1, signals=(signal,)))
+    assert d.state is State.LANDING
+    d = s.step(ok(1.2, signals=(signal, "SIGINT")))
+    assert d.state is State.EMERGENCY and d.command.action is Action.EMERGENCY
+    assert d.outcome.kind == "aborted" and "emergency" in d.outcome.reason
+    assert s.step(ok(1.3, signals=(signal, "SIGINT"))).command.action is Action.EMERGENCY
+
+
+def test_two_signals_at_once_while_taking_off_cut_the_motors():
+    s = Supervisor(CFG, FENCE)
+    s.step(ok(0.0, position=(-3.0, 0.0, 0.05)))
+    assert s.step(ok(0.1, signals=("SIGINT", "SIGINT"))).state is State.EMERGENCY
+
+
+def test_exception_lands():
+    s = airborne()
+    d = s.step(ok(1.0, fault="ValueError: bad frame"))
+    assert d.state is State.LANDING and d.reason == "exception: ValueError: bad frame"
+
+
+def test_takeoff_failure_and_timeout_land():
+    s = Supervisor(CFG, FENCE)
+    s.step(ok(0.0, position=(-3.0, 0.0, 0.05)))
+    d = s.step(ok(0.5, takeoff_result="error Motor stop"))
+    assert d.state is State.LANDING and "takeoff failed: error Motor stop" in d.reason
+    s = Supervisor(CFG, FENCE)
+    s.step(ok(0.0))
+    d = s.step(ok(CFG.takeoff_timeout + 0.1))
+    assert d.state is State.LANDING and "takeoff not confirmed" in d.reason
+
+
+# -- geofence ------------------------------------------------------------------------------------------
+
+
+def test_command_toward_a_wall_is_clamped_and_slides_along_it():
+    s = airborne()
+    # 0.2 m from the fence's +x face, heading +x (yaw 0), asking 0.8 m/s forward and 0.5 left
+    d = s.step(ok(1.0, position=(3.5, -2.0, 1.0), velocity=(0.8, 0.5, 0.0, 0.0), goal=(-3.0, 3.0, 0.5)))
+    assert d.command.action is Action.RC and d.command.clamped
+    vx, vy = d.command.velocity[:2]
+    assert vx == pytest.approx((FENCE.hi[0] - 3.5) / CFG.prediction_horizon, abs=1e-6)
+    assert vy == pytest.approx(0.5)  # the lateral part is untouched
+
+
+def test_clamp_works_in_the_world_frame_whatever_the_heading():
+    s = airborne()
+    # facing -y (yaw -90 deg): "forward" is toward the -y wall
+    d = s.step(ok(1.0, position=(0.0, -3.0, 1.0), yaw=-math.pi / 2, velocity=(1.0, 0.0, 0.0, 0.0)))
+    p = predicted_position((0.0, -3.0, 1.0), -math.pi / 2, d.command.velocity, CFG.prediction_horizon)
+    assert d.command.clamped and p[1] >= FENCE.lo[1]
+
+
+def test_breach_hovers_then_lands():
+    s = airborne()
+    d = s.step(ok(1.0, position=(3.85, 0.0, 1.0), goal=(-3.0, 0.0, 0.5)))  # fence at 3.7, tolerance 0.1
+    assert d.state is State.HOLDING and "geofence breach" in d.reason and d.command.action is Action.HOVER
+    d = s.step(ok(1.5, position=(3.8, 0.0, 1.0), goal=(-3.0, 0.0, 0.5)))
+    assert d.command.action is Action.HOVER
+    d = s.step(ok(2.0, position=(3.75, 0.0, 1.0), goal=(-3.0, 0.0, 0.5)))
+    assert d.state is State.LANDING and "geofence breach" in d.outcome.reason
+
+
+def test_drift_within_the_breach_tolerance_only_allows_moving_back_in():
+    s = airborne()
+    d = s.step(ok(1.0, position=(3.75, 0.0, 1.0), velocity=(0.5, 0.0, 0.0, 0.0), goal=(-3.0, 0.0, 0.5)))
+    assert d.state is State.FLYING and d.command.velocity[0] < 0
+
+
+def test_vertical_clamp_against_floor_and_ceiling():
+    s = airborne()
+    d = s.step(ok(1.0, position=(0.0, 2.0, 0.5), velocity=(0.0, 0.0, -0.5, 0.0)))
+    assert d.command.velocity[2] == pytest.approx((FENCE.lo[2] - 0.5) / CFG.prediction_horizon, abs=1e-6)
+
+
+def test_speed_caps():
+    s = airborne()
+    d = s.step(ok(1.0, position=(0.0, 0.0, 1.5), velocity=(3.0, 4.0, 2.0, 5.0)))
+    vx, vy, vz, wz = d.command.velocity
+    assert math.hypot(vx, vy) == pytest.approx(CFG.max_horizontal_speed)
+    assert vz == pytest.approx(CFG.max_vertical_speed) and wz == pytest.approx(CFG.max_yaw_rate)
+
+
+def test_dry_run_never_takes_off_and_ignores_the_floor():
+    s = airborne(dry_run=True)
+    d = s.step(ok(1.0, position=(-3.0, 0.0, 0.05)))
+    assert d.state is State.FLYING and d.command.action is Action.RC
+    d = s.step(ok(1.1, position=(-3.0, 0.0, 0.05), signals=("SIGINT",)))
+    assert d.state is State.LANDED and d.command.action is Action.NONE
+
+
+def test_transitions_are_recorded_with_times_and_reasons():
+    s = airborne()
+    s.step(ok(1.0, pose_age=0.5))
+    s.step(ok(1.1))
+    s.step(ok(1.2, signals=("SIGINT",)))
+    s.step(ok(2.0, landed=True))
+    seen = [(t.state, t.time) for t in s.transitions]
+    assert seen == [(State.TAKING_OFF, 0.0), (State.FLYING, 0.2), (State.HOLDING, 1.0), (State.FLYING, 1.1),
+                    (State.LANDING, 1.2), (State.LANDED, 2.0)]
+
+
+# -- thresholds are configurable ---------------------------------------------------------------------
+
+
+def test_thresholds_are_configurable():
+    cfg = replace(CFG, pose_hold_age=0.1, pose_land_age=0.5, video_hold_age=0.2, video_land_age=0.4,
+                  state_land_age=0.3, min_battery_flight=40.0, min_battery_takeoff=50.0, max_flight_time=5.0)
+    s = airborne(cfg)
+    assert s.step(ok(1.0, pose_age=0.15)).state is State.HOLDING
+    assert s.step(ok(1.1, video_age=0.25)).state is State.HOLDING
+    assert s.step(ok(1.2, pose_age=0.6)).state is State.LANDING
+    for change, why in ((dict(video_age=0.45), "video lost"), (dict(state_age=0.35), "no Tello state"),
+                        (dict(battery=39.0), "battery low"), (dict(now=5.5), "flight time")):
+        s = airborne(cfg)
+        tick = ok(1.0, **{k: v for k, v in change.items() if k != "now"})
+        if "now" in change:
+            tick = replace(tick, now=change["now"])
+        d = s.step(tick)
+        assert d.state is State.LANDING and why in d.reason
+
+
+def test_config_from_toml(tmp_path):
+    path = tmp_path / "flight.toml"
+    path.write_text("[supervisor]\npose_hold_age = 0.2\nmax_yaw_rate_deg = 45\nnonfinite_land_count = 3\n")
+    cfg = SupervisorConfig.from_toml(path)
+    assert cfg.pose_hold_age == 0.2 and cfg.max_yaw_rate == pytest.approx(math.pi / 4)
+    assert cfg.nonfinite_land_count == 3 and cfg.video_land_age == CFG.video_land_age
+    assert SupervisorConfig.from_dict(cfg.to_dict()) == cfg
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[supervisor]\npose_hold_ag = 0.2\n", "unknown key 'pose_hold_ag'"),
+    ("[supervisor]\npose_hold_age = 'x'\n", "key 'pose_hold_age' must be a number"),
+    ("[supervisor]\npose_hold_age = 3.0\n", "'pose_hold_age' (3.0) must not exceed 'pose_land_age'"),
+    ("[supervisor]\nmax_yaw_rate = 1.0\n", "write 'max_yaw_rate_deg'"),
+    ("[supervisor]\nprediction_horizon = 0\n", "'prediction_horizon' must be > 0"),
+    ("[supervisor\n", "not valid TOML"),
+])
+def test_bad_config_names_file_and_key(tmp_path, text, message):
+    path = tmp_path / "bad.toml"
+    path.write_text(text)
+    with pytest.raises(SupervisorConfigError) as e:
+        SupervisorConfig.from_toml(path)
+    assert str(path) in str(e.value) and message in str(e.value)
+
+
+def test_geofence_margin_must_leave_room():
+    with pytest.raises(ValueError, match="leaves nothing"):
+        Geofence.from_bounds((0, 0, 0), (1, 1, 1), 0.6)
