@@ -25,6 +25,8 @@ class APFParams:
     mass: float = 1.48  # kg, the authors' hector_quadrotor
     output_gain: float = 1.8  # body velocity = gain * force / mass
     min_distance: float = 0.05  # m: floor for the repulsion's 1/d terms
+    safety_margin: float = 0.0  # m: repel from the obstacle inflated by this much (0 = the authors' APF)
+    tangential_gain: float = 0.0  # swirl around the obstacle, as a fraction of the repulsion (0 = authors')
 
 
 def apf_force(drone_xy, goal_xy, obstacles, params: APFParams = APFParams()) -> tuple[float, float]:
@@ -40,13 +42,20 @@ def apf_force(drone_xy, goal_xy, obstacles, params: APFParams = APFParams()) -> 
     # Repulsion from the nearest obstacle only; distance to its surface.
     _, point, d = nearest_obstacle(drone_xy, obstacles)
     if point is not None and d < params.influence_radius:
-        d = max(d, params.min_distance)
+        d = max(d - params.safety_margin, params.min_distance)
         rx, ry = drone_xy[0] - point[0], drone_xy[1] - point[1]
         norm = math.hypot(rx, ry)
         if norm > 1e-9:
             magnitude = params.repulsion_gain * 0.5 * (1.0 / d - 1.0 / params.influence_radius) / (d * d)
-            fx += magnitude * rx / norm
-            fy += magnitude * ry / norm
+            ux, uy = rx / norm, ry / norm
+            fx += magnitude * ux
+            fy += magnitude * uy
+            if params.tangential_gain:
+                # Slide round the obstacle on the side the goal lies (left on a tie):
+                # the classic escape from the head-on local minimum.
+                side = 1.0 if (-uy * dx + ux * dy) >= 0.0 else -1.0
+                fx += params.tangential_gain * magnitude * side * -uy
+                fy += params.tangential_gain * magnitude * side * ux
 
     f = math.hypot(fx, fy)
     if f > params.max_force:

@@ -116,3 +116,46 @@ def distance_to_bounds(point, bounds_min, bounds_max) -> float:
     """Distance from a point to the nearest face of the bounds box (negative outside)."""
     p = np.asarray(point, dtype=float)[: len(bounds_min)]
     return float(np.min(np.minimum(p - np.asarray(bounds_min), np.asarray(bounds_max) - p)))
+
+
+class ObstacleField:
+    """Obstacles packed into arrays for vectorised, exact clearance of many points.
+
+    Same answers as `clearance` (tested), about 50x faster for a batch: the
+    twin checks every physics sub-step of a control step in one call.
+    """
+
+    def __init__(self, obstacles):
+        cyl = [o for o in obstacles if o.shape == "cylinder"]
+        box = [o for o in obstacles if o.shape == "box"]
+        self.cylinders = np.array([(o.x, o.y, o.radius, o.height) for o in cyl], dtype=float).reshape(-1, 4)
+        self.boxes = np.array([(o.x, o.y, math.cos(o.yaw), math.sin(o.yaw), o.size[0] / 2, o.size[1] / 2,
+                                o.size[2]) for o in box], dtype=float).reshape(-1, 7)
+
+    def clearance(self, points, body_radius: float = 0.0) -> np.ndarray:
+        """Distance from each point (n, 3) to the nearest obstacle, minus body_radius."""
+        p = np.atleast_2d(np.asarray(points, dtype=float))
+        x, y, z = p[:, 0:1], p[:, 1:2], p[:, 2:3]
+        best = np.full(len(p), np.inf)
+        if len(self.cylinders):
+            c = self.cylinders
+            horizontal = np.hypot(x - c[:, 0], y - c[:, 1]) - c[:, 2]
+            best = np.minimum(best, _extrusion_distance(horizontal, z, c[:, 3]))
+        if len(self.boxes):
+            b = self.boxes
+            dx, dy = x - b[:, 0], y - b[:, 1]
+            lx = np.abs(b[:, 2] * dx + b[:, 3] * dy) - b[:, 4]
+            ly = np.abs(-b[:, 3] * dx + b[:, 2] * dy) - b[:, 5]
+            outside = np.hypot(np.maximum(lx, 0.0), np.maximum(ly, 0.0))
+            horizontal = np.where((lx <= 0) & (ly <= 0), np.maximum(lx, ly), outside)
+            best = np.minimum(best, _extrusion_distance(horizontal, z, b[:, 6]))
+        return best - body_radius
+
+
+def _extrusion_distance(horizontal: np.ndarray, z: np.ndarray, height: np.ndarray) -> np.ndarray:
+    """Signed distance to a vertical extrusion 0..height of a footprint, per obstacle; min over them."""
+    vertical = np.maximum(z - height, -z)
+    inside = (horizontal <= 0) & (vertical <= 0)
+    d = np.where(inside, np.maximum(horizontal, vertical),
+                 np.hypot(np.maximum(horizontal, 0.0), np.maximum(vertical, 0.0)))
+    return d.min(axis=1)

@@ -49,17 +49,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from tello_npe.learn.episodes import VALIDATION_SEED_BASE, run_episodes, train_layout_seed
 from tello_npe.learn.network import NetworkConfig, QNetwork
-from tello_npe.learn.replay import FrameReplay, augment
+from tello_npe.learn.replay import FrameReplay, augment_torch
 from tello_npe.learn.schedule import AlphaSchedule, linear
 
-TRAIN_SEED_STRIDE = 100_000
-VALIDATION_SEED_BASE = 5_000_000
-EVAL_SEED_BASE = 10_000_000
-
-
-def train_layout_seed(seed: int, episode: int) -> int:
-    return seed * TRAIN_SEED_STRIDE + episode
 
 
 @dataclass
@@ -274,32 +268,31 @@ class Learner:
         qs = self.online(torch.from_numpy(image[None]), torch.from_numpy(np.asarray(goal, np.float32)[None]))
         return np.array([int(q[0].argmax()) for q in qs], dtype=np.int64)
 
-    def update(self, batch, rng: np.random.Generator) -> dict:
+    def update(self, batch, rng: np.random.Generator | None = None) -> dict:
+        """One gradient step on a sampled batch; augmentation draws from torch's (seeded) generator."""
         s = self.s
+        x, x2 = torch.from_numpy(batch.obs_image), torch.from_numpy(batch.next_image)
         if s.augment:
             lohi = (s.brightness_low, s.brightness_high)
-            x = augment(batch.obs_image, rng, s.frame_stack, lohi, s.noise_std)
-            x2 = augment(batch.next_image, rng, s.frame_stack, lohi, s.noise_std)
-        else:
-            x, x2 = batch.obs_image, batch.next_image
-        x, x2 = torch.from_numpy(x), torch.from_numpy(x2)
+            x = augment_torch(x, s.frame_stack, lohi, s.noise_std)
+            x2 = augment_torch(x2, s.frame_stack, lohi, s.noise_std)
         g, g2 = torch.from_numpy(batch.obs_goal), torch.from_numpy(batch.next_goal)
         a = torch.from_numpy(batch.action)
         teacher = torch.from_numpy(batch.teacher)
         r = torch.from_numpy(batch.reward)
         not_done = 1.0 - torch.from_numpy(batch.terminated)
-        n = x.shape[0]
 
-        # one pass of the online network over s and s' together (s' only picks the argmax: double DQN)
-        q_all = self.online(torch.cat([x, x2]), torch.cat([g, g2]))
+        # s' through the online network (which only picks the argmax: double DQN) and the target, no graph;
+        # then s with a graph (a single batched pass over s and s' is slower on this CPU)
         with torch.no_grad():
+            q_online_next = self.online(x2, g2)
             q_target_next = self.target(x2, g2)
+        q_all = self.online(x, g)
         alpha = self.alpha(self.grad_steps)
         td = torch.zeros(())
         imitation = torch.zeros(())
-        for h, (qh, qt) in enumerate(zip(q_all, q_target_next)):
-            q, q_next_online = qh[:n], qh[n:].detach()
-            best = q_next_online.argmax(dim=1, keepdim=True)
+        for h, (q, qn, qt) in enumerate(zip(q_all, q_online_next, q_target_next)):
+            best = qn.argmax(dim=1, keepdim=True)
             y = r + s.gamma * not_done * qt.gather(1, best).squeeze(1)
             q_taken = q.gather(1, a[:, h:h + 1]).squeeze(1)
             if s.td_loss == "huber":
@@ -318,28 +311,6 @@ class Learner:
         if self.grad_steps % s.target_update_interval == 0:
             self.target.load_state_dict(self.online.state_dict())
         return {"loss": loss.item(), "td": td.item(), "imitation": imitation.item(), "alpha": alpha}
-
-
-# -- validation ---------------------------------------------------------------------------------
-
-
-def run_episodes(act, env, seeds, use_teacher: bool = False) -> list[dict]:
-    """Greedy episodes on the given layout seeds; `act(image, goal) -> (fwd, lat)`."""
-    results = []
-    for seed in seeds:
-        obs, info = env.reset(seed=int(seed))
-        min_clear = float(info.get("clearance", math.inf))
-        while True:
-            action = np.asarray(info["teacher_action"]) if use_teacher else act(obs["image"], obs["goal"])
-            obs, _, terminated, truncated, info = env.step(np.asarray(action, dtype=np.int64))
-            min_clear = min(min_clear, float(info.get("clearance", math.inf)))
-            if terminated or truncated:
-                break
-        outcome = info.get("outcome") or ("timeout" if truncated else "unknown")
-        results.append({"seed": int(seed), "outcome": outcome, "steps": int(info.get("steps", 0)),
-                        "path_length": float(info.get("path_length", float("nan"))),
-                        "energy": float(info.get("energy", float("nan"))), "min_clearance": min_clear})
-    return results
 
 
 # -- curves -------------------------------------------------------------------------------------

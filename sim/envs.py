@@ -1,0 +1,162 @@
+"""Gymnasium environments: NPE-DRL's task in the twin, in simulated time.
+
+Observation, actions, reward and episode ends follow the method
+(REFERENCE §1); the observation and action code is the flight's own
+(`tello_npe.observation`, `tello_npe.actions`).
+
+- observation: {"image": (stack*3, S, S) uint8, oldest frame first;
+                "goal": [distance / scale, bearing / pi] float32}
+- action: MultiDiscrete([5, 5]) = (forward level, lateral level), levels
+  `actions.LEVELS` times `max_speed`; no yaw; altitude and heading are held
+  by small proportional controllers, as the flight holds them from mocap.
+- reward: 0.1 * (previous distance - distance) - 0.002 per step; +10 and
+  the end on reaching the goal; -1 and the end on a collision (clearance to
+  an obstacle below the arena's collision clearance) or leaving the bounds;
+  truncation at max_steps.
+- info: outcome, clearance, distance, teacher_action (the APF teacher's
+  action for the new state), path_length, energy, steps.
+
+Energy (our definition; the paper's formula is not public): the integral of
+the squared commanded speed over time, sum(|v_cmd|^2 * dt) in m^2/s, i.e.
+the work per unit mass against a linear drag of 1 s^-1. It is 0.3 per step
+at 1 m/s; flying straight at full speed for 10 m costs 10.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from tello_npe.actions import N_LEVELS, action_to_velocity
+from tello_npe.apf import APFParams, apf_action
+from tello_npe.arena import DEFAULT_ALTITUDE, Arena, load_arena
+from tello_npe.geometry import goal_vector
+from tello_npe.observation import DEFAULT_DISTANCE_SCALE, FrameStack, goal_features
+from sim.twin import MotionParams, Twin
+
+ALTITUDE_GAIN = 1.5  # 1/s: vz = gain * (altitude - z)
+HEADING_GAIN = 2.0  # 1/s: yaw rate = gain * (start yaw - yaw)
+
+
+class TelloNPEEnv(gym.Env):
+    """Reach the goal without hitting anything, seeing only the camera and the goal vector."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    def __init__(self, arena: str | Arena = "simple", image_size: int = 84, frame_stack: int = 4,
+                 max_steps: int = 200, step_seconds: float = 0.3, max_speed: float = 1.0,
+                 altitude: float = DEFAULT_ALTITUDE, distance_scale: float = DEFAULT_DISTANCE_SCALE,
+                 randomize_appearance: bool = True, physics_hz: float = 50.0,
+                 motion: MotionParams | None = None, apf: APFParams | None = None,
+                 render_mode: str | None = None, seed: int | None = None):
+        self.arena = arena if isinstance(arena, Arena) else load_arena(arena)
+        self.image_size, self.frame_stack = image_size, frame_stack
+        self.max_steps, self.step_seconds, self.max_speed = max_steps, step_seconds, max_speed
+        self.altitude, self.distance_scale = altitude, distance_scale
+        # The teacher repels from the obstacles inflated by the collision clearance and
+        # slides round them (measured: 95-100% teacher success on simple and complex
+        # against 48% for the authors' field; see docs/twin.md). apf=APFParams() restores theirs.
+        self.apf_params = apf or APFParams(safety_margin=self.arena.collision_clearance, tangential_gain=1.0)
+        self.render_mode = render_mode
+        self.twin = Twin(self.arena, seed=0 if seed is None else seed, motion=motion, physics_hz=physics_hz,
+                         randomize_appearance=randomize_appearance)
+        self.frames = FrameStack(frame_stack, image_size)
+        self.observation_space = spaces.Dict({
+            "image": spaces.Box(0, 255, (frame_stack * 3, image_size, image_size), np.uint8),
+            "goal": spaces.Box(np.array([0.0, -1.0], np.float32), np.array([np.inf, 1.0], np.float32),
+                               dtype=np.float32),
+        })
+        self.action_space = spaces.MultiDiscrete([N_LEVELS, N_LEVELS])
+        self._last_frame: np.ndarray | None = None
+
+    # ------------------------------------------------------------ helpers
+
+    def _goal(self) -> tuple[float, float]:
+        g = self.twin.layout.goal.position
+        return goal_vector(self.twin.position[:2], self.twin.yaw, g[:2])
+
+    def _observation(self) -> dict[str, np.ndarray]:
+        d, b = self._goal()
+        return {"image": self.frames.stacked(), "goal": goal_features(d, b, self.distance_scale)}
+
+    def teacher_action(self) -> np.ndarray:
+        """The APF teacher's action for the current state (reads the true layout)."""
+        g = self.twin.layout.goal.position
+        return np.array(apf_action(self.twin.position[:2], self.twin.yaw, g[:2], self.twin.layout.obstacles,
+                                   self.max_speed, self.apf_params), dtype=np.int64)
+
+    def _info(self, outcome: str | None) -> dict[str, Any]:
+        return {"outcome": outcome, "clearance": self._clearance, "distance": self._distance,
+                "teacher_action": self.teacher_action(), "path_length": self._path_length,
+                "energy": self._energy, "steps": self._steps, "min_clearance": self._min_clearance}
+
+    # ------------------------------------------------------------ gym API
+
+    def reset(self, *, seed: int | None = None, options: dict | None = None):
+        super().reset(seed=seed)
+        if seed is not None:
+            self.twin.rng = np.random.default_rng(seed)
+        self.twin.reset(layout=(options or {}).get("layout"), flying=True, altitude=self.altitude)
+        self._steps, self._path_length, self._energy = 0, 0.0, 0.0
+        self._distance = self._goal()[0]
+        self._clearance = self.twin.clearance()
+        self._min_clearance = self._clearance
+        self._last_frame = self.twin.render(self.image_size, self.image_size)
+        self.frames.reset(self._last_frame)
+        return self._observation(), self._info(None)
+
+    def step(self, action):
+        forward, lateral = int(action[0]), int(action[1])
+        vx, vy = action_to_velocity(forward, lateral, self.max_speed)
+        before = self.twin.position.copy()
+        # Hold altitude and heading as the flight does; the twin's lag does the rest.
+        vz = ALTITUDE_GAIN * (self.altitude - before[2])
+        yaw_rate = HEADING_GAIN * math.remainder(self.twin.layout.start_yaw - self.twin.yaw, 2 * math.pi)
+        self.twin.set_velocity_target(vx, vy, vz, yaw_rate)
+        self.twin.step(self.step_seconds)
+        self._steps += 1
+        after = self.twin.position
+        self._path_length += float(np.linalg.norm(after - before))
+        self._energy += (vx * vx + vy * vy + vz * vz) * self.step_seconds
+
+        previous = self._distance
+        self._distance = self._goal()[0]
+        self._clearance = self.twin.clearance()
+        self._min_clearance = min(self._min_clearance, self._clearance)
+        reward = 0.1 * (previous - self._distance) - 0.002
+        outcome = None
+        state = self.twin.state
+        if self._distance < self.twin.layout.goal.radius:
+            outcome, reward = "success", reward + 10.0
+        elif self._clearance < self.arena.collision_clearance - self.twin.motion.body_radius or \
+                (state.crashed and state.crash_reason == "hit an obstacle"):
+            outcome, reward = "collision", reward - 1.0
+        elif self.twin.distance_to_bounds() < 0.0 or state.crashed:
+            outcome, reward = "out_of_bounds", reward - 1.0
+        terminated = outcome is not None
+        truncated = not terminated and self._steps >= self.max_steps
+        if truncated:
+            outcome = "timeout"
+        self._last_frame = self.twin.render(self.image_size, self.image_size)
+        self.frames.push(self._last_frame)
+        return self._observation(), reward, terminated, truncated, self._info(outcome)
+
+    def render(self):
+        return self._last_frame
+
+    def close(self):
+        self.twin.close()
+
+
+def _register() -> None:
+    for name in ("simple", "complex", "lab"):
+        env_id = f"TelloNPE-{name.capitalize()}-v0"
+        if env_id not in gym.registry:
+            gym.register(env_id, entry_point="sim.envs:TelloNPEEnv", kwargs={"arena": name})
+
+
+_register()

@@ -1,0 +1,45 @@
+"""Running greedy episodes and the layout seeds of training, validation and evaluation (no torch).
+
+Layout seeds never overlap between the three uses (seed < 50 for training):
+
+- training episode e of `--seed S`: S * 100,000 + e
+- validation during training: 5,000,000 + i
+- `tello-npe eval --seed S`, episode i: 10,000,000 + S * 10,000 + i
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+TRAIN_SEED_STRIDE = 100_000
+VALIDATION_SEED_BASE = 5_000_000
+EVAL_SEED_BASE = 10_000_000
+
+
+def train_layout_seed(seed: int, episode: int) -> int:
+    return seed * TRAIN_SEED_STRIDE + episode
+
+
+def eval_seeds(seed: int, episodes: int) -> list[int]:
+    return [EVAL_SEED_BASE + seed * 10_000 + i for i in range(episodes)]
+
+
+def run_episodes(act, env, seeds, use_teacher: bool = False) -> list[dict]:
+    """Greedy episodes on the given layout seeds; `act(image, goal) -> (fwd, lat)`."""
+    results = []
+    for seed in seeds:
+        obs, info = env.reset(seed=int(seed))
+        min_clear = float(info.get("clearance", math.inf))
+        while True:
+            action = np.asarray(info["teacher_action"]) if use_teacher else act(obs["image"], obs["goal"])
+            obs, _, terminated, truncated, info = env.step(np.asarray(action, dtype=np.int64))
+            min_clear = min(min_clear, float(info.get("clearance", math.inf)))
+            if terminated or truncated:
+                break
+        outcome = info.get("outcome") or ("timeout" if truncated else "unknown")
+        results.append({"seed": int(seed), "outcome": outcome, "steps": int(info.get("steps", 0)),
+                        "path_length": float(info.get("path_length", float("nan"))),
+                        "energy": float(info.get("energy", float("nan"))), "min_clearance": min_clear})
+    return results

@@ -1,0 +1,135 @@
+"""`tello-npe eval`: an exported policy (or the APF teacher) on seeded layouts no training saw.
+
+The policy runs through `tello_npe.policy.runtime` -- the same code and the
+same ONNX file the flight uses -- inside the Gymnasium twin environment.
+Episode i of `--seed S` uses layout seed 10,000,000 + S * 10,000 + i;
+training uses S * 100,000 + episode (S < 100) and validation 5,000,000 + i,
+so evaluation layouts are never trained on.
+
+Metrics per run: success, collision (including leaving the area) and
+timeout rates; mean steps; mean path length and energy of the successful
+episodes (energy as the environment defines it, see sim/envs.py); minimum
+clearance (mean over episodes of each episode's minimum, and the overall
+minimum).
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import json
+import math
+import shlex
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from tello_npe.learn.episodes import eval_seeds, run_episodes
+
+EVAL_MAX_STEPS = 400  # the paper evaluates with a 400-step limit (200 in training)
+
+
+def summarise(results: list[dict]) -> dict:
+    n = len(results)
+    outcomes = [r["outcome"] for r in results]
+    ok = [r for r in results if r["outcome"] == "success"]
+    mean = lambda xs: float(np.mean(xs)) if len(xs) else float("nan")  # noqa: E731
+    return {
+        "episodes": n,
+        "success_rate": outcomes.count("success") / n,
+        "collision_rate": (outcomes.count("collision") + outcomes.count("out_of_bounds")) / n,
+        "out_of_bounds_rate": outcomes.count("out_of_bounds") / n,
+        "timeout_rate": outcomes.count("timeout") / n,
+        "mean_steps": mean([r["steps"] for r in results]),
+        "mean_steps_success": mean([r["steps"] for r in ok]),
+        "mean_path_length_success": mean([r["path_length"] for r in ok]),
+        "mean_energy_success": mean([r["energy"] for r in ok]),
+        "mean_min_clearance": mean([r["min_clearance"] for r in results]),
+        "min_clearance": float(min(r["min_clearance"] for r in results)) if results else float("nan"),
+    }
+
+
+def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: str = "policy",
+             max_steps: int = EVAL_MAX_STEPS, image_size: int = 64, frame_stack: int = 1) -> tuple[dict, list[dict]]:
+    """Run the episodes; returns (summary, per-episode results)."""
+    from sim.envs import TelloNPEEnv
+
+    if method == "apf":
+        env = TelloNPEEnv(arena=arena, image_size=image_size, frame_stack=frame_stack, max_steps=max_steps)
+        act = None
+    else:
+        from tello_npe.policy.runtime import Policy
+
+        policy = Policy(model)
+        env = TelloNPEEnv(arena=arena, image_size=policy.image_size, frame_stack=policy.frame_stack,
+                          max_steps=max_steps, step_seconds=float(policy.card.get("step_seconds", 0.3)),
+                          max_speed=policy.max_speed)
+
+        def act(image, goal):
+            a = policy.act(image, goal)
+            return (a.forward, a.lateral)
+
+    try:
+        results = run_episodes(act, env, eval_seeds(seed, episodes), use_teacher=(method == "apf"))
+    finally:
+        env.close()
+    return summarise(results), results
+
+
+def format_table(rows: list[tuple[str, dict]]) -> str:
+    cols = [("success", "success_rate", "{:.0%}"), ("collision", "collision_rate", "{:.0%}"),
+            ("timeout", "timeout_rate", "{:.0%}"), ("steps", "mean_steps", "{:.1f}"),
+            ("path m", "mean_path_length_success", "{:.2f}"), ("energy", "mean_energy_success", "{:.2f}"),
+            ("clear mean", "mean_min_clearance", "{:.2f}"), ("clear min", "min_clearance", "{:.2f}")]
+    head = ["", "episodes"] + [c[0] for c in cols]
+    lines = [head]
+    for name, s in rows:
+        lines.append([name, str(s["episodes"])] + [
+            ("-" if isinstance(s[k], float) and math.isnan(s[k]) else fmt.format(s[k])) for _, k, fmt in cols])
+    widths = [max(len(r[i]) for r in lines) for i in range(len(head))]
+    out = ["  ".join(c.rjust(w) if i else c.ljust(w) for i, (c, w) in enumerate(zip(r, widths))) for r in lines]
+    out.insert(1, "  ".join("-" * w for w in widths))
+    return "\n".join(out)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--model", help="exported policy (models/NAME.onnx, card beside it); not needed with --method apf")
+    parser.add_argument("--arena", default="simple", help="arena name or TOML file; several separated by commas")
+    parser.add_argument("--episodes", type=int, default=100, help="episodes (layouts) per arena")
+    parser.add_argument("--seed", type=int, default=0, help="evaluation seed (layouts disjoint from training's)")
+    parser.add_argument("--method", choices=["policy", "apf"], default="policy",
+                        help="policy: the ONNX model; apf: the non-expert teacher alone, through the same code")
+    parser.add_argument("--max-steps", type=int, default=EVAL_MAX_STEPS, help="episode time limit in steps")
+    parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
+    parser.add_argument("--update-card", action="store_true",
+                        help="record the results in the model card (models/NAME.json) under evaluation.ARENA")
+
+
+def run(args: argparse.Namespace) -> int:
+    if args.method == "policy" and not args.model:
+        print("error: --model is required (or --method apf)", file=sys.stderr)
+        return 2
+    arenas = [a.strip() for a in args.arena.split(",") if a.strip()]
+    rows = []
+    for arena in arenas:
+        summary, _ = evaluate(args.model, arena, args.episodes, args.seed, args.method, args.max_steps)
+        summary.update({"arena": arena, "seed": args.seed, "max_steps": args.max_steps, "method": args.method})
+        rows.append((Path(arena).stem if arena.endswith(".toml") else arena, summary))
+    if args.update_card and args.method == "policy":
+        from tello_npe.policy.runtime import card_path_for, load_card
+
+        card_path = card_path_for(args.model)
+        card = load_card(card_path)
+        cmd = "tello-npe eval " + " ".join(shlex.quote(a) for a in sys.argv[2:]) if len(sys.argv) > 2 else ""
+        for name, summary in rows:
+            card.setdefault("evaluation", {})[name] = dict(
+                summary, command=cmd, date=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"))
+        card_path.write_text(json.dumps(card, indent=2) + "\n")
+    if args.json:
+        print(json.dumps({name: s for name, s in rows}, indent=2))
+    else:
+        title = "APF teacher" if args.method == "apf" else args.model
+        print(f"{title}: {args.episodes} episodes per arena, seed {args.seed}, limit {args.max_steps} steps")
+        print(format_table(rows))
+    return 0
