@@ -1,0 +1,328 @@
+"""Fault profiles for the mock Tello (and the simulated Motive).
+
+A profile is a named built-in or a TOML/JSON file with one section per
+simulated device, so that each device reads only its own section:
+
+```toml
+seed = 7                     # optional; the default seed for every section
+description = "lossy wifi"   # optional
+
+[tello]
+drop_commands = 0.2          # fraction of received commands silently lost (no action, no reply)
+reply_delay_s = 0.3          # every reply sent this late (the command acts at once)
+reply_jitter_s = 0.1         # plus a uniform 0..jitter extra delay
+error_commands = ["takeoff"] # these commands (first word) answer `error_reply` and do nothing
+error_rate = 1.0             # ...with this probability
+error_reply = "error"
+drop_state = 0.5             # fraction of state packets not sent
+drop_video = 0.05            # fraction of video datagrams not sent
+video_freeze = { after_s = 2.0, duration_s = 3.0, mode = "stall" }  # after streamon; "stall" | "repeat"
+battery_sag = { after_s = 0.0, percent = 60.0, per_minute = 0.0 }   # after `command`
+link_loss = { after_s = 5.0, duration_s = 4.0 }                     # after `command`; duration 0 = forever
+
+[motive]                     # read by sim/motive.py; this module keeps it as a plain dict
+```
+
+Every random draw comes from a per-kind generator seeded from (seed, kind),
+so one fault's draws never shift another's: a seed and a profile reproduce a
+run. Times are relative to the event named (`command` or `streamon`) on the
+mock's monotonic clock; the ``TelloFaultInjector`` methods take that elapsed
+time as an argument, so this module has no clock and no I/O.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+import zlib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+try:  # Python 3.11+
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - 3.10
+    import tomli as tomllib  # type: ignore[no-redef]
+
+
+class FaultProfileError(ValueError):
+    """A fault profile that cannot be used; the message names the source and key."""
+
+
+@dataclass(frozen=True)
+class Window:
+    """A time window: starts ``after_s`` after its event, lasts ``duration_s`` (0 = forever)."""
+
+    after_s: float = 0.0
+    duration_s: float = 0.0
+
+    def active(self, elapsed: float | None) -> bool:
+        if elapsed is None or elapsed < self.after_s:
+            return False
+        return self.duration_s <= 0 or elapsed < self.after_s + self.duration_s
+
+
+@dataclass(frozen=True)
+class VideoFreeze(Window):
+    mode: str = "stall"  # "stall": no datagrams at all; "repeat": the same picture keeps coming
+
+
+@dataclass(frozen=True)
+class BatterySag:
+    after_s: float = 0.0      # after `command`
+    percent: float = 0.0      # sudden drop of this many percent at after_s
+    per_minute: float = 0.0   # plus this many percent per minute from then on
+
+    def offset(self, elapsed: float | None) -> float:
+        if elapsed is None or elapsed < self.after_s or (self.percent <= 0 and self.per_minute <= 0):
+            return 0.0
+        return self.percent + self.per_minute * (elapsed - self.after_s) / 60.0
+
+
+@dataclass(frozen=True)
+class TelloFaults:
+    """What goes wrong between the client and the mock Tello. All off by default."""
+
+    seed: int = 0
+    drop_commands: float = 0.0
+    reply_delay_s: float = 0.0
+    reply_jitter_s: float = 0.0
+    error_commands: tuple[str, ...] = ()
+    error_rate: float = 1.0
+    error_reply: str = "error"
+    drop_state: float = 0.0
+    drop_video: float = 0.0
+    video_freeze: VideoFreeze | None = None
+    battery_sag: BatterySag | None = None
+    link_loss: Window | None = None
+
+    @property
+    def any(self) -> bool:
+        return self != TelloFaults(seed=self.seed)
+
+
+@dataclass(frozen=True)
+class FaultProfile:
+    name: str
+    description: str = ""
+    seed: int = 0
+    tello: TelloFaults = field(default_factory=TelloFaults)
+    #: raw sections for other devices (``motive``, ...), validated by their owners
+    sections: dict[str, dict[str, Any]] = field(default_factory=dict)
+
+    @property
+    def motive(self) -> dict[str, Any]:
+        return self.sections.get("motive", {})
+
+
+# --- built-in profiles ----------------------------------------------------------
+
+BUILTIN: dict[str, dict[str, Any]] = {
+    "none": {"description": "no faults"},
+    "lossy": {
+        "description": "a poor Wi-Fi link: some commands, state packets and video datagrams lost",
+        "tello": {"drop_commands": 0.1, "drop_state": 0.2, "drop_video": 0.02},
+    },
+    "laggy": {
+        "description": "slow replies (300-400 ms)",
+        "tello": {"reply_delay_s": 0.3, "reply_jitter_s": 0.1},
+    },
+    "video-freeze": {
+        "description": "the picture stalls for 3 s, 2 s after streamon",
+        "tello": {"video_freeze": {"after_s": 2.0, "duration_s": 3.0}},
+    },
+    "low-battery": {
+        "description": "the battery reads 60 % lower than the twin's (takeoff refused when nearly empty)",
+        "tello": {"battery_sag": {"percent": 60.0, "per_minute": 20.0}},
+    },
+    "link-loss": {
+        "description": "everything stops 10 s after `command`, for 5 s",
+        "tello": {"link_loss": {"after_s": 10.0, "duration_s": 5.0}},
+    },
+    "refuse-takeoff": {
+        "description": "takeoff answers error",
+        "tello": {"error_commands": ["takeoff"]},
+    },
+}
+
+_TOP_KEYS = {"seed", "description", "name"}
+_SECTIONS = {"tello", "motive"}
+
+
+def _num(src: str, key: str, value: Any, lo: float | None = None, hi: float | None = None) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise FaultProfileError(f"{src}: {key} must be a number, got {value!r}")
+    v = float(value)
+    if (lo is not None and v < lo) or (hi is not None and v > hi):
+        raise FaultProfileError(f"{src}: {key} = {v} is outside [{lo}, {hi}]")
+    return v
+
+
+def _table(src: str, key: str, value: Any, cls: type) -> Any:
+    if not isinstance(value, dict):
+        raise FaultProfileError(f"{src}: {key} must be a table, got {value!r}")
+    names = {f.name for f in fields(cls)}
+    kwargs: dict[str, Any] = {}
+    for k, v in value.items():
+        if k not in names:
+            raise FaultProfileError(f"{src}: unknown key {key}.{k} (known: {', '.join(sorted(names))})")
+        if k == "mode":
+            if v not in ("stall", "repeat"):
+                raise FaultProfileError(f"{src}: {key}.mode must be 'stall' or 'repeat', got {v!r}")
+            kwargs[k] = v
+        else:
+            kwargs[k] = _num(src, f"{key}.{k}", v, lo=0.0)
+    return cls(**kwargs)
+
+
+def parse_tello(section: dict[str, Any], src: str, seed: int) -> TelloFaults:
+    """Validate a [tello] section into ``TelloFaults``."""
+    if not isinstance(section, dict):
+        raise FaultProfileError(f"{src}: [tello] must be a table")
+    names = {f.name for f in fields(TelloFaults)}
+    kw: dict[str, Any] = {"seed": seed}
+    for key, value in section.items():
+        where = f"tello.{key}"
+        if key not in names:
+            raise FaultProfileError(f"{src}: unknown key {where} (known: {', '.join(sorted(names))})")
+        if key in ("drop_commands", "drop_state", "drop_video", "error_rate"):
+            kw[key] = _num(src, where, value, 0.0, 1.0)
+        elif key in ("reply_delay_s", "reply_jitter_s"):
+            kw[key] = _num(src, where, value, 0.0, 60.0)
+        elif key == "seed":
+            kw[key] = int(_num(src, where, value))
+        elif key == "error_commands":
+            if isinstance(value, str) or not all(isinstance(c, str) and c.strip() for c in value):
+                raise FaultProfileError(f"{src}: {where} must be a list of command names, got {value!r}")
+            kw[key] = tuple(c.strip() for c in value)
+        elif key == "error_reply":
+            if not isinstance(value, str) or not value:
+                raise FaultProfileError(f"{src}: {where} must be a non-empty string")
+            kw[key] = value
+        elif key == "video_freeze":
+            kw[key] = _table(src, where, value, VideoFreeze)
+        elif key == "battery_sag":
+            kw[key] = _table(src, where, value, BatterySag)
+        elif key == "link_loss":
+            kw[key] = _table(src, where, value, Window)
+    return TelloFaults(**kw)
+
+
+def parse_profile(data: dict[str, Any], src: str, name: str | None = None) -> FaultProfile:
+    """Validate a profile given as a dict (as loaded from TOML/JSON)."""
+    if not isinstance(data, dict):
+        raise FaultProfileError(f"{src}: a fault profile must be a table/object")
+    for key in data:
+        if key not in _TOP_KEYS and key not in _SECTIONS:
+            raise FaultProfileError(
+                f"{src}: unknown key {key!r} (top level takes {sorted(_TOP_KEYS)} and sections {sorted(_SECTIONS)})")
+    seed = int(_num(src, "seed", data.get("seed", 0)))
+    desc = data.get("description", "")
+    if not isinstance(desc, str):
+        raise FaultProfileError(f"{src}: description must be a string")
+    tello = parse_tello(data.get("tello", {}), src, seed)
+    sections = {}
+    for k in _SECTIONS - {"tello"}:
+        if k in data:
+            if not isinstance(data[k], dict):
+                raise FaultProfileError(f"{src}: [{k}] must be a table")
+            sections[k] = dict(data[k])
+    return FaultProfile(name=name or str(data.get("name", src)), description=desc, seed=seed,
+                        tello=tello, sections=sections)
+
+
+def load_profile(name_or_path: str | Path | None, seed: int | None = None) -> FaultProfile:
+    """A built-in profile by name, or a ``.toml`` / ``.json`` file; ``seed`` overrides the file's."""
+    if name_or_path is None or name_or_path == "":
+        name_or_path = "none"
+    key = str(name_or_path)
+    if key in BUILTIN:
+        data = dict(BUILTIN[key])
+        src = f"built-in fault profile {key!r}"
+    else:
+        path = Path(key)
+        if not path.exists():
+            raise FaultProfileError(
+                f"fault profile {key!r}: no such file and not a built-in (built-ins: {', '.join(BUILTIN)})")
+        src = str(path)
+        text = path.read_text()
+        try:
+            if path.suffix.lower() == ".json":
+                data = json.loads(text)
+            else:
+                data = tomllib.loads(text)
+        except json.JSONDecodeError as e:
+            raise FaultProfileError(f"{src}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
+        except tomllib.TOMLDecodeError as e:
+            raise FaultProfileError(f"{src}: invalid TOML: {e}") from None
+    if seed is not None:
+        data = dict(data, seed=int(seed))
+        if isinstance(data.get("tello"), dict) and "seed" in data["tello"]:
+            data["tello"] = dict(data["tello"], seed=int(seed))
+    return parse_profile(data, src, name=key)
+
+
+# --- the runtime side -----------------------------------------------------------
+
+
+class TelloFaultInjector:
+    """Decides, draw by draw, what the mock Tello's faults do. No clock, no I/O.
+
+    Times passed in are seconds since the named event (``since_command``,
+    ``since_streamon``), or None when that event has not happened.
+    """
+
+    def __init__(self, faults: TelloFaults | None = None):
+        self.faults = faults or TelloFaults()
+        f = self.faults
+
+        def rng(kind: str) -> random.Random:
+            return random.Random(zlib.crc32(f"{f.seed}:{kind}".encode()))
+
+        self._cmd = rng("drop_commands")
+        self._delay = rng("reply_delay")
+        self._err = rng("error_commands")
+        self._state = rng("drop_state")
+        self._video = rng("drop_video")
+
+    def drop_command(self, command: str) -> bool:
+        p = self.faults.drop_commands
+        return p > 0 and self._cmd.random() < p
+
+    def reply_delay(self) -> float:
+        f = self.faults
+        d = f.reply_delay_s
+        if f.reply_jitter_s > 0:
+            d += self._delay.uniform(0.0, f.reply_jitter_s)
+        return d
+
+    def error_reply(self, command: str) -> str | None:
+        """The error text to answer instead of executing ``command``, or None."""
+        f = self.faults
+        word = command.strip().split(" ", 1)[0] if command.strip() else ""
+        if word in f.error_commands and (f.error_rate >= 1.0 or self._err.random() < f.error_rate):
+            return f.error_reply
+        return None
+
+    def drop_state(self) -> bool:
+        p = self.faults.drop_state
+        return p > 0 and self._state.random() < p
+
+    def drop_video_datagram(self) -> bool:
+        p = self.faults.drop_video
+        return p > 0 and self._video.random() < p
+
+    def video_freeze(self, since_streamon: float | None) -> str | None:
+        """'stall' or 'repeat' while the video is frozen, else None."""
+        vf = self.faults.video_freeze
+        if vf is not None and vf.duration_s > 0 and vf.active(since_streamon):
+            return vf.mode
+        return None
+
+    def battery_offset(self, since_command: float | None) -> float:
+        bs = self.faults.battery_sag
+        return bs.offset(since_command) if bs is not None else 0.0
+
+    def link_down(self, since_command: float | None) -> bool:
+        ll = self.faults.link_loss
+        return ll is not None and ll.active(since_command)

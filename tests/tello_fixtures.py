@@ -1,0 +1,212 @@
+"""Pytest fixtures: a twin with a mock Tello, flown by a connected, unmodified djitellopy `Tello`.
+
+Use in tests marked ``@pytest.mark.tello`` (djitellopy binds UDP 8889, 8890
+and 11111 on all interfaces once per process, so these tests run serially in
+their own pytest process):
+
+    @pytest.mark.tello
+    def test_battery(tello):                # a connected djitellopy Tello
+        assert 0 <= tello.query_battery() <= 100
+
+    @pytest.mark.tello
+    def test_more(tello_rig):               # .tello, .mock, .twin, .state(), .wait_until()
+        ...
+
+    @pytest.mark.tello
+    @pytest.mark.parametrize("tello_rig", [{"faults": TelloFaults(drop_state=0.5)}], indirect=True)
+    def test_faulty(tello_rig): ...
+
+    def test_two(tello_rigs):               # a factory: tello_rigs(host="127.0.0.3", ...)
+
+Teardown copes with djitellopy's quirks (REFERENCE.md §3): a frame reader
+whose stream has stopped blocks forever holding its port, so the mock sends
+it a few key frames until it sees its stop flag; ``end()`` would land
+(seconds) and ``Tello.__del__`` calls ``end()`` again later and deletes the
+module-wide entry of whatever newer Tello uses the same host, so ended
+objects are kept referenced for the rest of the process.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable
+
+import pytest
+
+MOCK_HOST = "127.0.0.2"  # the fixture's default; 127.0.0.2-127.0.0.9 are the mocks' addresses
+MOCK_PORT = 9889
+
+_ended: list[Any] = []  # ended djitellopy objects, kept alive (see module docstring)
+_ports_checked = False
+
+
+def _wait_for_djitellopy_ports(timeout: float = 30.0) -> None:
+    """djitellopy's ports are host-wide: wait (a while) for another process to release them."""
+    global _ports_checked
+    import djitellopy.tello as dt
+
+    if _ports_checked or dt.threads_initialized:
+        _ports_checked = True
+        return
+    deadline = time.monotonic() + timeout
+    busy: list[int] = []
+    while True:
+        busy = []
+        for port in (8889, 8890, 11111):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                s.bind(("", port))
+            except OSError:
+                busy.append(port)
+            finally:
+                s.close()
+        if not busy or time.monotonic() > deadline:
+            break
+        time.sleep(0.5)
+    if busy:
+        pytest.fail(f"UDP port(s) {busy} are held by another process; djitellopy needs them "
+                    "(one djitellopy user per host at a time)")
+    _ports_checked = True
+
+
+@dataclass
+class TelloRig:
+    twin: Any
+    mock: Any
+    tello: Any
+    extra_tellos: list[Any] = field(default_factory=list)
+
+    def state(self):
+        with self.mock.lock:
+            return self.twin.state
+
+    def wait_until(self, predicate: Callable[[], bool], timeout: float, interval: float = 0.02) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if predicate():
+                return True
+            time.sleep(interval)
+        return bool(predicate())
+
+
+def start_rig(host: str = MOCK_HOST, port: int = MOCK_PORT, arena: str = "lab", seed: int = 0,
+              faults: Any = None, layout: Any = None, connect: bool = True, **config: Any) -> TelloRig:
+    """A twin, a mock Tello on host:port flying it, and a djitellopy Tello pointed at it."""
+    from djitellopy import Tello
+
+    from sim.mock_tello import MockConfig, MockTello
+    from sim.twin import Twin
+    from tello_npe.arena import load_arena
+
+    _wait_for_djitellopy_ports()
+    twin = Twin(load_arena(arena), seed=seed)
+    if layout is not None:
+        twin.reset(layout=layout)
+    mock = MockTello(twin, replace(MockConfig(host=host, port=port), **config), faults=faults).start()
+    try:
+        tello = Tello(host=host, retry_count=1)
+        tello.address = (host, port)  # djitellopy always addresses port 8889; the mock listens elsewhere
+        if connect:
+            tello.connect()
+    except BaseException:
+        mock.close()
+        twin.close()
+        raise
+    return TelloRig(twin=twin, mock=mock, tello=tello)
+
+
+def _reader_threads() -> list[tuple[threading.Thread, Any]]:
+    from djitellopy.tello import BackgroundFrameRead
+
+    out = []
+    for t in threading.enumerate():
+        target = getattr(t, "_target", None)
+        owner = getattr(target, "__self__", None)
+        if isinstance(owner, BackgroundFrameRead) and t.is_alive():
+            out.append((t, owner))
+    return out
+
+
+def _release_readers(mock: Any, timeout: float = 4.0) -> None:
+    """Stop every live djitellopy frame reader, feeding it frames until it notices."""
+    readers = _reader_threads()
+    if not readers:
+        return
+    for _, reader in readers:
+        reader.stopped = True
+        port = int(str(reader.address).rsplit(":", 1)[-1])
+        mock.flush_video_reader(port, seconds=timeout)
+    deadline = time.monotonic() + timeout
+    for t, _ in readers:
+        t.join(max(0.0, deadline - time.monotonic()))
+    stuck = [t.name for t, _ in readers if t.is_alive()]
+    if stuck:
+        raise RuntimeError(f"djitellopy frame reader(s) did not stop: {stuck}")
+
+
+def stop_rig(rig: TelloRig) -> None:
+    """End the djitellopy objects, then the mock and the twin; no thread or socket left behind."""
+    errors: list[BaseException] = []
+    try:
+        _release_readers(rig.mock)
+    except BaseException as e:  # keep tearing down
+        errors.append(e)
+    for tello in [rig.tello, *rig.extra_tellos]:
+        if tello is None:
+            continue
+        tello.is_flying = False  # the twin is thrown away: no need to wait for a landing
+        tello.stream_on = False
+        try:
+            tello.end()
+        except BaseException as e:
+            errors.append(e)
+        _ended.append(tello)
+    try:
+        rig.mock.close()
+    finally:
+        rig.twin.close()
+    if errors:
+        raise errors[0]
+
+
+@pytest.fixture
+def tello_rig(request):
+    """A connected rig on 127.0.0.2:9889 (``indirect`` parameters: start_rig's keyword arguments)."""
+    kwargs = dict(getattr(request, "param", None) or {})
+    rig = start_rig(**kwargs)
+    try:
+        yield rig
+    finally:
+        stop_rig(rig)
+
+
+@pytest.fixture
+def tello(tello_rig):
+    """A djitellopy ``Tello`` connected to a mock flying a fresh twin of the lab."""
+    return tello_rig.tello
+
+
+@pytest.fixture
+def tello_rigs():
+    """A factory for several rigs at once (different hosts); all stopped at the end."""
+    rigs: list[TelloRig] = []
+
+    def make(**kwargs: Any) -> TelloRig:
+        rig = start_rig(**kwargs)
+        rigs.append(rig)
+        return rig
+
+    try:
+        yield make
+    finally:
+        errors = []
+        for rig in reversed(rigs):
+            try:
+                stop_rig(rig)
+            except BaseException as e:
+                errors.append(e)
+        if errors:
+            raise errors[0]
