@@ -139,23 +139,11 @@ class Twin:
     # ------------------------------------------------------------ world
 
     def _build_world(self) -> None:
+        # The room's shell (floor, walls) is not a PyBullet body: it is ray-cast
+        # analytically in `render` (a face of a box room is a plane), which is
+        # exact and costs a fraction of rasterising half the screen in TinyRenderer.
         c = self._client
-        lo, hi = self.arena.bounds_min, self.arena.bounds_max
-        centre, half = (lo + hi) / 2, (hi - lo) / 2
-        t = 0.05  # wall thickness
-        floor = p.createVisualShape(p.GEOM_BOX, halfExtents=[half[0], half[1], t / 2],
-                                    rgbaColor=[*self.arena.floor_color, 1], physicsClientId=c)
-        self._floor = p.createMultiBody(0, -1, floor, [centre[0], centre[1], lo[2] - t / 2], physicsClientId=c)
-        self._walls = []
-        for axis in (0, 1):
-            for sign in (-1, 1):
-                ext = [half[0] + t, half[1] + t, half[2]]
-                ext[axis] = t / 2
-                pos = [centre[0], centre[1], centre[2]]
-                pos[axis] = (hi if sign > 0 else lo)[axis] + sign * t / 2
-                v = p.createVisualShape(p.GEOM_BOX, halfExtents=ext, rgbaColor=[*self.arena.wall_color, 1],
-                                        physicsClientId=c)
-                self._walls.append(p.createMultiBody(0, -1, v, pos, physicsClientId=c))
+        self._shell_table = self._default_shell_colors()
         goal = self.arena.goal()
         gv = p.createVisualShape(p.GEOM_BOX, halfExtents=[s / 2 for s in goal.size],
                                  rgbaColor=[1.0, 0.45, 0.0, 1], physicsClientId=c)
@@ -214,10 +202,8 @@ class Twin:
         def jitter(base, amount=0.15):
             return [*np.clip(np.asarray(base) * rng.uniform(0.75, 1.25) + rng.uniform(-amount, amount, 3), 0, 1), 1]
 
-        p.changeVisualShape(self._floor, -1, rgbaColor=jitter(self.arena.floor_color), physicsClientId=c)
-        wall = jitter(self.arena.wall_color)
-        for w in self._walls:
-            p.changeVisualShape(w, -1, rgbaColor=wall, physicsClientId=c)
+        self._shell_table = self._default_shell_colors(jitter(self.arena.floor_color)[:3],
+                                                        jitter(self.arena.wall_color)[:3])
         for (key, body), o in zip(self._obstacle_bodies, self.layout.obstacles):
             p.changeVisualShape(body, -1, rgbaColor=jitter(o.color or self.arena.obstacle_color),
                                 physicsClientId=c)
@@ -401,18 +387,93 @@ class Twin:
         point = self._pos if point is None else point
         return distance_to_bounds(point, self.arena.bounds_min, self.arena.bounds_max)
 
-    def render(self, width: int, height: int) -> np.ndarray:
-        """The forward camera's RGB picture, (height, width, 3) uint8."""
+    SKY = (0.92, 0.94, 0.96)  # above the walls: the lab's ceiling lights, a hall's roof
+    LIGHT = np.array([0.4, 0.3, 0.87])  # direction towards the light, for the shell's flat shading
+
+    def _default_shell_colors(self, floor=None, wall=None) -> np.ndarray:
+        """RGB 0..255 per shell face: x walls, y walls, floor, sky (flat-shaded by the face normal)."""
+        floor = np.asarray(self.arena.floor_color if floor is None else floor, dtype=float)
+        wall = np.asarray(self.arena.wall_color if wall is None else wall, dtype=float)
+        shade = lambda n: 0.65 + 0.35 * max(0.0, float(np.dot(n, self.LIGHT / np.linalg.norm(self.LIGHT))))  # noqa: E731
+        floor = floor * shade([0, 0, 1])
+        faces = [wall * shade([1, 0, 0]), wall * shade([0, 1, 0]), floor, np.asarray(self.SKY), floor * 0.9]
+        return np.clip(np.array(faces) * 255.0, 0, 255).astype(np.uint8)
+
+    def _ray_grid(self, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
+        """Per pixel, the right and up coefficients of its ray (forward coefficient 1), cached."""
+        key = (width, height)
+        cache = self.__dict__.setdefault("_ray_cache", {})
+        if key not in cache:
+            tan_v = math.tan(math.radians(self.camera.vertical_fov_deg) / 2)
+            cols = (2 * (np.arange(width) + 0.5) / width - 1) * tan_v * self.camera.aspect
+            rows = (1 - 2 * (np.arange(height) + 0.5) / height) * tan_v
+            cache[key] = [g.astype(np.float32) for g in np.meshgrid(cols, rows)]
+        return cache[key]
+
+    def _camera_frame(self):
         c, s = math.cos(self._yaw), math.sin(self._yaw)
         f = self.camera.forward_offset
-        eye = [self._pos[0] + c * f, self._pos[1] + s * f, max(self._pos[2], 0.05)]
+        eye = np.array([self._pos[0] + c * f, self._pos[1] + s * f, max(self._pos[2], 0.05)])
         pitch = math.radians(self.camera.pitch_deg)
-        target = [eye[0] + c * math.cos(pitch), eye[1] + s * math.cos(pitch), eye[2] + math.sin(pitch)]
-        view = p.computeViewMatrix(eye, target, [0, 0, 1], physicsClientId=self._client)
-        _, _, rgba, _, _ = p.getCameraImage(width, height, view, self._projection, renderer=p.ER_TINY_RENDERER,
-                                            flags=p.ER_NO_SEGMENTATION_MASK, shadow=0,
-                                            physicsClientId=self._client)
-        return np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)[:, :, :3]
+        cp, sp = math.cos(pitch), math.sin(pitch)
+        forward = np.array([c * cp, s * cp, sp])
+        right = np.array([s, -c, 0.0])
+        up = np.array([-c * sp, -s * sp, cp])
+        return eye, forward, right, up
+
+    def _render_shell(self, width: int, height: int, eye, forward, right, up) -> tuple[np.ndarray, np.ndarray]:
+        """Ray-cast the room's box from inside: colour and eye-space depth per pixel.
+
+        With the camera level (pitch 0, as on the Tello) a ray's horizontal
+        direction depends only on its column and its vertical one only on its
+        row, so the wall hits are computed per column and the floor/top hits
+        per row, then combined by broadcasting.
+        """
+        kx, ky = self._ray_grid(width, height)
+        lo, hi = self.arena.bounds_min.tolist(), self.arena.bounds_max.tolist()
+        eye, forward, right, up = eye.tolist(), forward.tolist(), right.tolist(), up.tolist()
+        level = abs(forward[2]) < 1e-12
+        if level:  # up is (0, 0, 1) and right is horizontal
+            kx, ky = kx[:1, :], ky[:, :1]  # (1, W) and (H, 1)
+            d = [forward[0] + kx * right[0], forward[1] + kx * right[1], ky * up[2]]
+        else:
+            d = [forward[i] + kx * right[i] + ky * up[i] for i in range(3)]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t = [np.where(d[i] > 0, (hi[i] - eye[i]) / d[i], np.where(d[i] < 0, (lo[i] - eye[i]) / d[i], np.inf))
+                 for i in range(3)]
+        t_xy = np.minimum(t[0], t[1])
+        depth = np.minimum(t_xy, t[2])
+        # face: 0 x wall, 1 y wall, 2 floor, 3 sky (leaving through the top), 4 floor's dark tiles
+        wall_face = np.where(t[0] <= t[1], 0, 1).astype(np.int8)
+        vertical_face = np.where(d[2] < 0, 2, 3).astype(np.int8)
+        face = np.where(t[2] < t_xy, vertical_face, wall_face)
+        # 1 m floor tiles, faintly marked: real floors have texture, and it gives motion cues.
+        hx = eye[0] + depth * d[0]
+        hy = eye[1] + depth * d[1]
+        dark_tile = (np.floor(hx).astype(np.int32) + np.floor(hy).astype(np.int32)) & 1
+        face += (face == 2) * dark_tile.astype(np.int8) * 2  # floor (2) -> dark floor (4)
+        return self._shell_table[face], np.broadcast_to(depth, face.shape)
+
+    def render(self, width: int, height: int) -> np.ndarray:
+        """The forward camera's RGB picture, (height, width, 3) uint8.
+
+        Obstacles and the goal are rasterised by PyBullet's TinyRenderer; the
+        room's shell is ray-cast here; the two are composited by depth.
+        """
+        eye, forward, right, up = self._camera_frame()
+        view = p.computeViewMatrix(eye.tolist(), (eye + forward).tolist(), up.tolist(), physicsClientId=self._client)
+        _, _, rgba, depth_buffer, _ = p.getCameraImage(
+            width, height, view, self._projection, renderer=p.ER_TINY_RENDERER,
+            flags=p.ER_NO_SEGMENTATION_MASK, shadow=0, physicsClientId=self._client)
+        rgba = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)
+        depth_buffer = np.asarray(depth_buffer, dtype=np.float32).reshape(height, width)
+        shell_rgb, shell_depth = self._render_shell(width, height, eye, forward, right, up)
+        near, far = self.camera.near, self.camera.far
+        body_depth = far * near / (far - (far - near) * depth_buffer)
+        body = (depth_buffer < 1.0) & (body_depth < shell_depth)
+        out = shell_rgb
+        out[body] = rgba[body, :3]
+        return out
 
     def rigid_body_poses(self) -> dict[str, tuple[np.ndarray, np.ndarray]]:
         """What Motive would track: the drone and the goal, world z-up, quaternions xyzw."""
