@@ -378,6 +378,7 @@ class MockTello:
         self._video_port = VIDEO_PORT
         self._t_command: float | None = None
         self._t_streamon: float | None = None
+        self._t_faults: float | None = None  # when set_faults() last changed the faults
         self._streaming = False
         self._last_command = clock()
         self._action: _Action | None = None
@@ -463,6 +464,14 @@ class MockTello:
         self.stats.events.append((self.clock(), what))
         log.info("mock Tello %s: %s", self.config.host, what)
 
+    def set_faults(self, faults: TelloFaults | None) -> None:
+        """Replace the faults while running; their windows then count from now
+        (or from `command` / `streamon`, if those come later)."""
+        with self._mu:
+            self.faults = TelloFaultInjector(faults)
+            self._t_faults = self.clock()
+            self._sag_applied = 0.0
+
     def flush_video_reader(self, port: int, seconds: float = 2.0) -> None:
         """Send key frames to ``port`` on the client for ``seconds`` even with the stream off.
 
@@ -478,7 +487,11 @@ class MockTello:
     # ------------------------------------------------------------ helpers
 
     def _since(self, t0: float | None) -> float | None:
-        return None if t0 is None else self.clock() - t0
+        if t0 is None:
+            return None
+        if self._t_faults is not None:
+            t0 = max(t0, self._t_faults)
+        return self.clock() - t0
 
     def _link_down(self) -> bool:
         return self.faults.link_down(self._since(self._t_command))
