@@ -67,7 +67,7 @@ class TelloNPEEnv(gym.Env):
         self.frames = FrameStack(frame_stack, image_size)
         self.observation_space = spaces.Dict({
             "image": spaces.Box(0, 255, (frame_stack * 3, image_size, image_size), np.uint8),
-            "goal": spaces.Box(np.array([0.0, -1.0], np.float32), np.array([np.inf, 1.0], np.float32),
+            "goal": spaces.Box(np.array([0.0, -1.0], np.float32), np.array([100.0, 1.0], np.float32),
                                dtype=np.float32),
         })
         self.action_space = spaces.MultiDiscrete([N_LEVELS, N_LEVELS])

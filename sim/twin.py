@@ -66,7 +66,7 @@ class CameraParams:
     """The Tello's forward camera.
 
     Assumption: 82.6 deg diagonal field of view on a 4:3 sensor (DJI's figure
-    for the Tello), i.e. 70.4 deg horizontal and 55.8 deg vertical; fixed,
+    for the Tello), i.e. 70.2 deg horizontal and 55.6 deg vertical; fixed,
     looking straight ahead, 3 cm in front of the body centre. The 4:3 optics
     are rendered into whatever pixel size is asked for, so a square training
     image equals a real 960x720 frame squashed to a square.
@@ -283,16 +283,28 @@ class Twin:
     # ------------------------------------------------------------ physics
 
     def step(self, dt: float) -> None:
-        """Advance the twin by dt seconds in fixed physics sub-steps (at most one partial)."""
-        n = max(1, int(round(dt / self.physics_dt)))
+        """Advance the twin by dt seconds in equal physics sub-steps of at most `physics_dt`.
+
+        Contact is checked on every sub-step's position at once (vectorised);
+        on a contact the drone is put back where it touched and falls from
+        there for the rest of the step.
+        """
+        n = max(1, int(math.ceil(dt / self.physics_dt - 1e-9)))
         h = dt / n
+        airborne = self._phase in ("flying", "taking_off", "landing")
         positions = np.empty((n, 3))
         for i in range(n):
             self._substep(h)
             positions[i] = self._pos
+        if airborne:
+            k = self._first_contact(positions)
+            if k is not None:
+                self._pos = positions[k].copy()
+                self._vel[:2] = 0.0  # a Tello that touches something stops and tumbles down
+                self._phase = "falling"
+                for _ in range(n - k - 1):
+                    self._substep(h)
         self.time += dt
-        if self._phase in ("flying", "taking_off", "landing", "falling"):
-            self._check_contact(positions)
         self._sync_drone_body()
 
     def _substep(self, h: float) -> None:
@@ -312,8 +324,9 @@ class Twin:
             tx, ty, tz, tyaw = self._target
             if phase == "taking_off":
                 tx = ty = tyaw = 0.0
-                tz = m.takeoff_speed if self._pos[2] < m.takeoff_height else 0.0
-                if self._pos[2] >= m.takeoff_height - 0.02:
+                # Climb, then settle on the takeoff height without overshoot.
+                tz = min(m.takeoff_speed, 2.0 * (m.takeoff_height - self._pos[2]))
+                if abs(self._pos[2] - m.takeoff_height) < 0.02 and abs(self._vel[2]) < 0.05:
                     self._phase = "flying"
             elif phase == "landing":
                 tx = ty = tyaw = 0.0
@@ -341,15 +354,19 @@ class Twin:
             if self._phase == "crashed":
                 self._crash_reason = self._crash_reason or "fell (motors stopped)"
 
-    def _check_contact(self, positions: np.ndarray) -> None:
+    def _first_contact(self, positions: np.ndarray) -> int | None:
+        """Index of the first sub-step position touching an obstacle or the room; sets the reason."""
         r = self.motion.body_radius
         lo, hi = self.arena.bounds_min, self.arena.bounds_max
-        out = np.any((positions[:, :2] < lo[:2] + r) | (positions[:, :2] > hi[:2] - r)) or \
-            np.any(positions[:, 2] > hi[2] - r)
-        hit = bool(np.any(self.field.clearance(positions, r) < 0.0))
-        if (hit or out) and self._phase != "falling":
-            self._crash_reason = "hit an obstacle" if hit else "hit the room's boundary"
-            self._phase = "falling"  # a Tello that touches something tumbles down
+        out = np.any((positions[:, :2] < lo[:2] + r) | (positions[:, :2] > hi[:2] - r), axis=1) | \
+            (positions[:, 2] > hi[2] - r)
+        hit = self.field.clearance(positions, r) < 0.0
+        touching = np.flatnonzero(hit | out)
+        if not len(touching):
+            return None
+        k = int(touching[0])
+        self._crash_reason = "hit an obstacle" if hit[k] else "hit the room's boundary"
+        return k
 
     def _sync_drone_body(self) -> None:
         p.resetBasePositionAndOrientation(self._drone_body, self._pos.tolist(), quaternion_from_yaw(self._yaw),

@@ -23,7 +23,7 @@ try:  # Python 3.11+
 except ModuleNotFoundError:  # pragma: no cover - 3.10
     import tomli as tomllib
 
-from tello_npe.geometry import clearance as _clearance
+from tello_npe.geometry import clearance as _clearance, horizontal_nearest_point
 
 ARENA_DIR = Path(__file__).with_name("arenas")
 BUILTIN_ARENAS = ("simple", "complex", "lab")
@@ -475,7 +475,7 @@ def parse_arena(data: dict, source: str = "<memory>") -> Arena:
 
     for i, o in enumerate(obstacles):
         for what, point in (("start", (*start_xy, 0.0)), *((f"goal '{k}'", v.position) for k, v in goals.items())):
-            if _clearance((point[0], point[1], min(point[2], o.height) if o.height > 0 else 0.0), [o]) < 0:
+            if horizontal_nearest_point(point[0], point[1], o)[2] < 0 and point[2] <= o.height:
                 raise ArenaError(f"{source}: key 'obstacles[{i}]': {what} at {list(point)} is inside this obstacle")
     return Arena(name=name, bounds_min=lo, bounds_max=hi, start_xy=start_xy, start_yaw=start_yaw,
                  start_jitter=start_jitter, goals=goals, obstacles=tuple(obstacles),

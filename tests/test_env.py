@@ -1,0 +1,120 @@
+"""The Gymnasium environment: API, reward and ends, the teacher, Stable-Baselines3."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import sim.envs  # noqa: F401 - registers the ids
+from sim.envs import TelloNPEEnv
+from tello_npe.actions import HOVER_INDEX
+from tello_npe.arena import parse_arena
+
+OPEN = parse_arena({
+    "name": "open", "bounds": {"min": [-10, -5, 0], "max": [10, 5, 4]},
+    "start": {"position": [-8, 0], "jitter": 0.3}, "goals": {"g": {"position": [8, 0, 0.5], "radius": 1.0}},
+}, "open")
+
+
+@pytest.mark.parametrize("env_id", ["TelloNPE-Simple-v0", "TelloNPE-Complex-v0", "TelloNPE-Lab-v0"])
+def test_registered_and_checker_passes(env_id):
+    env = gym.make(env_id)
+    check_env(env.unwrapped, skip_render_check=True)
+    obs, info = env.reset(seed=0)
+    assert obs["image"].shape == (12, 84, 84) and obs["image"].dtype == np.uint8
+    assert obs["goal"].shape == (2,)
+    assert set(info) >= {"outcome", "clearance", "teacher_action", "path_length", "energy", "steps"}
+    env.close()
+
+
+def test_any_arena_file_and_paper_size(tmp_path):
+    path = tmp_path / "mine.toml"
+    path.write_text('name = "mine"\n[bounds]\nmin = [-3, -3, 0]\nmax = [3, 3, 3]\n[start]\nposition = [-2, 0]\n'
+                    '[goals.g]\nposition = [2, 0, 0.5]\nradius = 0.5\n')
+    env = gym.make("TelloNPE-Simple-v0", arena=str(path), image_size=224, frame_stack=4)
+    obs, _ = env.reset(seed=1)
+    assert obs["image"].shape == (12, 224, 224)
+    env.close()
+
+
+def test_teacher_reaches_the_goal_in_an_empty_arena():
+    env = TelloNPEEnv(OPEN, image_size=16)
+    for seed in range(3):
+        obs, info = env.reset(seed=seed)
+        for _ in range(200):
+            obs, reward, terminated, truncated, info = env.step(info["teacher_action"])
+            if terminated or truncated:
+                break
+        assert info["outcome"] == "success"
+        assert reward > 10.0  # the +10 and a last step of progress
+        assert 15 < info["path_length"] < 17.5  # about straight
+    env.close()
+
+
+def test_reward_shaping_and_timeout():
+    env = TelloNPEEnv(OPEN, image_size=16, max_steps=5)
+    obs, info = env.reset(seed=0)
+    d0 = info["distance"]
+    obs, reward, terminated, truncated, info = env.step([4, HOVER_INDEX])  # full speed ahead
+    assert reward == pytest.approx(0.1 * (d0 - info["distance"]) - 0.002)
+    for _ in range(4):
+        obs, reward, terminated, truncated, info = env.step([HOVER_INDEX, HOVER_INDEX])
+    assert truncated and not terminated and info["outcome"] == "timeout"
+
+
+def test_leaving_the_bounds_ends_with_penalty():
+    env = TelloNPEEnv(OPEN, image_size=16)
+    obs, info = env.reset(seed=0)
+    for _ in range(60):
+        obs, reward, terminated, truncated, info = env.step([HOVER_INDEX, 4])  # left, into the wall
+        if terminated:
+            break
+    assert info["outcome"] == "out_of_bounds" and reward < -0.9
+
+
+def test_collision_ends_with_penalty():
+    env = TelloNPEEnv("simple", image_size=16)
+    outcomes = set()
+    for seed in range(6):
+        obs, info = env.reset(seed=seed)
+        for _ in range(200):
+            obs, reward, terminated, truncated, info = env.step([4, HOVER_INDEX])  # straight, blind
+            if terminated or truncated:
+                break
+        outcomes.add(info["outcome"])
+        if info["outcome"] == "collision":
+            assert reward < -0.9 and info["clearance"] < env.arena.collision_clearance
+    assert "collision" in outcomes
+
+
+def test_seeded_episodes_are_identical():
+    def run():
+        env = TelloNPEEnv("complex", image_size=32)
+        obs, info = env.reset(seed=11)
+        frames = [obs["image"]]
+        for a in [(4, 2), (3, 1), (2, 4)]:
+            obs, *_ = env.step(a)
+            frames.append(obs["image"])
+        env.close()
+        return np.stack(frames), info["distance"]
+    (a, da), (b, db) = run(), run()
+    assert np.array_equal(a, b) and da == db
+
+
+def test_frame_stack_shifts_oldest_first():
+    env = TelloNPEEnv(OPEN, image_size=16, frame_stack=3)
+    obs, _ = env.reset(seed=0)
+    first = obs["image"][-3:].copy()
+    obs, *_ = env.step([4, 2])
+    assert np.array_equal(obs["image"][3:6], first)  # the previous newest moved one slot older
+
+
+def test_stable_baselines3_ppo_trains_on_it():
+    from stable_baselines3 import PPO
+
+    env = TelloNPEEnv(OPEN, image_size=36, frame_stack=2, max_steps=20)
+    model = PPO("MultiInputPolicy", env, n_steps=32, batch_size=16, n_epochs=1, seed=0, device="cpu")
+    model.learn(total_timesteps=64)
+    action, _ = model.predict(env.reset(seed=0)[0], deterministic=True)
+    assert env.action_space.contains(action)
+    env.close()

@@ -1,0 +1,88 @@
+"""The fuzzy discretisation and the APF teacher (REFERENCE §1)."""
+
+import math
+
+import pytest
+from hypothesis import given, strategies as st
+
+from tello_npe.actions import LEVELS, RcScale, action_to_velocity, rc_to_velocity, velocity_to_rc
+from tello_npe.apf import APFParams, apf_action, apf_force, apf_velocity
+from tello_npe.arena import Cylinder
+from tello_npe.fuzzy import discretise_forward, discretise_lateral, membership
+
+speeds = st.floats(-5, 5, allow_nan=False)
+
+
+@given(speeds)
+def test_saturation_and_nearest_level(v):
+    for f in (discretise_forward, discretise_lateral):
+        level = LEVELS[f(v)]
+        clipped = min(max(v, -1.0), 1.0)
+        assert abs(level - clipped) <= 0.25 + 1e-9  # nearest level, within half a step
+    if v >= 1.0:
+        assert LEVELS[discretise_forward(v)] == 1.0 and LEVELS[discretise_lateral(v)] == 1.0
+    if v <= -1.0:
+        assert LEVELS[discretise_forward(v)] == -1.0 and LEVELS[discretise_lateral(v)] == -1.0
+
+
+@pytest.mark.parametrize("v,forward,lateral", [
+    (0.25, 0.0, 0.5), (-0.25, 0.0, -0.5), (0.75, 0.5, 1.0), (-0.75, -0.5, -1.0)])
+def test_ties_forward_smaller_lateral_larger(v, forward, lateral):
+    assert LEVELS[discretise_forward(v)] == forward
+    assert LEVELS[discretise_lateral(v)] == lateral
+
+
+@given(st.floats(-0.99, 0.99).filter(lambda v: all(abs(abs(v) - m) > 1e-6 for m in (0.25, 0.75))))
+def test_symmetry_away_from_ties(v):
+    assert LEVELS[discretise_forward(-v)] == -LEVELS[discretise_forward(v)]
+    assert LEVELS[discretise_lateral(-v)] == -LEVELS[discretise_lateral(v)]
+
+
+def test_memberships_partition_unity():
+    for v in (-0.8, -0.3, 0.1, 0.6):
+        assert sum(membership(v, a) for a in LEVELS) == pytest.approx(1.0)
+
+
+def test_max_speed_scales_levels():
+    assert LEVELS[discretise_forward(0.4, max_speed=0.5)] == 1.0
+    assert action_to_velocity(4, 0, 0.5) == (0.5, -0.5)
+
+
+def test_rc_signs_and_round_trip():
+    # body left velocity -> negative a; CCW yaw -> negative d (DESIGN.md)
+    a, b, c, d = velocity_to_rc(0.4, 0.2, 0.1, 0.5)
+    assert a < 0 and b > 0 and c > 0 and d < 0
+    vx, vy, vz, yr = rc_to_velocity(a, b, c, d)
+    assert vx == pytest.approx(0.4) and vy == pytest.approx(0.2) and vz == pytest.approx(0.1)
+    assert yr == pytest.approx(0.5, abs=RcScale().yaw_rate_per_unit)
+    assert velocity_to_rc(100, 0, 0, 0)[1] == 100  # clamped
+    with pytest.raises(ValueError, match="non-finite"):
+        velocity_to_rc(float("nan"), 0, 0, 0)
+
+
+def test_attraction_saturates_far_and_scales_near():
+    far = apf_force((0, 0), (10, 0), [], APFParams(max_force=100))
+    near = apf_force((0, 0), (1, 0), [], APFParams(max_force=100))
+    assert far == pytest.approx((2.0, 0.0)) and near == pytest.approx((1.0, 0.0))
+
+
+def test_repulsion_pushes_away_and_velocity_is_bounded():
+    obstacle = Cylinder(1.0, 0.3, 0.5, 2.0)
+    fx, fy = apf_force((0, 0), (5, 0), [obstacle], APFParams(max_force=100))
+    assert fy < 0  # pushed away from the obstacle on the left
+    vx, vy = apf_velocity((0, 0), 0.0, (5, 0), [obstacle])
+    assert math.hypot(vx, vy) <= 1.8 / 1.48 + 1e-9
+
+
+def test_teacher_in_body_frame():
+    # Facing +y with the goal at +x: the goal is to the right (negative lateral).
+    forward, lateral = apf_action((0, 0), math.pi / 2, (10, 0), [])
+    assert LEVELS[forward] == 0.0 and LEVELS[lateral] == -1.0
+
+
+def test_swirl_breaks_the_head_on_minimum():
+    obstacle = Cylinder(1.2, 0.0, 0.5, 2.0)  # dead ahead, goal behind it
+    plain = apf_velocity((0, 0), 0.0, (6, 0), [obstacle])
+    swirl = apf_velocity((0, 0), 0.0, (6, 0), [obstacle], APFParams(tangential_gain=1.0, safety_margin=0.4))
+    assert plain[1] == pytest.approx(0.0, abs=1e-9)  # the authors' field: no way round
+    assert abs(swirl[1]) > 0.3
