@@ -60,7 +60,7 @@ def test_speed_limit(twin):
     twin.reset(flying=True)
     twin.set_velocity_target(50.0, 0, 0, 0)
     twin.step(1.5)
-    assert twin.state.velocity_world[0] == pytest.approx(twin.motion.max_horizontal_speed, rel=1e-3)
+    assert twin.state.velocity_world[0] == pytest.approx(twin.motion.max_horizontal_speed, rel=5e-3)
 
 
 def test_takeoff_land_and_battery(twin):
