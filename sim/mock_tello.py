@@ -391,7 +391,6 @@ class MockTello:
         self._bitrate = self.config.bitrate_mbps
         self._video_generation = 0  # bumped when the encoder must be rebuilt
         self._sag_applied = 0.0
-        self._flush_ports: dict[int, float] = {}  # port -> until (fixture: unblock stuck readers)
         with self.lock:
             st = twin.state
         self._yaw0 = float(st.yaw)
@@ -471,18 +470,6 @@ class MockTello:
             self.faults = TelloFaultInjector(faults)
             self._t_faults = self.clock()
             self._sag_applied = 0.0
-
-    def flush_video_reader(self, port: int, seconds: float = 2.0) -> None:
-        """Send key frames to ``port`` on the client for ``seconds`` even with the stream off.
-
-        djitellopy's frame reader checks its stop flag only after decoding a
-        frame, so a reader whose stream has stopped blocks forever holding its
-        port; a few frames let it see the flag and close. (A test-harness aid,
-        not a drone behaviour.)
-        """
-        with self._mu:
-            self._flush_ports[int(port)] = self.clock() + seconds
-        self._video_wake.set()
 
     # ------------------------------------------------------------ helpers
 
@@ -865,9 +852,7 @@ class MockTello:
                 with self._mu:
                     streaming, ip, vport = self._streaming, self._client_ip, self._video_port
                     fps, size, gen = self._fps, self._video_size, self._video_generation
-                    flush = {p: u for p, u in self._flush_ports.items() if u > self.clock()}
-                    self._flush_ports = flush
-                if ip is None or self._link_down() or not (streaming or flush):
+                if ip is None or self._link_down() or not streaming:
                     if enc is not None and not streaming:
                         enc.close()
                         enc, present, clean_frames = None, False, 0
@@ -882,14 +867,6 @@ class MockTello:
                                       threads=self.config.encoder_threads)
                     generation, present, clean_frames = gen, False, 0
                     next_t = self.clock()
-                if not streaming:  # only unblocking stuck readers
-                    rgb = last_rgb if last_rgb is not None else self._frame(size)
-                    enc.request_keyframe()
-                    au = enc.encode(rgb)
-                    for p in flush:
-                        self._send_video(au, (ip, p), count=False)
-                    self._stop.wait(1.0 / fps)
-                    continue
                 frozen = self.faults.video_freeze(self._since(self._t_streamon))
                 if frozen == "stall":
                     self.stats.video_frozen_frames += 1
@@ -912,8 +889,6 @@ class MockTello:
                         present = True
                         self._burst(enc, rgb, (ip, vport))
                         next_t = self.clock()
-                    for p in flush:
-                        self._send_video(au, (ip, p), count=False)
                 next_t += 1.0 / fps
                 delay = next_t - self.clock()
                 if delay < -1.0 / fps:  # fell behind: skip rather than catch up
@@ -952,38 +927,32 @@ class MockTello:
                 return
             self._send_video(enc.encode(rgb), dest)
 
-    def _send_video(self, au: bytes, dest: tuple[str, int], count: bool = True) -> bool:
+    def _send_video(self, au: bytes, dest: tuple[str, int]) -> bool:
         """Send one access unit; False if the destination port refused (nobody listening)."""
         v = self._vsock
         if v is None:
             return False
+        if self._vdest != dest:  # connected, so that a closed port shows as ECONNREFUSED
+            try:
+                v.connect(dest)
+                self._vdest = dest
+            except OSError:
+                return False
         ok = True
-        if count:
-            if self._vdest != dest:
-                try:
-                    v.connect(dest)
-                    self._vdest = dest
-                except OSError:
-                    return False
-            send = v.send
-        else:
-            def send(d, _v=v, _dest=dest):
-                return _v.sendto(d, _dest)
         for d in packetise(au):
-            if count and self.faults.drop_video_datagram():
+            if self.faults.drop_video_datagram():
                 self.stats.video_datagrams_dropped += 1
                 continue
             try:
-                send(d)
+                v.send(d)
             except ConnectionRefusedError:
                 ok = False
             except OSError as e:
                 if e.errno == errno.ENOBUFS:
                     time.sleep(0.001)
                 ok = False
-            if count:
-                self.stats.video_datagrams += 1
-                self.stats.video_bytes += len(d)
+            self.stats.video_datagrams += 1
+            self.stats.video_bytes += len(d)
         return ok
 
 

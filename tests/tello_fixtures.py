@@ -19,7 +19,7 @@ their own pytest process):
     def test_two(tello_rigs):               # a factory: tello_rigs(host="127.0.0.3", ...)
 
 Teardown copes with djitellopy's quirks (REFERENCE.md §3): a frame reader
-whose stream has stopped blocks forever holding its port, so the mock sends
+whose stream has stopped blocks forever holding its port, so teardown sends
 it a few key frames until it sees its stop flag; ``end()`` would land
 (seconds) and ``Tello.__del__`` calls ``end()`` again later and deletes the
 module-wide entry of whatever newer Tello uses the same host, so ended
@@ -34,6 +34,7 @@ import time
 from dataclasses import dataclass, field, replace
 from typing import Any, Callable
 
+import numpy as np
 import pytest
 
 MOCK_HOST = "127.0.0.2"  # the fixture's default; 127.0.0.2-127.0.0.9 are the mocks' addresses
@@ -130,18 +131,40 @@ def _reader_threads() -> list[tuple[threading.Thread, Any]]:
     return out
 
 
-def _release_readers(mock: Any, timeout: float = 4.0) -> None:
-    """Stop every live djitellopy frame reader, feeding it frames until it notices."""
+def release_frame_readers(timeout: float = 4.0, client_ip: str = "127.0.0.1") -> None:
+    """Stop every live djitellopy frame reader in this process, feeding it key frames until it notices.
+
+    djitellopy's reader checks its stop flag only after it decodes a frame,
+    so a reader whose stream has stopped would block forever holding its
+    port (11111). Whatever sent the stream, a few small IDR frames sent here
+    to the reader's port let it close.
+    """
+    from sim.video import H264Encoder, packetise
+
     readers = _reader_threads()
     if not readers:
         return
+    ports = set()
     for _, reader in readers:
         reader.stopped = True
-        port = int(str(reader.address).rsplit(":", 1)[-1])
-        mock.flush_video_reader(port, seconds=timeout)
+        ports.add(int(str(reader.address).rsplit(":", 1)[-1]))
+    enc = H264Encoder(160, 120, fps=30, gop=1)
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    frame = np.zeros((120, 160, 3), np.uint8)
     deadline = time.monotonic() + timeout
-    for t, _ in readers:
-        t.join(max(0.0, deadline - time.monotonic()))
+    try:
+        while any(t.is_alive() for t, _ in readers) and time.monotonic() < deadline:
+            au = enc.encode(frame)
+            for port in ports:
+                for d in packetise(au):
+                    try:
+                        sock.sendto(d, (client_ip, port))
+                    except OSError:
+                        pass
+            time.sleep(0.03)
+    finally:
+        sock.close()
+        enc.close()
     stuck = [t.name for t, _ in readers if t.is_alive()]
     if stuck:
         raise RuntimeError(f"djitellopy frame reader(s) did not stop: {stuck}")
@@ -151,7 +174,7 @@ def stop_rig(rig: TelloRig) -> None:
     """End the djitellopy objects, then the mock and the twin; no thread or socket left behind."""
     errors: list[BaseException] = []
     try:
-        _release_readers(rig.mock)
+        release_frame_readers()
     except BaseException as e:  # keep tearing down
         errors.append(e)
     for tello in [rig.tello, *rig.extra_tellos]:

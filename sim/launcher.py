@@ -1,0 +1,181 @@
+"""`tello-npe twin`: the PyBullet twin of an arena with a mock Tello (and a simulated Motive).
+
+    tello-npe twin --arena lab [--tello 127.0.0.2:9889] [--faults PROFILE] [--motive]
+
+runs until Ctrl-C (or ``--duration``) and prints how to point djitellopy at
+the mock. A user's own djitellopy script then flies the twin unchanged, apart
+from the two lines that say where the drone is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import signal
+import sys
+import threading
+import time
+
+from sim.mock_tello import DEFAULT_HOST, DEFAULT_PORT
+
+
+def _address(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    if not host:
+        host, port = text, str(DEFAULT_PORT)
+    try:
+        p = int(port)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--tello {text!r}: the port must be a number") from None
+    if not host.startswith("127."):
+        raise argparse.ArgumentTypeError(f"--tello {text!r}: the mock listens on loopback (127.x.x.x) only")
+    if p in (8889, 8890, 11111):
+        raise argparse.ArgumentTypeError(
+            f"--tello {text!r}: port {p} is one djitellopy binds on all interfaces; use another (9889)")
+    return host, p
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"size {text!r}: expected WIDTHxHEIGHT, e.g. 320x240") from None
+    if w <= 0 or h <= 0 or w % 2 or h % 2:
+        raise argparse.ArgumentTypeError(f"size {text!r}: width and height must be positive and even")
+    return w, h
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--arena", default="lab", help="arena name (simple, complex, lab) or a .toml path")
+    parser.add_argument("--seed", type=int, default=0, help="seed for the layout and the faults")
+    parser.add_argument("--goal", default=None, help="goal name (default: the arena's first)")
+    parser.add_argument("--tello", type=_address, default=(DEFAULT_HOST, DEFAULT_PORT), metavar="HOST:PORT",
+                        help=f"where the mock Tello listens (default {DEFAULT_HOST}:{DEFAULT_PORT})")
+    parser.add_argument("--faults", default=None, metavar="PROFILE",
+                        help="fault profile: a built-in name (none, lossy, laggy, video-freeze, low-battery, "
+                             "link-loss, refuse-takeoff) or a .toml/.json file")
+    parser.add_argument("--video-size", type=_size, default=(960, 720), metavar="WxH", help="video sent")
+    parser.add_argument("--render-size", type=_size, default=(320, 240), metavar="WxH",
+                        help="size the twin renders at, scaled up to --video-size")
+    parser.add_argument("--fps", type=int, default=30, help="video frame rate")
+    parser.add_argument("--auto-land", type=float, default=15.0, metavar="S",
+                        help="land after this long without a command (0: never)")
+    parser.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S seconds (0: Ctrl-C)")
+    parser.add_argument("--verbose", "-v", action="store_true", help="log every mock event")
+    # --- simulated Motive (sim/motive.py) -------------------------------------------------
+    try:
+        from sim.motive import add_motive_arguments
+    except ImportError:  # pragma: no cover - the Motive is optional
+        parser.add_argument("--motive", action="store_true", help="(sim/motive.py not available)")
+    else:
+        add_motive_arguments(parser)
+
+
+def usage_text(host: str, port: int) -> str:
+    return (
+        f"Point djitellopy at it (djitellopy always sends to port 8889, so set the address after construction):\n"
+        f"    from djitellopy import Tello\n"
+        f"    tello = Tello(host=\"{host}\", retry_count=1)\n"
+        f"    tello.address = (\"{host}\", {port})\n"
+        f"    tello.connect()\n"
+        f"Give the host as the exact IP \"{host}\" (djitellopy keeps only replies from that string). "
+        f"One djitellopy process per host at a time: it binds UDP 8889, 8890 and 11111 on all interfaces.")
+
+
+def run(args: argparse.Namespace) -> int:
+    from sim.faults import FaultProfileError, load_profile
+    from sim.mock_tello import MockConfig, MockTello
+    from sim.twin import Twin
+    from tello_npe.arena import ArenaError, load_arena
+
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
+                        format="%(asctime)s %(name)s: %(message)s")
+    logging.getLogger("sim.mock_tello").setLevel(logging.INFO)  # events (takeoff, auto-land, ...) are useful
+    try:
+        arena = load_arena(args.arena)
+        profile = load_profile(args.faults, seed=args.seed if args.faults else None)
+    except (ArenaError, FaultProfileError, OSError) as e:
+        print(f"tello-npe twin: {e}", file=sys.stderr)
+        return 2
+    host, port = args.tello
+    twin = Twin(arena, seed=args.seed)
+    if args.goal:
+        twin.reset(goal=args.goal)
+    lock = threading.RLock()
+    config = MockConfig(host=host, port=port, video_size=tuple(args.video_size), render_size=tuple(args.render_size),
+                        fps=args.fps, auto_land_s=args.auto_land)
+    mock = MockTello(twin, config, faults=profile.tello, lock=lock)
+    stoppers = []
+    try:
+        try:
+            mock.start()
+        except OSError as e:
+            print(f"tello-npe twin: {e}", file=sys.stderr)
+            return 1
+        stoppers.append(mock.close)
+
+        # --- simulated Motive: started here when --motive is given (sim/motive.py) ---------
+        motive = None
+        if getattr(args, "motive", False):
+            try:
+                from sim.motive import motive_from_args
+            except ImportError:
+                print("tello-npe twin: --motive needs sim/motive.py", file=sys.stderr)
+                return 2
+
+            def poses():
+                with lock:  # the twin is stepped by the mock's thread
+                    return twin.rigid_body_poses()
+
+            try:
+                motive = motive_from_args(args, poses, fault_section=profile.motive)
+            except ValueError as e:
+                print(f"tello-npe twin: {e}", file=sys.stderr)
+                return 2
+            motive.start()
+            stoppers.append(motive.stop)
+
+        print(f"Twin of {arena.name!r} (seed {args.seed}); mock Tello on {host}:{port}; "
+              f"video {config.video_size[0]}x{config.video_size[1]} at {config.fps} fps, rendered at "
+              f"{config.render_size[0]}x{config.render_size[1]}; faults: {profile.name}"
+              + (f" ({profile.description})" if profile.description else "") + ".")
+        if motive is not None:
+            ca = motive.command_address
+            print(f"Simulated Motive: NatNet command port {ca[0]}:{ca[1]}, {motive.rate_hz:g} Hz, "
+                  f"bitstream {'.'.join(map(str, motive.version[:2]))}, {motive.up_axis}-up.")
+        print(usage_text(host, port))
+        print("Ctrl-C stops." if not args.duration else f"Stopping after {args.duration:g} s.", flush=True)
+
+        done = threading.Event()
+        previous = signal.signal(signal.SIGTERM, lambda *_: done.set())
+        try:
+            deadline = time.monotonic() + args.duration if args.duration > 0 else None
+            while not done.is_set():
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+                done.wait(0.2)
+        except KeyboardInterrupt:
+            pass
+        finally:
+            signal.signal(signal.SIGTERM, previous)
+        s = mock.stats
+        print(f"Stopped: {s.commands} commands ({s.rc} rc), {s.state_sent} state packets, "
+              f"{s.video_frames} video frames.")
+        return 0
+    finally:
+        for stop in reversed(stoppers):
+            try:
+                stop()
+            except Exception as e:  # report, keep closing
+                print(f"tello-npe twin: while stopping: {e}", file=sys.stderr)
+        twin.close()
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sim.launcher", description=__doc__.splitlines()[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,68 @@
+"""`tello-npe twin` in its own process, flown by a plain djitellopy script (the issue's "done when")."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import pytest
+
+import tello_fixtures
+
+pytestmark = pytest.mark.tello
+
+HOST = "127.0.0.4"
+
+
+def test_plain_djitellopy_script_flies_the_twin_through_the_launcher():
+    from djitellopy import Tello
+
+    tello_fixtures._wait_for_djitellopy_ports()
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "sim.launcher", "--arena", "lab", "--tello", f"{HOST}:9889",
+                             "--duration", "60"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=env)
+    lines = []
+    try:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 20:
+            line = proc.stdout.readline()
+            if not line:
+                break
+            lines.append(line)
+            if line.startswith("Stopping after"):
+                break
+        text = "".join(lines)
+        assert f'tello.address = ("{HOST}", 9889)' in text, text
+
+        # --- the plain script: nothing in it knows about the twin -----------------------
+        tello = Tello(host=HOST, retry_count=1)
+        tello.address = (HOST, 9889)
+        tello_fixtures._ended.append(tello)  # see tello_fixtures: keep it from a late __del__
+        tello.connect()
+        tello.streamon()
+        reader = tello.get_frame_read()
+        tello.takeoff()
+        height = tello.get_height()
+        tello.send_rc_control(0, 20, 0, 0)
+        time.sleep(1.0)
+        tello.send_rc_control(0, 0, 0, 0)
+        frame = reader.frame
+        speed = tello.get_speed_x()
+        tello.land()
+        tello.end()
+        # -------------------------------------------------------------------------------
+        tello_fixtures.release_frame_readers()
+        assert frame.shape == (720, 960, 3)
+        assert 85 <= height <= 125 and speed >= 3
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=15)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0, out
+    assert "Stopped:" in out and "(2 rc)" in out, out
