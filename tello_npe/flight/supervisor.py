@@ -314,6 +314,7 @@ class Inputs:
     signals: Sequence[str] = ()  # names of the interrupts received so far (SIGINT, SIGTERM)
     fault: str | None = None  # an exception in the loop, as text
     model_error: str | None = None  # the policy could not be loaded or checked
+    preflight_errors: Sequence[str] = ()  # other reasons found by the loop not to take off (drone not answering)
     takeoff_result: str | None = None  # None: pending; "ok"; anything else: the error
     landed: bool = False  # the land command was confirmed
 
@@ -443,6 +444,7 @@ class Supervisor:
         c, final, waiting = self.config, [], []
         if x.model_error:
             final.append(f"model invalid: {x.model_error}")
+        final.extend(x.preflight_errors)
         if x.battery is None or x.state_age is None or x.state_age > c.state_land_age:
             waiting.append(f"no Tello state (last {_age(x.state_age)})")
         elif x.battery < c.min_battery_takeoff:
@@ -480,7 +482,7 @@ class Supervisor:
             self._go(State.LANDED, f"preflight refused: {'; '.join(reasons)}")
             return _NONE, reasons
         if waiting:
-            self.reason = "waiting for " + "; ".join(waiting)
+            self.reason = "waiting: " + "; ".join(waiting)
             return _NONE, waiting
         self._takeoff_time = x.now
         if self.dry_run:

@@ -1,0 +1,709 @@
+"""`tello-npe fly`: fly the Tello to a goal with the exported policy, safely, and record it all.
+
+    tello-npe fly --goal box --arena lab --model models/NAME.onnx            # the real drone
+    tello-npe fly --sim --goal box --arena lab --model models/NAME.onnx      # the twin, same code path
+
+The loop is driven by arriving camera frames (or, with `--rate`, by a
+configured rate over the newest frame), never by a fixed sleep per step; a
+short watchdog wakes it when nothing arrives, so the supervisor still
+decides when the video stalls. Each frame goes through the training
+observation code (`tello_npe.observation`), the policy runtime, the action
+mapping (`tello_npe.actions`), small P controllers holding altitude and
+heading from mocap, and then the safety supervisor, which decides every
+command that is sent (`tello_npe.flight.supervisor`). Everything goes to an
+MCAP log in `flights/` (`tello_npe.flight.log`).
+
+Altitude and heading hold (documented gains, settable in the `[flight]`
+table of `--config`):
+
+    vz       = clip(kp_altitude * (altitude - z), ±max_vertical_speed)       kp_altitude = 1.0 /s
+    yaw_rate = clip(kp_heading * wrap(heading - yaw), ±max_yaw_rate)         kp_heading  = 1.0 /s
+
+With the Tello's ~0.25 s velocity lag these are well damped (time constant
+~1 s, no overshoot). The heading held is the yaw at the end of the takeoff
+unless `heading_deg` is set.
+
+Every way out lands: the supervisor lands on a first SIGINT/SIGTERM or on
+any exception in the loop, a second interrupt sends `emergency` (motors off)
+at once, and the log is closed with its summary on the way out. `--dry-run`
+runs everything except takeoff (and sends no rc), to check a setup with the
+drone on the ground.
+
+`--sim` starts the twin, the mock Tello, the simulated Motive and the mocap
+bridge in a child process (`tello_npe.flight.simstack`), then flies exactly
+this code: djitellopy over UDP, NatNet over UDP, poses over Zenoh. Nothing
+here imports torch, PyBullet or `sim`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import signal
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tello_npe.flight.supervisor import (Action, Decision, Geofence, Inputs, State, Supervisor, SupervisorConfig,
+                                         SupervisorConfigError)
+
+try:  # Python 3.11+
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - 3.10
+    import tomli as tomllib
+
+EXIT_SUCCESS, EXIT_ABORTED, EXIT_REFUSED, EXIT_USAGE = 0, 1, 3, 2
+
+
+@dataclass(frozen=True)
+class FlightSettings:
+    """How the loop runs (TOML table `[flight]` of `--config`). SI units; angles as `*_deg` in TOML."""
+
+    rate_hz: float = 0.0
+    """Decide at this rate over the newest frame (0: at every new video frame, the video rate)."""
+    altitude: float = 1.0
+    """Altitude held (m), as in training."""
+    kp_altitude: float = 1.0
+    """Altitude P gain (1/s): vz = kp * (altitude - z)."""
+    kp_heading: float = 1.0
+    """Heading P gain (1/s): yaw_rate = kp * wrap(heading - yaw)."""
+    heading: float | None = None
+    """Heading held (rad; TOML `heading_deg`); default: the yaw when the takeoff completes."""
+    watchdog: float = 0.05
+    """The loop wakes at least this often (s) when no frame arrives, so that stalls are noticed."""
+    status_interval: float = 0.25
+    """Seconds between status-line updates."""
+    log_dir: str = "flights"
+    """Where flight logs go."""
+    camera_log_width: int = 480
+    """Camera frames are logged scaled down to this width (0: full size)."""
+    jpeg_quality: int = 80
+    """JPEG quality of logged camera frames."""
+    log_flush_interval: float = 0.5
+    """The log closes a chunk at least this often (s): a killed flight loses at most this much."""
+
+    @classmethod
+    def from_dict(cls, data: dict, source: str) -> "FlightSettings":
+        known = {f.name for f in fields(cls)}
+        values: dict[str, Any] = {}
+        for key, value in data.items():
+            name = key[:-4] if key.endswith("_deg") else key
+            if name not in known or (name == "heading" and not key.endswith("_deg")):
+                raise SupervisorConfigError(f"{source}: [flight] unknown key '{key}'")
+            if name == "log_dir":
+                if not isinstance(value, str):
+                    raise SupervisorConfigError(f"{source}: [flight] key 'log_dir' must be a string")
+                values[name] = value
+                continue
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise SupervisorConfigError(f"{source}: [flight] key '{key}' must be a number, got {value!r}")
+            values[name] = math.radians(value) if key.endswith("_deg") else value
+        return cls(**values)
+
+
+def load_config(path: str | None) -> tuple[SupervisorConfig, FlightSettings]:
+    if path is None:
+        return SupervisorConfig(), FlightSettings()
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise SupervisorConfigError(f"{p}: file not found") from None
+    except tomllib.TOMLDecodeError as e:
+        raise SupervisorConfigError(f"{p}: not valid TOML: {e}") from None
+    unknown = set(data) - {"supervisor", "flight"}
+    if unknown:
+        raise SupervisorConfigError(f"{p}: unknown table(s) {sorted(unknown)} (known: [supervisor], [flight])")
+    sup = SupervisorConfig.from_dict(data.get("supervisor", {}), str(p))
+    flight = FlightSettings.from_dict(data.get("flight", {}), str(p))
+    return sup, flight
+
+
+# -- goals ------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class GoalSpec:
+    """Where to fly: a tracked rigid body (live pose) or fixed coordinates."""
+
+    text: str
+    body: str | None = None  # live rigid body name
+    position: tuple[float, float, float] | None = None  # fixed
+    radius: float | None = None  # None: the supervisor's goal_radius
+
+
+def parse_goal(text: str, arena) -> GoalSpec:
+    """`box` (or `mocap:NAME`): the live pose of that rigid body; `X,Y[,Z]`: coordinates; NAME: the arena's goal."""
+    text = text.strip()
+    if "," in text:
+        try:
+            values = [float(v) for v in text.split(",")]
+        except ValueError:
+            raise ValueError(f"--goal {text!r}: coordinates must be numbers, X,Y[,Z]") from None
+        if len(values) not in (2, 3) or not all(math.isfinite(v) for v in values):
+            raise ValueError(f"--goal {text!r}: expected X,Y or X,Y,Z")
+        if len(values) == 2:
+            values.append(0.0)
+        return GoalSpec(text, position=tuple(values))
+    if text.startswith("mocap:") or text == "box":
+        body = text.split(":", 1)[-1]
+        if not body:
+            raise ValueError(f"--goal {text!r}: no rigid body name")
+        g = arena.goals.get(body)
+        return GoalSpec(text, body=body, radius=None if g is None else g.radius)
+    g = arena.goals.get(text)
+    if g is None:
+        raise ValueError(f"--goal {text!r}: not a rigid body (box, mocap:NAME), coordinates (X,Y[,Z]) nor a goal "
+                         f"of arena {arena.name} (goals: {', '.join(sorted(arena.goals))})")
+    return GoalSpec(text, position=tuple(float(v) for v in g.position), radius=g.radius)
+
+
+# -- the loop ---------------------------------------------------------------------------------------
+
+
+class FrameSlot:
+    """The newest camera frame, handed from djitellopy's decoder thread to the loop."""
+
+    def __init__(self, wake: threading.Event):
+        self._lock = threading.Lock()
+        self._wake = wake
+        self._frame: np.ndarray | None = None
+        self._t: float | None = None
+        self.count = 0
+        self.last_arrival: float | None = None  # perf_counter
+
+    def put(self, rgb: np.ndarray, t: float) -> None:
+        with self._lock:
+            self._frame, self._t = rgb, t
+            self.count += 1
+            self.last_arrival = t
+        self._wake.set()
+
+    def take(self) -> tuple[np.ndarray | None, float | None]:
+        with self._lock:
+            frame, t, self._frame = self._frame, self._t, None
+        return frame, t
+
+
+def _wrap(a: float) -> float:
+    return (a + math.pi) % (2 * math.pi) - math.pi
+
+
+def _clip(v: float, limit: float) -> float:
+    return max(-limit, min(limit, v))
+
+
+class Flight:
+    """One flight: the loop, its inputs and outputs. `run()` returns the exit status."""
+
+    def __init__(self, *, arena, goal: GoalSpec, link, poses, policy, model_error: str | None,
+                 supervisor_config: SupervisorConfig, settings: FlightSettings, drone: str, dry_run: bool,
+                 log_path: Path, metadata: dict, obstacles, body_radius: float, wake: threading.Event,
+                 frames: FrameSlot, preflight_errors: tuple[str, ...] = (), quiet: bool = False,
+                 stream=sys.stderr):
+        from tello_npe.actions import RcScale
+
+        self.arena, self.goal_spec, self.link, self.poses, self.policy = arena, goal, link, poses, policy
+        self.model_error, self.cfg, self.settings, self.drone = model_error, supervisor_config, settings, drone
+        self.dry_run, self.obstacles, self.body_radius = dry_run, list(obstacles), body_radius
+        self.wake, self.frames = wake, frames
+        self.preflight_errors = tuple(preflight_errors)
+        self.quiet, self.stream = quiet, stream
+        self.rc_scale = RcScale()
+        fence = Geofence.from_bounds(arena.bounds_min, arena.bounds_max, supervisor_config.geofence_margin)
+        self.supervisor = Supervisor(supervisor_config, fence, dry_run=dry_run)
+        self.signals: list[str] = []
+        self.fault: str | None = None
+        self.latencies_ms: list[float] = []
+        self.inference_ms: list[float] = []
+        self.decisions = 0
+        self.log_path = log_path
+        self._mono0, self._wall0 = time.perf_counter(), time.time_ns()
+        from tello_npe.flight.log import FlightLogWriter
+        from tello_npe.flight.summary import PathMeter
+
+        self.log = FlightLogWriter(log_path, metadata=metadata, flush_interval=settings.log_flush_interval,
+                                   camera_width=settings.camera_log_width or None,
+                                   jpeg_quality=settings.jpeg_quality)
+        self.path = PathMeter()
+        self.min_clearance = math.inf
+        self._stack = None
+        self._stack_stamps: list[tuple[float, int]] = []
+        if policy is not None:
+            from tello_npe.observation import TimedFrameStack
+
+            self._interval = float(policy.card.get("step_seconds", 0.3))
+            self._stack = TimedFrameStack(policy.frame_stack, policy.image_size, self._interval)
+            self._scale = float(policy.goal_features.get("distance_scale", 10.0))
+        self._last_decision_t = -math.inf
+        self._heading = settings.heading
+        self._goal_last: tuple[float, float, float] | None = goal.position
+        self._last_pose_frame: dict[str, int] = {}
+        self._last_status = 0.0
+        self._last_action = None
+        self._last_decision: Decision | None = None
+        self._loop_times: list[float] = []
+        self._battery: float | None = None
+        self._emergency_sent = 0
+
+    # -- helpers -------------------------------------------------------------------------------------
+
+    def ns(self, t: float) -> int:
+        """perf_counter seconds -> wall-clock ns for the log."""
+        return self._wall0 + int((t - self._mono0) * 1e9)
+
+    def on_signal(self, signum, _frame) -> None:
+        name = signal.Signals(signum).name
+        self.signals.append(name)
+        if len(self.signals) >= 2 and not self.dry_run:
+            try:  # at once, from the handler: do not wait for the loop
+                self.link.emergency()
+                self._emergency_sent += 1
+            except Exception:
+                pass
+        self.wake.set()
+
+    def _pose(self, name: str):
+        pose, age = self.poses.latest_with_age(name)
+        if pose is not None and not pose.tracking_valid:
+            return None, None  # Motive repeats the last pose when tracking is lost: not a fresh pose
+        return pose, age
+
+    # -- one tick ------------------------------------------------------------------------------------
+
+    def tick(self) -> Decision:
+        from tello_npe.geometry import goal_vector, yaw_from_quaternion
+
+        now = time.perf_counter()
+        frame, t_frame = self.frames.take()
+        pose, pose_age = self._pose(self.drone)
+        position = yaw = None
+        if pose is not None:
+            position = tuple(float(v) for v in pose.position)
+            yaw = yaw_from_quaternion(*pose.orientation)
+        if self.goal_spec.body is not None:
+            gpose, _ = self._pose(self.goal_spec.body)
+            if gpose is not None:
+                self._goal_last = tuple(float(v) for v in gpose.position)
+        goal = self._goal_last
+        state, state_age, state_new = self.link.poll_state(now)
+        if state and "bat" in state:
+            self._battery = float(state["bat"])
+        video_age = None if self.frames.last_arrival is None else now - self.frames.last_arrival
+
+        # the policy, on a new frame
+        velocity = None
+        record = None
+        chw = None
+        if frame is not None and self._stack is not None:
+            from tello_npe.observation import preprocess_frame
+
+            chw = preprocess_frame(frame, self.policy.image_size)
+            self._stack.push(t_frame, chw.transpose(1, 2, 0))
+            self._stack_stamps.append((t_frame, self.ns(t_frame)))
+            del self._stack_stamps[: max(0, len(self._stack_stamps) - self._stack._history.maxlen)]
+        due = frame is not None and (self.settings.rate_hz <= 0 or now - self._last_decision_t >=
+                                     1.0 / self.settings.rate_hz - 1e-4)
+        if self.settings.rate_hz > 0 and not due and self.frames.last_arrival is not None and self._stack is not None \
+                and len(self._stack) and now - self._last_decision_t >= 1.0 / self.settings.rate_hz:
+            due, t_frame = True, self._stack_stamps[-1][0]
+        airborne = self.supervisor.state in (State.FLYING, State.HOLDING)
+        if due and airborne and self.policy is not None and position is not None and goal is not None:
+            self._last_decision_t = now
+            velocity, record = self._decide(t_frame, position, yaw, goal, goal_vector)
+
+        decision = self.supervisor.step(Inputs(
+            now=now, position=position, yaw=yaw, pose_age=pose_age, video_age=video_age, state_age=state_age,
+            battery=self._battery, goal=goal, goal_radius=self.goal_spec.radius, velocity=velocity,
+            signals=tuple(self.signals), fault=self.fault, model_error=self.model_error,
+            preflight_errors=self.preflight_errors, takeoff_result=self.link.takeoff_result,
+            landed=self.link.land_confirmed))
+        rc = self._execute(decision, state_age)
+        t_sent = time.perf_counter()
+        latency = None
+        if velocity is not None and rc is not None and t_frame is not None:
+            latency = (t_sent - t_frame) * 1e3
+            self.latencies_ms.append(latency)
+
+        # everything below is bookkeeping, after the command went out
+        if decision.state is State.FLYING and self._heading is None and yaw is not None:
+            self._heading = yaw
+        if frame is not None:
+            self.log.camera(self.ns(t_frame), frame)
+            if chw is not None:
+                self.log.observation(self.ns(t_frame), chw)
+        if pose is not None and self._last_pose_frame.get(self.drone) != pose.frame_number:
+            self._last_pose_frame[self.drone] = pose.frame_number
+            self.log.pose(self.ns(now), self.drone, pose.position, pose.orientation)
+            if self.supervisor.state in (State.TAKING_OFF, State.FLYING, State.HOLDING, State.LANDING):
+                self.path.add(position)
+                if self.obstacles:
+                    from tello_npe.geometry import clearance
+
+                    self.min_clearance = min(self.min_clearance,
+                                             clearance(position, self.obstacles, self.body_radius))
+        if self.goal_spec.body is not None:
+            gpose, _ = self._pose(self.goal_spec.body)
+            if gpose is not None and self._last_pose_frame.get(self.goal_spec.body) != gpose.frame_number:
+                self._last_pose_frame[self.goal_spec.body] = gpose.frame_number
+                self.log.pose(self.ns(now), self.goal_spec.body, gpose.position, gpose.orientation)
+        if state_new:
+            self.log.tello_state(self.ns(now), state)
+        if record is not None:
+            self.decisions += 1
+            self.log.policy(self.ns(now), record)
+        if rc is not None:
+            kind, values = rc
+            self.log.rc(self.ns(t_sent), {"kind": kind, "rc": list(values), "latency_ms": latency,
+                                         "velocity": list(decision.command.velocity),
+                                         "clamped": decision.command.clamped})
+        if decision.changed or decision.events:
+            self.log.supervisor(self.ns(now), {
+                "state": decision.state.value, "reason": decision.reason,
+                "outcome": "" if decision.outcome is None else str(decision.outcome),
+                "events": list(decision.events), "time_s": round(now - self._mono0, 4)})
+            if decision.changed:
+                level = "WARNING" if decision.state in (State.HOLDING, State.LANDING) else "INFO"
+                if decision.state is State.EMERGENCY:
+                    level = "ERROR"
+                self.log.event(self.ns(now), f"{decision.state.value}: {decision.reason}", level)
+        self._last_decision = decision
+        self._loop_times.append(now)
+        self._status(now, decision, goal, position, pose_age, record)
+        return decision
+
+    def _decide(self, t_frame, position, yaw, goal, goal_vector):
+        from tello_npe.actions import action_to_velocity
+        from tello_npe.observation import goal_features
+
+        distance, bearing = goal_vector(position[:2], yaw, goal[:2])
+        image = self._stack.stacked(t_frame)
+        stamps = _stack_stamps(self._stack_stamps, t_frame, self._stack.depth, self._interval)
+        gf = goal_features(distance, bearing, self._scale)
+        t0 = time.perf_counter()
+        act = self.policy.act(image, gf)
+        inference = (time.perf_counter() - t0) * 1e3
+        self.inference_ms.append(inference)
+        finite = bool(np.all(np.isfinite(act.q_forward)) and np.all(np.isfinite(act.q_lateral)))
+        if finite:
+            vx, vy = action_to_velocity(act.forward, act.lateral, self.policy.max_speed)
+        else:
+            vx = vy = math.nan
+        s = self.settings
+        vz = _clip(s.kp_altitude * (s.altitude - position[2]), self.cfg.max_vertical_speed)
+        heading = yaw if self._heading is None else self._heading
+        wz = _clip(s.kp_heading * _wrap(heading - yaw), self.cfg.max_yaw_rate)
+        velocity = (vx, vy, vz, wz)
+        self._last_action = (act.forward, act.lateral)
+        record = {"frame_ns": self.ns(t_frame), "stack_ns": stamps, "distance": distance, "bearing": bearing,
+                  "goal_features": gf, "q_forward": act.q_forward, "q_lateral": act.q_lateral,
+                  "action": [act.forward, act.lateral], "velocity": list(velocity), "finite": finite,
+                  "inference_ms": inference}
+        return velocity, record
+
+    def _execute(self, d: Decision, state_age) -> tuple[str, tuple] | None:
+        """Send what the supervisor decided; returns what was sent (for the log)."""
+        from tello_npe.actions import velocity_to_rc
+
+        a = d.command.action
+        if a is Action.NONE:
+            return None
+        if a is Action.EMERGENCY:
+            if not self.dry_run:
+                self.link.emergency()
+                self._emergency_sent += 1
+            return ("emergency", ())
+        if self.dry_run:
+            return None  # everything but moving the drone
+        if a is Action.RC:
+            values = velocity_to_rc(*d.command.velocity, self.rc_scale)
+            self.link.send_rc(*values)
+            return ("rc", values)
+        if a is Action.HOVER:
+            self.link.send_rc(0, 0, 0, 0)
+            return ("hover", (0, 0, 0, 0))
+        if a is Action.TAKEOFF:
+            self.link.request_takeoff()
+            return ("takeoff", ())
+        if a is Action.LAND:
+            fresh = state_age is not None and state_age <= self.cfg.state_land_age
+            self.link.request_land(fresh)
+            return ("land", ())
+        return None
+
+    def _status(self, now, d: Decision, goal, position, pose_age, record) -> None:
+        if self.quiet or now - self._last_status < self.settings.status_interval:
+            return
+        self._last_status = now
+        recent = [t for t in self._loop_times[-200:] if now - t <= 1.0]
+        self._loop_times = self._loop_times[-200:]
+        dist = "-" if goal is None or position is None else f"{math.hypot(goal[0] - position[0], goal[1] - position[1]):.2f}m"
+        lat = f"{self.latencies_ms[-1]:.1f}ms" if self.latencies_ms else "-"
+        act = "-" if self._last_action is None else f"{self._last_action[0]},{self._last_action[1]}"
+        bat = "-" if self._battery is None else f"{self._battery:.0f}%"
+        page = "-" if pose_age is None else f"{pose_age * 1e3:.0f}ms"
+        line = (f"{d.state.value:<10} {d.reason[:48]:<48} dist {dist:>6} act {act} loop {len(recent):>3}Hz "
+                f"lat {lat:>6} bat {bat:>4} pose {page:>6}")
+        if self.stream.isatty():
+            self.stream.write("\r" + line[:160].ljust(160))
+        else:
+            self.stream.write(line + "\n")
+        self.stream.flush()
+
+    # -- the whole flight ----------------------------------------------------------------------------
+
+    def run(self) -> int:
+        old = {s: signal.signal(s, self.on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+        old_switch = sys.getswitchinterval()
+        sys.setswitchinterval(0.0005)  # the loop thread gets the GIL back quickly from log/decoder threads
+        errors_in_a_row = 0
+        try:
+            while not self.supervisor.done:
+                self.wake.wait(self.settings.watchdog)
+                self.wake.clear()
+                try:
+                    self.tick()
+                    errors_in_a_row = 0
+                except Exception as e:  # any exception: the supervisor lands
+                    errors_in_a_row += 1
+                    if self.fault is None:
+                        self.fault = f"{type(e).__name__}: {e}"
+                        self.log.event(self.ns(time.perf_counter()), f"exception: {self.fault}", "ERROR")
+                    if errors_in_a_row > 20:
+                        self._last_resort()
+                        break
+                    time.sleep(0.01)  # do not spin on a persistent error
+            if self.supervisor.state is State.EMERGENCY and not self.dry_run:
+                for _ in range(3):
+                    self.link.emergency()
+        finally:
+            sys.setswitchinterval(old_switch)
+            for s, h in old.items():
+                signal.signal(s, h)
+            if not self.supervisor.done and not self.dry_run:
+                self._last_resort()
+            summary = self.summary()
+            self.log.close(summary=summary.to_dict() | self._figures())
+            if not self.quiet and self.stream.isatty():
+                self.stream.write("\n")
+            print(summary.line(), flush=True)
+            if self.log.error is not None:
+                print(f"warning: the flight log had a write error: {self.log.error}", file=sys.stderr)
+        outcome = self.supervisor.outcome
+        if outcome is not None and outcome.success:
+            return EXIT_SUCCESS
+        if outcome is not None and outcome.kind == "refused":
+            return EXIT_REFUSED
+        if self.dry_run and outcome is not None and self.fault is None and any(
+                t.state is State.FLYING for t in self.supervisor.transitions):
+            return EXIT_SUCCESS  # a dry run that passed preflight and ran until stopped
+        return EXIT_ABORTED
+
+    def _last_resort(self) -> None:
+        """The loop itself failed: land by hand."""
+        for _ in range(3):
+            try:
+                self.link.tello.send_command_without_return("land")
+            except Exception:
+                pass
+            time.sleep(0.05)
+
+    def _figures(self) -> dict:
+        from tello_npe.flight.summary import percentile
+
+        lat = self.latencies_ms
+        return {"decisions": self.decisions, "latency_ms_p50": percentile(lat, 50) if lat else None,
+                "latency_ms_p99": percentile(lat, 99) if lat else None,
+                "inference_ms_p50": percentile(self.inference_ms, 50) if self.inference_ms else None,
+                "camera_frames": self.frames.count, "dropped_log_frames": self.log.dropped_frames,
+                "nonfinite_outputs": self.supervisor.nonfinite_count, "clamped_commands": self.supervisor.clamp_count,
+                "transitions": [[round(t.time - self._mono0, 3), t.state.value, t.reason]
+                                for t in self.supervisor.transitions]}
+
+    def summary(self):
+        from tello_npe.flight.summary import FlightSummary
+
+        sup = self.supervisor
+        start = next((t.time for t in sup.transitions if t.state in (State.TAKING_OFF, State.FLYING)), None)
+        end = next((t.time for t in sup.transitions if t.state in (State.LANDED, State.EMERGENCY)), None)
+        duration = 0.0 if start is None else (end if end is not None else time.perf_counter()) - start
+        outcome = str(sup.outcome) if sup.outcome is not None else "aborted: the loop ended early"
+        clearance = None if not self.obstacles or self.min_clearance == math.inf else self.min_clearance
+        return FlightSummary(outcome, duration, self.path.total, clearance, str(self.log_path))
+
+
+def _stack_stamps(history: list[tuple[float, int]], t: float, depth: int, interval: float) -> list[int]:
+    """The log stamps of the frames TimedFrameStack.stacked(t) picks (newest at or before each target)."""
+    out = []
+    for k in range(depth - 1, -1, -1):
+        target = t - k * interval
+        chosen = history[0][1]
+        for stamp, ns in reversed(history):
+            if stamp <= target + 1e-9:
+                chosen = ns
+                break
+        out.append(chosen)
+    return out
+
+
+# -- CLI --------------------------------------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--goal", default="box",
+                        help="box (the live pose of rigid body 'box'), mocap:NAME (another rigid body), X,Y[,Z] "
+                             "(world coordinates, m) or NAME (a goal of the arena file); default box")
+    parser.add_argument("--arena", default="lab", help="lab | simple | complex | FILE.toml: geofence and obstacles")
+    parser.add_argument("--tello", default="192.168.10.1:8889", metavar="HOST[:PORT]",
+                        help="the Tello's address (default its own 192.168.10.1:8889)")
+    parser.add_argument("--zenoh", default=None, metavar="CONFIG",
+                        help="Zenoh config for the mocap poses: loopback (default), production-client, or a file")
+    parser.add_argument("--model", default=None, help="exported policy (models/NAME.onnx, card beside it)")
+    parser.add_argument("--drone", default="tello1", help="the drone's rigid-body name in Motive (default tello1)")
+    parser.add_argument("--config", default=None, metavar="TOML",
+                        help="settings file with [supervisor] thresholds and [flight] loop settings")
+    parser.add_argument("--rate", type=float, default=None, metavar="HZ",
+                        help="decide at this rate (default: at every video frame)")
+    parser.add_argument("--dry-run", action="store_true", help="run everything except takeoff (drone on the ground)")
+    parser.add_argument("--sim", action="store_true",
+                        help="fly the PyBullet twin through a mock Tello, simulated Motive and the bridge")
+    parser.add_argument("--faults", default=None, metavar="PROFILE",
+                        help="--sim only: fault profile (built-in name or TOML file, see sim/faults.py)")
+    parser.add_argument("--seed", type=int, default=0, help="--sim only: seed of the layout and faults")
+    parser.add_argument("--log", default=None, metavar="FILE.mcap", help="log file (default flights/<time>.mcap)")
+    parser.add_argument("--sim-host", default="127.0.0.20", help=argparse.SUPPRESS)
+    parser.add_argument("--quiet", action="store_true", help="no live status line")
+
+
+def _versions() -> dict:
+    out = {"python": platform.python_version(), "platform": platform.platform()}
+    for name in ("tello-npe", "djitellopy", "numpy", "onnxruntime", "mcap", "eclipse-zenoh", "opencv-python-headless",
+                 "av", "foxglove-schemas-protobuf"):
+        try:
+            from importlib.metadata import version
+
+            out[name] = version(name)
+        except Exception:
+            pass
+    return out
+
+
+def run(args: argparse.Namespace) -> int:
+    from tello_npe.arena import ArenaError, load_arena
+    from tello_npe.flight.summary import obstacles_to_json
+    from tello_npe.flight.tello_link import TelloLink, parse_address
+
+    try:
+        sup_cfg, settings = load_config(args.config)
+        if args.rate is not None:
+            if not args.rate > 0:
+                raise ValueError(f"--rate {args.rate}: must be > 0")
+            settings = replace(settings, rate_hz=float(args.rate))
+        arena = load_arena(args.arena)
+        goal = parse_goal(args.goal, arena)
+        host, port = parse_address(args.tello)
+        if args.faults and not args.sim:
+            raise ValueError("--faults needs --sim (faults are injected by the simulated devices)")
+    except (SupervisorConfigError, ArenaError, ValueError, FileNotFoundError) as e:
+        print(f"tello-npe fly: {e}", file=sys.stderr)
+        return EXIT_USAGE
+
+    policy, model_error = None, None
+    if args.model is None:
+        model_error = "no --model given"
+    else:
+        try:
+            from tello_npe.policy.runtime import Policy
+
+            policy = Policy.load(args.model)
+        except Exception as e:  # ModelCardError names file and field; anything else too
+            model_error = str(e)
+
+    sim = None
+    zenoh_spec, zenoh_connect = args.zenoh, None
+    obstacles, body_radius, twin_meta = arena.obstacles, 0.1, {}
+    if args.sim:
+        from tello_npe.flight.simstack import SimStack  # imports nothing of sim until the child starts
+
+        try:
+            sim = SimStack(arena=args.arena, seed=args.seed, faults=args.faults, host=args.sim_host,
+                           goal=goal.body or None).start()
+        except Exception as e:
+            print(f"tello-npe fly: --sim: {e}", file=sys.stderr)
+            return EXIT_ABORTED
+        host, port = sim.tello_address
+        zenoh_spec, zenoh_connect = sim.zenoh_config, sim.zenoh_connect
+        obstacles = sim.obstacles  # the twin's actual layout: known exactly
+        body_radius = sim.body_radius
+        twin_meta = sim.info
+
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    log_path = Path(args.log) if args.log else Path(settings.log_dir) / (
+        f"{stamp}-{'sim-' if args.sim else ''}{arena.name}-{goal.text.replace(':', '_').replace(',', '_')}.mcap")
+    if log_path.exists() and not args.log:
+        log_path = log_path.with_name(log_path.stem + f"-{os.getpid()}.mcap")
+    card = None if policy is None else policy.card
+    metadata = {
+        "twin": bool(args.sim), "argv": sys.argv, "arena": arena.name, "arena_source": str(arena.source),
+        "goal": goal.text, "goal_body": goal.body or "", "goal_position": goal.position, "drone": args.drone,
+        "model": args.model or "", "model_card": card or {}, "model_error": model_error or "",
+        "config": {"supervisor": sup_cfg.to_dict(), "flight": asdict(settings)}, "versions": _versions(),
+        "obstacles": obstacles_to_json(obstacles), "body_radius": body_radius, "dry_run": bool(args.dry_run),
+        "observation": {} if policy is None else {
+            "image_size": policy.image_size, "frame_stack": policy.frame_stack,
+            "interval": float(policy.card.get("step_seconds", 0.3)),
+            "distance_scale": float(policy.goal_features.get("distance_scale", 10.0))},
+        "sim": twin_meta, "seed": args.seed if args.sim else None, "faults": args.faults or "",
+        "tello": f"{host}:{port}",
+    }
+
+    wake = threading.Event()
+    frames = FrameSlot(wake)
+    link = poses = None
+    flight = None
+    preflight_errors: list[str] = []
+    try:
+        try:
+            from mocap.pose_source import PoseSource
+
+            poses = PoseSource(zenoh_spec, connect=zenoh_connect)
+        except Exception as e:
+            print(f"tello-npe fly: Zenoh ({zenoh_spec or 'loopback'}): {e}", file=sys.stderr)
+            return EXIT_ABORTED
+        try:
+            link = TelloLink(host, port, on_frame=frames.put, takeoff_timeout=sup_cfg.takeoff_timeout)
+        except OSError as e:
+            print(f"tello-npe fly: djitellopy cannot bind its UDP ports 8889/8890/11111 ({e}); is another "
+                  "program using a Tello on this host?", file=sys.stderr)
+            return EXIT_ABORTED
+        try:
+            link.connect()
+            link.start_video()
+        except Exception as e:  # TelloException: no answer, no state
+            preflight_errors.append(f"the Tello at {host}:{port} does not answer ({e})")
+        flight = Flight(arena=arena, goal=goal, link=link, poses=poses, policy=policy, model_error=model_error,
+                        supervisor_config=sup_cfg, settings=settings, drone=args.drone, dry_run=args.dry_run,
+                        log_path=log_path, metadata=metadata, obstacles=obstacles, body_radius=body_radius,
+                        wake=wake, frames=frames, preflight_errors=tuple(preflight_errors), quiet=args.quiet)
+        code = flight.run()
+        if args.sim and sim is not None:
+            sim.report(flight)
+        return code
+    finally:
+        if link is not None:
+            link.close()
+        if poses is not None:
+            try:
+                poses.close()
+            except Exception:
+                pass
+        if sim is not None:
+            sim.stop()

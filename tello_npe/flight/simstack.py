@@ -1,0 +1,258 @@
+"""`fly --sim`'s stand-in for the hardware: twin, mock Tello, simulated Motive and mocap bridge, in a child
+process.
+
+The flight talks to it only through the real protocols (djitellopy over UDP
+to the mock Tello, NatNet over UDP from the simulated Motive to the bridge,
+Zenoh from the bridge to the flight's pose source). It runs in its own
+process, as the drone and Motive are other machines: the twin's physics,
+rendering and H.264 encoding then never hold the flight loop's GIL.
+
+Protocol with the parent (`SimStack`), one JSON object per line: the child
+prints `{"ready": ...}` with the addresses and the layout once everything
+listens; afterwards a `report` line on its stdin answers with the twin's
+ground truth (phase, crash, position, minimum clearance and bounds
+distance over the flight, what the mock saw); closing stdin or SIGTERM
+stops it.
+
+Only the child imports `sim` (and with it PyBullet).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+
+def _free_tcp_port(host: str) -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    try:
+        s.bind((host, 0))
+        return s.getsockname()[1]
+    finally:
+        s.close()
+
+
+class SimStack:
+    """Parent side: starts the child and waits until it is ready."""
+
+    def __init__(self, arena: str, seed: int, faults: str | None, host: str = "127.0.0.20",
+                 goal: str | None = None, tello_port: int = 9889, ready_timeout: float = 60.0):
+        self.arena, self.seed, self.faults, self.host, self.goal = arena, seed, faults, host, goal
+        self.tello_port, self.ready_timeout = tello_port, ready_timeout
+        self.proc: subprocess.Popen | None = None
+        self.info: dict = {}
+        self.final: dict | None = None
+
+    def start(self) -> "SimStack":
+        cmd = [sys.executable, "-m", "tello_npe.flight.simstack", "--arena", self.arena, "--seed", str(self.seed),
+               "--host", self.host, "--tello-port", str(self.tello_port)]
+        if self.faults:
+            cmd += ["--faults", self.faults]
+        if self.goal:
+            cmd += ["--goal", self.goal]
+        root = str(Path(__file__).resolve().parents[2])
+        env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
+        self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env,
+                                     start_new_session=True)  # a Ctrl-C in the terminal is the flight's, not the drone's
+        line = self._read_line(self.ready_timeout)
+        if line is None or "ready" not in line:
+            self.stop()
+            raise RuntimeError(f"the simulated devices did not start ({line.get('error') if line else 'no answer'})")
+        self.info = line["ready"]
+        return self
+
+    def _read_line(self, timeout: float) -> dict | None:
+        """The next JSON object the child prints (other output, e.g. a library's banner, is skipped)."""
+        out: list = []
+
+        def read():
+            while True:
+                line = self.proc.stdout.readline()
+                if not line:
+                    return
+                try:
+                    obj = json.loads(line)
+                except json.JSONDecodeError:
+                    continue
+                if isinstance(obj, dict):
+                    out.append(obj)
+                    return
+
+        t = threading.Thread(target=read, daemon=True)
+        t.start()
+        t.join(timeout)
+        return out[0] if out else None
+
+    @property
+    def tello_address(self) -> tuple[str, int]:
+        host, port = self.info["tello"]
+        return host, int(port)
+
+    @property
+    def zenoh_config(self) -> str:
+        return "loopback"
+
+    @property
+    def zenoh_connect(self) -> list[str]:
+        return list(self.info["zenoh_connect"])
+
+    @property
+    def obstacles(self):
+        from tello_npe.flight.summary import obstacles_from_json
+
+        return obstacles_from_json(self.info["obstacles"])
+
+    @property
+    def body_radius(self) -> float:
+        return float(self.info["body_radius"])
+
+    def report(self, flight=None) -> dict | None:
+        """The twin's ground truth now (also kept in `final`)."""
+        if self.proc is None or self.proc.poll() is not None:
+            return None
+        try:
+            self.proc.stdin.write("report\n")
+            self.proc.stdin.flush()
+        except (BrokenPipeError, OSError):
+            return None
+        line = self._read_line(10.0)
+        if line and "report" in line:
+            self.final = line["report"]
+            if flight is not None:
+                print("twin: " + json.dumps(self.final, sort_keys=True), file=sys.stderr, flush=True)
+        return self.final
+
+    def stop(self) -> None:
+        if self.proc is None:
+            return
+        try:
+            self.proc.stdin.close()
+        except OSError:
+            pass
+        try:
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            self.proc.terminate()
+            try:
+                self.proc.wait(5)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait(5)
+        self.proc = None
+
+
+# -- the child --------------------------------------------------------------------------------------
+
+
+def _child(argv: list[str]) -> int:
+    import argparse
+    import signal
+
+    import numpy as np
+
+    parser = argparse.ArgumentParser(prog="python -m tello_npe.flight.simstack")
+    parser.add_argument("--arena", default="lab")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--faults", default=None)
+    parser.add_argument("--host", default="127.0.0.20")
+    parser.add_argument("--tello-port", type=int, default=9889)
+    parser.add_argument("--goal", default=None)
+    args = parser.parse_args(argv)
+
+    def say(obj) -> None:
+        sys.stdout.write(json.dumps(obj) + "\n")
+        sys.stdout.flush()
+
+    try:
+        from mocap.bridge import Bridge
+        from sim.faults import load_profile
+        from sim.mock_tello import MockConfig, MockTello
+        from sim.motive import MotiveFaults, SimulatedMotive
+        from sim.twin import Twin
+        from tello_npe.arena import load_arena
+        from tello_npe.flight.summary import obstacles_to_json
+
+        arena = load_arena(args.arena)
+        profile = load_profile(args.faults, seed=args.seed) if args.faults else None
+        twin = Twin(arena, seed=args.seed)
+        goal = args.goal if args.goal in arena.goals else None
+        layout = twin.reset(seed=args.seed, goal=goal)
+        lock = threading.RLock()
+        mock = MockTello(twin, MockConfig(host=args.host, port=args.tello_port),
+                         faults=profile.tello if profile else None, lock=lock).start()
+
+        def poses():
+            with lock:
+                return twin.rigid_body_poses()
+
+        motive = SimulatedMotive(poses, address=args.host, command_port=0, rate_hz=120.0,
+                                 faults=MotiveFaults.from_dict(dict(profile.motive) if profile else {})).start()
+        zport = _free_tcp_port(args.host)
+        endpoint = f"tcp/{args.host}:{zport}"
+        bridge = Bridge(args.host, command_port=motive.command_address[1], up_axis="y",
+                        zenoh_config="loopback", zenoh_listen=[endpoint], zenoh_connect=[]).start()
+    except Exception as e:
+        say({"error": f"{type(e).__name__}: {e}"})
+        return 1
+
+    truth = {"min_clearance": float("inf"), "min_bounds_distance": float("inf"), "max_altitude": 0.0,
+             "flew": False}
+    stop = threading.Event()
+
+    def watch() -> None:  # ground truth while flying, sampled at 50 Hz
+        while not stop.wait(0.02):
+            with lock:
+                st = twin.state
+                if st.phase in ("flying", "taking_off", "landing"):
+                    truth["flew"] = True
+                    truth["min_clearance"] = min(truth["min_clearance"], twin.clearance())
+                    truth["min_bounds_distance"] = min(truth["min_bounds_distance"], twin.distance_to_bounds())
+                    truth["max_altitude"] = max(truth["max_altitude"], float(st.position[2]))
+
+    threading.Thread(target=watch, daemon=True).start()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    g = layout.goal
+    say({"ready": {"tello": [args.host, args.tello_port], "zenoh_connect": [endpoint],
+                   "obstacles": obstacles_to_json(layout.obstacles), "body_radius": twin.motion.body_radius,
+                   "goal": {"name": g.name, "position": list(g.position), "radius": g.radius},
+                   "start": {"xy": list(layout.start_xy), "yaw": layout.start_yaw}, "seed": args.seed,
+                   "faults": args.faults or "none", "motive": list(motive.command_address)}})
+
+    def report() -> dict:
+        with lock:
+            st = twin.state
+            gx, gy = g.position[0], g.position[1]
+            out = {"phase": st.phase, "crashed": bool(st.crashed), "crash_reason": st.crash_reason,
+                   "position": [round(float(v), 3) for v in st.position], "battery": round(float(st.battery), 1),
+                   "goal_distance": round(float(np.hypot(st.position[0] - gx, st.position[1] - gy)), 3)}
+        out.update({k: (round(v, 3) if isinstance(v, float) else v) for k, v in truth.items()})
+        out["mock"] = {"rc": mock.stats.rc, "commands": mock.stats.commands, "auto_lands": mock.stats.auto_lands,
+                       "video_frames": mock.stats.video_frames, "events": [e for _, e in mock.stats.events][-20:]}
+        return out
+
+    try:
+        while not stop.is_set():
+            line = sys.stdin.readline()
+            if not line:
+                break
+            if line.strip() == "report":
+                say({"report": report()})
+    finally:
+        stop.set()
+        for closer in (bridge.stop, motive.stop, mock.close, twin.close):
+            try:
+                closer()
+            except Exception as e:  # keep closing the rest
+                print(f"simstack: {e}", file=sys.stderr)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_child(sys.argv[1:]))

@@ -1,0 +1,192 @@
+"""The Tello through djitellopy 2.5.0, with its quirks handled at this one edge (REFERENCE.md §3).
+
+- Frames: djitellopy's `BackgroundFrameRead` only offers "the newest frame"
+  to poll. The flight must be driven by arriving frames, so the reader's
+  `frame` setter (called by its decoder thread for every decoded frame) is
+  extended to call `on_frame(rgb, t_available)`: the loop wakes on a frame,
+  not on a timer.
+- State: djitellopy keeps the newest state packet as a fresh dict per packet
+  in a module-wide table, with no timestamp. `poll_state` notices a new dict
+  and stamps it, which gives the age of the Tello state.
+- Replies are matched first-in first-out and control commands block
+  (polling every 0.1 s): takeoff and land therefore run on a worker thread,
+  never in the loop; `Tello(retry_count=1)` so nothing is retried behind
+  the supervisor's back.
+- rc: sent with `send_command_without_return`, not `send_rc_control`, whose
+  1 ms rate limit would silently drop a hover right after an rc.
+- Landing, "keep trying": while a land is pending and the Tello state is
+  stale (a link problem), each land the supervisor asks for is also sent as
+  a bare datagram; with fresh state the drone is known to be landing and the
+  pending command just waits for its `ok`.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+import time
+from typing import Callable
+
+import numpy as np
+
+log = logging.getLogger("tello_npe.flight")
+
+TELLO_HOST, TELLO_PORT = "192.168.10.1", 8889
+
+
+def parse_address(text: str) -> tuple[str, int]:
+    """HOST[:PORT] (default port 8889)."""
+    host, _, port = str(text).partition(":")
+    if not host:
+        raise ValueError(f"--tello {text!r}: expected HOST[:PORT]")
+    try:
+        number = int(port) if port else TELLO_PORT
+    except ValueError:
+        raise ValueError(f"--tello {text!r}: port {port!r} is not a number") from None
+    if not 0 < number < 65536:
+        raise ValueError(f"--tello {text!r}: port {number} out of range")
+    return host, number
+
+
+def _notifying(base):
+    """A subclass of djitellopy's frame reader whose `frame` setter also calls `_on_frame`."""
+
+    class NotifyingFrameRead(base):
+        @property
+        def frame(self):
+            return base.frame.fget(self)
+
+        @frame.setter
+        def frame(self, value):
+            base.frame.fset(self, value)
+            callback = self.__dict__.get("_on_frame")
+            if callback is not None:
+                callback(value, time.perf_counter())
+
+    return NotifyingFrameRead
+
+
+class TelloLink:
+    """One Tello, its video, state and commands. Thread-safe where the loop needs it to be."""
+
+    def __init__(self, host: str, port: int, on_frame: Callable[[np.ndarray, float], None],
+                 takeoff_timeout: float = 15.0, land_wait: float = 12.0):
+        from djitellopy import Tello
+
+        Tello.LOGGER.setLevel(logging.WARNING)  # it logs every command at INFO
+        self.host, self.port = host, port
+        self.on_frame = on_frame
+        self.takeoff_timeout, self.land_wait = takeoff_timeout, land_wait
+        self.tello = Tello(host=host, retry_count=1)
+        self.tello.address = (host, port)  # djitellopy always addresses port 8889; a mock may listen elsewhere
+        self.video_error: str | None = None
+        self.takeoff_result: str | None = None
+        self.land_confirmed = False
+        self.commands_sent = 0
+        self._state_obj = None
+        self._state_time: float | None = None
+        self._reader = None
+        self._jobs: queue.SimpleQueue = queue.SimpleQueue()
+        self._busy: str | None = None
+        self._worker = threading.Thread(target=self._work, name="tello-commands", daemon=True)
+        self._worker.start()
+
+    # -- setup --------------------------------------------------------------------------------------
+
+    def connect(self) -> None:
+        """`command`, wait for a first state packet, `streamon`; raises djitellopy's TelloException."""
+        self.tello.connect()
+        self.tello.streamon()
+
+    def start_video(self) -> None:
+        """Open djitellopy's frame reader on a thread (its open probes the stream for a few seconds)."""
+        threading.Thread(target=self._open_video, name="tello-video-open", daemon=True).start()
+
+    def _open_video(self) -> None:
+        from djitellopy.tello import BackgroundFrameRead
+
+        try:
+            reader = self.tello.get_frame_read()
+            reader.__class__ = _notifying(BackgroundFrameRead)
+            reader._on_frame = self.on_frame
+            self._reader = reader
+        except Exception as e:  # TelloException, av errors
+            self.video_error = f"{type(e).__name__}: {e}"
+            log.warning("video: %s", self.video_error)
+
+    # -- state ----------------------------------------------------------------------------------------
+
+    def poll_state(self, now: float) -> tuple[dict | None, float | None, bool]:
+        """(newest state fields, their age in s, whether they are new since the last poll)."""
+        try:
+            state = self.tello.get_current_state()
+        except KeyError:  # the module-wide entry is gone (end())
+            state = None
+        new = bool(state) and state is not self._state_obj
+        if new:
+            self._state_obj, self._state_time = state, now
+        age = None if self._state_time is None else now - self._state_time
+        return (self._state_obj or None), age, new
+
+    # -- commands -------------------------------------------------------------------------------------
+
+    def send_rc(self, a: int, b: int, c: int, d: int) -> None:
+        self.tello.send_command_without_return(f"rc {int(a)} {int(b)} {int(c)} {int(d)}")
+        self.commands_sent += 1
+
+    def request_takeoff(self) -> None:
+        if self._busy is None and self.takeoff_result is None:
+            self._busy = "takeoff"
+            self._jobs.put("takeoff")
+
+    def request_land(self, state_fresh: bool) -> None:
+        if self.land_confirmed:
+            return
+        if self._busy is None:
+            self._busy = "land"
+            self._jobs.put("land")
+        elif self._busy == "land" and not state_fresh:
+            self.tello.send_command_without_return("land")  # keep trying through a bad link
+
+    def emergency(self) -> None:
+        self.tello.send_command_without_return("emergency")
+
+    def _work(self) -> None:
+        while True:
+            job = self._jobs.get()
+            if job is None:
+                return
+            try:
+                if job == "takeoff":
+                    reply = self.tello.send_command_with_return("takeoff", timeout=int(math.ceil(self.takeoff_timeout)))
+                    self.takeoff_result = "ok" if reply.strip().lower() == "ok" else (reply or "no reply")
+                    if self.takeoff_result == "ok":
+                        self.tello.is_flying = True
+                elif job == "land":
+                    reply = self.tello.send_command_with_return("land", timeout=int(math.ceil(self.land_wait)))
+                    if reply.strip().lower() == "ok":
+                        self.land_confirmed = True
+                        self.tello.is_flying = False
+                    else:
+                        log.info("land: %s", reply)
+            except Exception as e:  # never let the worker die
+                log.warning("%s: %s", job, e)
+                if job == "takeoff":
+                    self.takeoff_result = f"{type(e).__name__}: {e}"
+            finally:
+                self._busy = None
+
+    # -- teardown -------------------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Stop the frame reader and the worker; never land from here (the supervisor did that)."""
+        self._jobs.put(None)
+        reader = self._reader
+        if reader is not None:
+            reader._on_frame = None
+            reader.stopped = True
+        # djitellopy's end()/__del__ would land (blocking ~21 s with no drone) and streamoff
+        self.tello.is_flying = False
+        self.tello.stream_on = False
