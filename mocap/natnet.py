@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import struct
 from dataclasses import dataclass, field
+from collections.abc import Sequence
 from typing import NamedTuple, Union
 
 __all__ = [
@@ -430,21 +431,71 @@ def message_id(data) -> int:
 # --- frame of data -------------------------------------------------------------
 
 
+_tnew = tuple.__new__
+
+
 def _rigid_bodies(buf, o: int, c: int) -> tuple:
     # caller has checked o + 38 * c <= n
-    out = []
-    app = out.append
-    for r in _RB.iter_unpack(buf[o:o + RB_SIZE * c]):
-        app(RigidBody(r[0], (r[1], r[2], r[3]), (r[4], r[5], r[6], r[7]), r[8], r[9]))
-    return tuple(out)
+    return tuple([_tnew(RigidBody, (r[0], (r[1], r[2], r[3]), (r[4], r[5], r[6], r[7]), r[8], r[9]))
+                  for r in _RB.iter_unpack(buf[o:o + RB_SIZE * c])])
 
 
-def _labeled(buf, o: int, c: int) -> tuple:
-    out = []
-    app = out.append
-    for r in _LM.iter_unpack(buf[o:o + LM_SIZE * c]):
-        app(LabeledMarker(r[0], (r[1], r[2], r[3]), r[4], r[5], r[6]))
-    return tuple(out)
+def _lm_from_raw(r) -> LabeledMarker:
+    return _tnew(LabeledMarker, (r[0], (r[1], r[2], r[3]), r[4], r[5], r[6]))
+
+
+class Packed(Sequence):
+    """A checked, not yet decoded array of fixed-size records (markers): decoded
+    when read, so a frame's marker sections cost almost nothing to parse.
+    Compares equal to the tuple of its records."""
+
+    __slots__ = ("_raw", "_struct", "_make")
+
+    def __init__(self, raw: bytes, st: struct.Struct, make=None):
+        self._raw, self._struct, self._make = raw, st, make
+
+    def __len__(self) -> int:
+        return len(self._raw) // self._struct.size
+
+    def __iter__(self):
+        make = self._make
+        if make is None:
+            return self._struct.iter_unpack(self._raw)
+        return map(make, self._struct.iter_unpack(self._raw))
+
+    def __getitem__(self, i):
+        if isinstance(i, slice):
+            return tuple(self)[i]
+        n = len(self)
+        if i < 0:
+            i += n
+        if not 0 <= i < n:
+            raise IndexError("index out of range")
+        r = self._struct.unpack_from(self._raw, i * self._struct.size)
+        return r if self._make is None else self._make(r)
+
+    def __eq__(self, other):
+        if isinstance(other, (Packed, tuple, list)):
+            return tuple(self) == tuple(other)
+        return NotImplemented
+
+    def __hash__(self):
+        return hash(tuple(self))
+
+    def __repr__(self):
+        return repr(tuple(self))
+
+
+def _labeled(buf, o: int, c: int) -> Packed:
+    return Packed(bytes(buf[o:o + LM_SIZE * c]), _LM, _lm_from_raw)
+
+
+def _xyz_array(buf, o: int, c: int) -> Packed:
+    return Packed(bytes(buf[o:o + 12 * c]), _XYZ)
+
+
+_EMPTY_LM = Packed(b"", _LM, _lm_from_raw)
+_EMPTY_XYZ = Packed(b"", _XYZ)
 
 
 def _analog(buf, n: int, o: int, c: int, what: str) -> tuple[tuple, int]:
@@ -480,9 +531,7 @@ def parse_frame(data, version=(3, 0)) -> FrameOfData:
         raise NatNetError(0, "message id", f"expected {NAT_FRAMEOFDATA}, got {mid}")
     if length != n - 4:
         raise NatNetError(2, "payload length", f"header says {length} bytes, datagram carries {n - 4}")
-    buf = memoryview(data)
-    if buf.ndim != 1 or buf.itemsize != 1:
-        buf = buf.cast("B")
+    buf = data if isinstance(data, bytes) else bytes(data)
     I32 = _I32.unpack_from
     II = _II.unpack_from
     o = 4
@@ -525,7 +574,7 @@ def parse_frame(data, version=(3, 0)) -> FrameOfData:
             name, o = _cstr(buf, n, o, f"marker set[{i}] name")
             k = _count(buf, n, o, 12, f"marker set[{i}] marker count")
             o += 4
-            sets.append(MarkerSet(name, tuple(_XYZ.iter_unpack(buf[o:o + 12 * k]))))
+            sets.append(MarkerSet(name, _xyz_array(buf, o, k)))
             o += 12 * k
         marker_sets = tuple(sets)
     else:
@@ -534,7 +583,7 @@ def parse_frame(data, version=(3, 0)) -> FrameOfData:
 
     # legacy unlabeled ("other") markers
     c, o, end = section(o, "unlabeled marker", 12)
-    unlabeled = tuple(_XYZ.iter_unpack(buf[o:o + 12 * c])) if c else ()
+    unlabeled = _xyz_array(buf, o, c) if c else ()
     o += 12 * c
     close(o, end, "unlabeled marker")
 
@@ -611,9 +660,9 @@ def parse_frame(data, version=(3, 0)) -> FrameOfData:
         p_s = p_f = 0
     if eod != 0:
         raise NatNetError(n - 4, "end-of-data tag", f"expected 0, got {eod}")
-    return FrameOfData(frame_number, marker_sets, unlabeled, rigid_bodies, skeletons, assets,
-                       labeled, force_plates, devices, tc, tcs, ts, s_mid, s_rx, s_tx, p_s, p_f,
-                       params)
+    return _tnew(FrameOfData, (frame_number, marker_sets, unlabeled, rigid_bodies, skeletons, assets,
+                               labeled, force_plates, devices, tc, tcs, ts, s_mid, s_rx, s_tx, p_s, p_f,
+                               params))
 
 
 def _pack_rb(rb) -> bytes:
@@ -716,7 +765,8 @@ def pack_server_info(info: ServerInfo) -> bytes:
     payload = _SERVERINFO_FIXED.pack(_name256(info.application), *info.application_version,
                                      *info.natnet_version)
     if info.clock_frequency is not None:
-        payload += _SERVERINFO_CLOCK.pack(info.clock_frequency, info.data_port or DATA_PORT,
+        payload += _SERVERINFO_CLOCK.pack(info.clock_frequency,
+                                          DATA_PORT if info.data_port is None else info.data_port,
                                           1 if info.multicast else 0,
                                           *_ipv4(info.multicast_address or MULTICAST_GROUP))
     return _with_header(NAT_SERVERINFO, payload)
