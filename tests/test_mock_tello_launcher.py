@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
+import io
+import json
 import os
 import signal
 import subprocess
@@ -66,3 +69,15 @@ def test_plain_djitellopy_script_flies_the_twin_through_the_launcher():
             proc.communicate()
     assert proc.returncode == 0, out
     assert "Stopped:" in out and "(2 rc)" in out, out
+
+
+def test_bench_runs_and_reports_its_figures():
+    """A smoke run of the benchmark (its numbers are measured by `python -m sim.bench_tello`, not asserted)."""
+    from sim.bench_tello import main as bench_main
+
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert bench_main(["--seconds", "1", "--warmup", "0.5", "--json", "--host", "127.0.0.5"]) == 0
+    result = json.loads(buf.getvalue().splitlines()[0])
+    assert result["frame_shape"] == [720, 960, 3] and result["unreadable_stamps"] == 0
+    assert result["frames_measured"] > 10 and result["latency_ms_p50"] > 0 and result["mock_cpu_cores"] > 0
