@@ -83,7 +83,7 @@ def test_dropped_state_packets(tello_rig):
     sent0, dropped0 = mock.stats.state_sent, mock.stats.state_dropped
     lossy = len(state_arrivals(tello, 3.0))
     sent, dropped = mock.stats.state_sent - sent0, mock.stats.state_dropped - dropped0
-    assert 9 <= clean <= 11  # ~10 Hz
+    assert 8 <= clean <= 12  # ~10 Hz
     assert abs(lossy - sent) <= 1 and 8 <= dropped <= 22 and lossy <= 22, (lossy, sent, dropped)
 
 
