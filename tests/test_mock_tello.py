@@ -199,3 +199,25 @@ def test_two_mocks_at_once(tello_rigs):
     assert np.abs(ra.frame[centre].astype(int) - rb.frame[centre].astype(int)).mean() > 25  # b sees its box
     b.tello.land()
     assert a.tello.query_battery() > 0 and b.tello.query_battery() > 0
+
+
+def test_clean_shutdown_leaves_no_thread_or_port_behind():
+    import socket
+    import threading
+
+    from tello_fixtures import start_rig, stop_rig
+
+    rig = start_rig(host="127.0.0.6")
+    rig.tello.streamon()
+    reader = rig.tello.get_frame_read()
+    assert rig.wait_until(lambda: reader.frame.shape == (720, 960, 3), 3.0)
+    rig.tello.streamoff()  # djitellopy's reader now blocks in decode, holding 11111
+    stop_rig(rig)
+    names = [t.name for t in threading.enumerate()]
+    assert not [n for n in names if n.startswith("mock-tello-127.0.0.6")], names
+    for addr in (("127.0.0.6", 9889), ("", 11111)):  # both free again
+        s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            s.bind(addr)
+        finally:
+            s.close()

@@ -161,3 +161,36 @@ def test_link_loss_stops_everything(tello_rig):
     assert tello_rig.wait_until(lambda: len(state_arrivals(tello, 0.3)) > 0, 1.5)
     assert tello.query_battery() > 0  # and back
     assert tello_rig.wait_until(lambda: mock.stats.video_frames > frames0 + 10, 1.5)
+
+
+def test_video_frozen_in_repeat_mode_keeps_sending_the_same_picture(tello_rig):
+    import numpy as np
+
+    from tello_npe.arena import Box, Layout, load_arena
+
+    tello, mock, twin = tello_rig.tello, tello_rig.mock, tello_rig.twin
+    goal = load_arena("lab").goals["box"]
+    with mock.lock:
+        twin.reset(layout=Layout(obstacles=(), start_xy=(-3.0, 0.0), start_yaw=0.0, goal=goal))
+    tello.streamon()
+    reader = tello.get_frame_read()
+    assert tello_rig.wait_until(lambda: reader.frame.shape == (720, 960, 3), 3.0)
+    time.sleep(0.3)
+    before = reader.frame.copy()
+    mock.set_faults(TelloFaults(video_freeze=VideoFreeze(after_s=0.0, duration_s=1.5, mode="repeat")))
+    time.sleep(0.1)
+    with mock.lock:  # the scene changes while the picture is frozen
+        twin.reset(layout=Layout(obstacles=(Box(x=-2.0, y=0.0, size=(0.6, 0.6, 1.8)),), start_xy=(-3.0, 0.0),
+                                 start_yaw=0.0, goal=goal))
+    arrivals = frame_arrivals(reader, 0.8)
+    during = reader.frame.copy()
+    time.sleep(1.2)
+    after = reader.frame.copy()
+    centre = (slice(240, 480), slice(320, 640))
+
+    def diff(a, b):
+        return np.abs(a[centre].astype(int) - b[centre].astype(int)).mean()
+
+    assert len(arrivals) >= 15  # frames keep coming ...
+    assert diff(during, before) < 3  # ... showing the old picture
+    assert diff(after, before) > 25  # and the new scene once the freeze ends
