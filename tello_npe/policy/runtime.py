@@ -33,6 +33,9 @@ CARD_FORMAT = "tello-npe/model-card/1"
 HEAD_NAMES = ("forward", "lateral")
 """Action heads, in the order the graph outputs them."""
 
+DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "npe.onnx"
+"""The shipped policy that `tello-npe fly` uses unless told otherwise (its card: models/npe.json)."""
+
 _ORT_TYPES = {"uint8": "tensor(uint8)", "float32": "tensor(float)"}
 _REQUIRED = ("format", "sha256", "inputs", "outputs", "image_size", "frame_stack", "action_levels", "max_speed",
              "goal_features")

@@ -1,0 +1,93 @@
+"""End to end in the twin: train a few hundred steps, export, reload through the runtime, evaluate, resume."""
+
+import argparse
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from tello_npe.learn import evaluate as evaluate_mod
+from tello_npe.learn import export as export_mod
+from tello_npe.learn import train as train_mod
+from tello_npe.learn.episodes import EVAL_SEED_BASE, VALIDATION_SEED_BASE, eval_seeds, train_layout_seed
+from tello_npe.policy.runtime import Policy
+
+pytestmark = pytest.mark.slow
+
+TINY = ["--image-size", "32", "--frame-stack", "2", "--conv-channels", "8,16", "--hidden", "64",
+        "--goal-hidden", "16", "--max-steps", "60", "--learning-starts", "100", "--train-frequency", "2",
+        "--batch-size", "16", "--buffer-size", "2000", "--eval-every", "3", "--eval-episodes", "1",
+        "--checkpoint-every", "2", "--threads", "1"]
+
+
+def parse(argv):
+    parser = argparse.ArgumentParser()
+    train_mod.add_arguments(parser)
+    return parser.parse_args(argv)
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "smoke"
+    args = parse(["--method", "npe", "--arena", "simple", "--episodes", "5", "--seed", "3", "--out", str(out),
+                  "--quiet"] + TINY)
+    assert train_mod.run(args) == 0
+    return out
+
+
+def test_training_leaves_a_complete_run(trained):
+    record = json.loads((trained / "run.json").read_text())
+    assert record["status"] == "finished" and record["method"] == "npe" and record["seed"] == 3
+    assert record["progress"]["episodes"] == 5
+    assert record["progress"]["grad_steps"] > 0  # a few hundred steps, updates every 2 after 100
+    assert record["env"]["goal_features"]["distance_scale"] > 0
+    rows = (trained / "curves.csv").read_text().splitlines()
+    assert len(rows) == 1 + 5
+    assert (trained / "curves.png").stat().st_size > 1000
+    for name in ("checkpoint.pt", "policy.pt", "best.pt", "state.json"):
+        assert (trained / name).exists(), name
+
+
+def test_export_reload_matches_torch(trained, tmp_path):
+    onnx_path, card_path = export_mod.export(trained, tmp_path / "smoke.onnx")
+    _, net = export_mod.load_run(trained)
+    policy = Policy(onnx_path)
+    card = json.loads(card_path.read_text())
+    assert card["training"]["seed"] == 3 and card["method"] == "npe"
+    assert card["inputs"]["image"]["shape"] == [None, 6, 32, 32]
+    # real observations from the environment, not only random tensors
+    env = train_mod.make_env("simple", train_mod.Settings(image_size=32, frame_stack=2))
+    obs, info = env.reset(seed=EVAL_SEED_BASE)
+    for _ in range(5):
+        with torch.no_grad():
+            expected = net(torch.from_numpy(obs["image"][None]), torch.from_numpy(obs["goal"][None]))
+        got = policy.q_values(obs["image"], obs["goal"])
+        for e, g in zip(expected, got):
+            np.testing.assert_allclose(g, e[0].numpy(), rtol=1e-4, atol=1e-5)
+        obs, *_ = env.step(info["teacher_action"])
+    env.close()
+
+
+def test_evaluate_runs_the_exported_policy(trained, tmp_path):
+    onnx_path, _ = export_mod.export(trained, tmp_path / "e.onnx")
+    summary, results = evaluate_mod.evaluate(str(onnx_path), "simple", episodes=2, seed=0, max_steps=30)
+    assert summary["episodes"] == 2 and len(results) == 2
+    assert summary["success_rate"] + summary["collision_rate"] + summary["timeout_rate"] == pytest.approx(1.0)
+    assert [r["seed"] for r in results] == eval_seeds(0, 2)
+
+
+def test_resume_continues_the_run(trained):
+    args = parse(["--out", str(trained), "--resume", "--episodes", "7", "--quiet"])
+    assert train_mod.run(args) == 0
+    record = json.loads((trained / "run.json").read_text())
+    assert record["progress"]["episodes"] == 7 and record["settings"]["image_size"] == 32
+    episodes = [int(line.split(",")[0]) for line in (trained / "curves.csv").read_text().splitlines()[1:]]
+    assert episodes == list(range(1, 8))
+
+
+def test_layout_seeds_are_disjoint():
+    # training seeds < 50 with fewer than 100,000 episodes stay below validation, validation below eval
+    assert train_layout_seed(49, 99_999) < VALIDATION_SEED_BASE
+    assert VALIDATION_SEED_BASE + 10_000 < min(eval_seeds(0, 100)) == EVAL_SEED_BASE
+    assert train_layout_seed(1, 5) != train_layout_seed(0, 5) and len(set(eval_seeds(3, 100))) == 100
