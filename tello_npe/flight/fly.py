@@ -109,9 +109,11 @@ class FlightSettings:
         return cls(**values)
 
 
-def load_config(path: str | None) -> tuple[SupervisorConfig, FlightSettings]:
+def load_config(path: str | None, arena=None) -> tuple[SupervisorConfig, FlightSettings]:
+    """Settings from a TOML file; the geofence margin is the arena's unless the file sets one."""
+    default = SupervisorConfig() if arena is None else SupervisorConfig(geofence_margin=arena.geofence_margin)
     if path is None:
-        return SupervisorConfig(), FlightSettings()
+        return default, FlightSettings()
     p = Path(path)
     try:
         data = tomllib.loads(p.read_text(encoding="utf-8"))
@@ -122,7 +124,10 @@ def load_config(path: str | None) -> tuple[SupervisorConfig, FlightSettings]:
     unknown = set(data) - {"supervisor", "flight"}
     if unknown:
         raise SupervisorConfigError(f"{p}: unknown table(s) {sorted(unknown)} (known: [supervisor], [flight])")
-    sup = SupervisorConfig.from_dict(data.get("supervisor", {}), str(p))
+    table = dict(data.get("supervisor", {}))
+    if arena is not None and "geofence_margin" not in table:
+        table["geofence_margin"] = arena.geofence_margin
+    sup = SupervisorConfig.from_dict(table, str(p))
     flight = FlightSettings.from_dict(data.get("flight", {}), str(p))
     return sup, flight
 
@@ -247,6 +252,7 @@ class Flight:
         self._heading = settings.heading
         self._goal_last: tuple[float, float, float] | None = goal.position
         self._last_pose_frame: dict[str, int] = {}
+        self._valid_pose: dict[str, tuple] = {}
         self._last_status = 0.0
         self._last_action = None
         self._last_decision: Decision | None = None
@@ -272,10 +278,16 @@ class Flight:
         self.wake.set()
 
     def _pose(self, name: str):
+        """The newest pose Motive was tracking, and its age (s). While tracking is lost Motive repeats the
+        last pose with the tracking flag clear: those do not count, so the age keeps growing."""
         pose, age = self.poses.latest_with_age(name)
-        if pose is not None and not pose.tracking_valid:
-            return None, None  # Motive repeats the last pose when tracking is lost: not a fresh pose
-        return pose, age
+        now = time.perf_counter()
+        if pose is not None and pose.tracking_valid:
+            self._valid_pose[name] = (pose, now - age)
+        entry = self._valid_pose.get(name)
+        if entry is None:
+            return None, None
+        return entry[0], now - entry[1]
 
     # -- one tick ------------------------------------------------------------------------------------
 
@@ -369,7 +381,8 @@ class Flight:
             self.log.supervisor(self.ns(now), {
                 "state": decision.state.value, "reason": decision.reason,
                 "outcome": "" if decision.outcome is None else str(decision.outcome),
-                "events": list(decision.events), "time_s": round(now - self._mono0, 4)})
+                "events": list(decision.events), "changed": decision.changed,
+                "time_s": round(now - self._mono0, 4)})
             if decision.changed:
                 level = "WARNING" if decision.state in (State.HOLDING, State.LANDING) else "INFO"
                 if decision.state is State.EMERGENCY:
@@ -602,12 +615,12 @@ def run(args: argparse.Namespace) -> int:
     from tello_npe.flight.tello_link import TelloLink, parse_address
 
     try:
-        sup_cfg, settings = load_config(args.config)
+        arena = load_arena(args.arena)
+        sup_cfg, settings = load_config(args.config, arena)
         if args.rate is not None:
             if not args.rate > 0:
                 raise ValueError(f"--rate {args.rate}: must be > 0")
             settings = replace(settings, rate_hz=float(args.rate))
-        arena = load_arena(args.arena)
         goal = parse_goal(args.goal, arena)
         host, port = parse_address(args.tello)
         if args.faults and not args.sim:

@@ -201,7 +201,7 @@ def _child(argv: list[str]) -> int:
         say({"error": f"{type(e).__name__}: {e}"})
         return 1
 
-    truth = {"min_clearance": float("inf"), "min_bounds_distance": float("inf"), "max_altitude": 0.0,
+    truth = {"min_clearance": float("inf"), "min_wall_distance": float("inf"), "max_altitude": 0.0,
              "flew": False}
     stop = threading.Event()
 
@@ -212,7 +212,10 @@ def _child(argv: list[str]) -> int:
                 if st.phase in ("flying", "taking_off", "landing"):
                     truth["flew"] = True
                     truth["min_clearance"] = min(truth["min_clearance"], twin.clearance())
-                    truth["min_bounds_distance"] = min(truth["min_bounds_distance"], twin.distance_to_bounds())
+                    px, py = float(st.position[0]), float(st.position[1])
+                    lo, hi = arena.bounds_min, arena.bounds_max
+                    wall = min(px - lo[0], hi[0] - px, py - lo[1], hi[1] - py)
+                    truth["min_wall_distance"] = min(truth["min_wall_distance"], float(wall))
                     truth["max_altitude"] = max(truth["max_altitude"], float(st.position[2]))
 
     threading.Thread(target=watch, daemon=True).start()

@@ -540,7 +540,7 @@ class Supervisor:
                 return self._land(x, "goal reached" if kind == "goal" else self.reason, events)
             return _HOVER, ()
         if x.pose_age > c.pose_hold_age or not (_finite(x.position) and _finite([x.yaw])):
-            return self._hold(f"drone pose stale ({_age(x.pose_age)})")
+            return self._hold(f"drone pose stale (older than {c.pose_hold_age:g} s)")
         excess = self.geofence.excess(x.position, horizontal_only=self.dry_run)
         if excess > c.breach_tolerance:
             self._latched = ("breach", x.now)
@@ -554,7 +554,7 @@ class Supervisor:
             events.append("goal reached")
             return self._hold("goal reached")
         if x.video_age > c.video_hold_age:
-            return self._hold(f"video stalled (last frame {_age(x.video_age)})")
+            return self._hold(f"video stalled (no frame for {c.video_hold_age:g} s)")
         velocity = self._last_velocity if x.velocity is None else tuple(x.velocity)
         if len(velocity) != 4 or not _finite(velocity):
             self.nonfinite_count += 1

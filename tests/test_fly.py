@@ -1,0 +1,359 @@
+"""`tello-npe fly --sim` end to end: djitellopy over UDP to the mock Tello, NatNet over UDP from the
+simulated Motive to the bridge, poses over Zenoh; the log decoded and checked, the twin's ground truth
+checked, failsafes under faults, signals, SIGKILL, preflight refusals.
+
+Each flight runs as its own process (signals are part of what is tested). Where the kernel allows it,
+each runs in a fresh network namespace (`unshare -rn`) so that djitellopy's host-wide UDP ports and the
+test's loopback addresses (127.0.0.20) never meet another test's; otherwise the flight waits for the
+ports to be free.
+
+The policy is `tello_npe.flight.reference_policy`: an ONNX model with a card, exactly like an exported
+one, that steers by the goal vector and ignores the camera. It tests the flight, not the learning; so
+the flights below go where a straight line is clear of obstacles.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from tello_npe.flight import log as flog
+from tello_npe.flight.log import read_flight_log
+
+pytestmark = pytest.mark.tello
+
+ROOT = Path(__file__).resolve().parents[1]
+OPEN_ARENA = """
+name = "open"
+description = "the lab's room without obstacles"
+[bounds]
+min = [-4.0, -3.5, 0.0]
+max = [4.0, 3.5, 4.0]
+[start]
+position = [-3.0, 0.0]
+yaw_deg = 0.0
+jitter = 0.2
+[goals.box]
+position = [3.0, 0.0, 0.5]
+radius = 1.0
+size = [0.5, 0.5, 0.5]
+[safety]
+geofence_margin = 0.3
+"""
+
+
+def _netns_ok() -> bool:
+    if not shutil.which("unshare") or not shutil.which("ip"):
+        return False
+    r = subprocess.run(["unshare", "-rn", "sh", "-c", "ip link set lo up"], capture_output=True)
+    return r.returncode == 0
+
+
+NETNS = _netns_ok()
+
+
+def _wait_for_ports(timeout: float = 60.0) -> None:
+    deadline = time.monotonic() + timeout
+    while True:
+        busy = []
+        for port in (8889, 8890, 11111):
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            try:
+                s.bind(("", port))
+            except OSError:
+                busy.append(port)
+            finally:
+                s.close()
+        if not busy:
+            return
+        if time.monotonic() > deadline:
+            pytest.fail(f"UDP ports {busy} held by another process (djitellopy needs them)")
+        time.sleep(0.5)
+
+
+def start_fly(*args: str) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "tello_npe.cli", "fly", "--sim", "--quiet", *args]
+    env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONFAULTHANDLER="1")
+    if NETNS:
+        cmd = ["unshare", "-rn", "sh", "-c", 'ip link set lo up && exec "$@"', "sh", *cmd]
+    else:
+        _wait_for_ports()
+    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def finish(proc: subprocess.Popen, timeout: float = 120) -> tuple[int, str, str, dict | None]:
+    try:
+        out, err = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, err = proc.communicate()
+        pytest.fail(f"fly did not finish in {timeout} s\n{err[-3000:]}")
+    twin = None
+    for line in err.splitlines():
+        if line.startswith("twin: "):
+            twin = json.loads(line[len("twin: "):])
+    return proc.returncode, out, err, twin
+
+
+def fly(*args: str, timeout: float = 120):
+    return finish(start_fly(*args), timeout)
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory):
+    from tello_npe.flight.reference_policy import build
+
+    d = tmp_path_factory.mktemp("fly")
+    model = build(d / "models" / "seeker.onnx")
+    arena = d / "open.toml"
+    arena.write_text(OPEN_ARENA)
+    return {"dir": d, "model": str(model), "open": str(arena)}
+
+
+def changes(data) -> list:
+    """The supervisor's transitions (its log also has event-only records)."""
+    return [m for m in data.topic(flog.SUPERVISOR) if m.data.get("changed")]
+
+
+def states(data) -> list[str]:
+    return [m.data["state"] for m in changes(data)]
+
+
+def reasons(data, state: str) -> list[str]:
+    return [m.data["reason"] for m in changes(data) if m.data["state"] == state]
+
+
+def wait_for_state(proc: subprocess.Popen, log_path: Path, state: str, timeout: float = 40.0) -> None:
+    """Poll the (flushing) log until the supervisor reports `state`."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        assert proc.poll() is None, proc.communicate()[1][-3000:]
+        if log_path.exists():
+            try:
+                data = read_flight_log(log_path, topics={flog.SUPERVISOR})
+                if state in states(data):
+                    return
+            except flog.FlightLogError:
+                pass
+        time.sleep(0.2)
+    pytest.fail(f"no {state} within {timeout} s")
+
+
+# -- flights that reach the goal ------------------------------------------------------------------------
+
+
+def test_lab_flight_reaches_the_goal_lands_and_logs_everything(work, capsys):
+    log_path = work["dir"] / "lab.mcap"
+    code, out, err, twin = fly("--arena", "lab", "--goal=-1.5,-2.5", "--model", work["model"], "--seed", "0",
+                               "--log", str(log_path))
+    assert code == 0, err[-3000:]
+    assert out.startswith("outcome: success") and str(log_path) in out
+    # the twin agrees: landed, no crash, within the goal radius (0.5 m) of the goal
+    assert twin["phase"] == "landed" and not twin["crashed"] and twin["flew"]
+    assert ((twin["position"][0] + 1.5) ** 2 + (twin["position"][1] + 2.5) ** 2) ** 0.5 < 0.5
+    assert twin["min_wall_distance"] > 0.3 and twin["mock"]["rc"] > 50
+
+    data = read_flight_log(log_path)
+    assert data.complete and data.error is None
+    seq = states(data)
+    assert seq[:1] == ["PREFLIGHT"] and seq[-1] == "LANDED"
+    for s in ("TAKING_OFF", "FLYING", "HOLDING", "LANDING"):
+        assert s in seq
+    assert "goal reached" in reasons(data, "HOLDING")
+    assert data.summary["outcome"] == "success" and data.summary["distance_m"] > 2.0
+    assert data.summary["latency_ms_p50"] is not None and data.summary["decisions"] > 50
+    assert data.meta("flight", "twin") is True and data.meta("flight", "model_card")["sha256"]
+    assert data.meta("flight", "config")["supervisor"]["pose_hold_age"] == 0.3
+    for topic in (flog.CAMERA, flog.OBSERVATION, flog.POLICY, flog.RC, flog.TELLO_STATE, flog.pose_topic("tello1")):
+        assert data.topic(topic), topic
+    kinds = {m.data["kind"] for m in data.topic(flog.RC)}
+    assert {"takeoff", "rc", "hover", "land"} <= kinds
+    assert flog.decode_jpeg(data.topic(flog.CAMERA)[-1].data).ndim == 3
+    pol = data.topic(flog.POLICY)[10].data
+    assert len(pol["q_forward"]) == 5 and len(pol["stack_ns"]) == 4 and pol["finite"] is True
+
+    # replay: the same model on the logged inputs chooses exactly the logged actions
+    from tello_npe import cli
+
+    assert cli.main(["replay", str(log_path), "--model", work["model"], "--json"]) == 0
+    report = json.loads(capsys.readouterr().out)
+    a = report["agreement"]
+    assert a["observations"] == "exact logged inputs" and a["skipped"] == 0
+    assert a["both"] == 1.0 and a["decisions"] == len(data.topic(flog.POLICY))
+    assert report["outcome"] == "success" and report["min_clearance_m"] > 0.5
+
+
+def test_goal_box_is_the_live_rigid_body(work):
+    log_path = work["dir"] / "box.mcap"
+    code, out, err, twin = fly("--arena", work["open"], "--goal", "box", "--model", work["model"], "--seed", "1",
+                               "--log", str(log_path))
+    assert code == 0, err[-3000:]
+    assert twin["phase"] == "landed" and twin["goal_distance"] < 1.0
+    data = read_flight_log(log_path)
+    boxes = data.topic(flog.pose_topic("box"))
+    assert boxes and abs(boxes[-1].data.pose.position.x - 3.0) < 0.01
+
+
+def test_geofence_holds_with_a_wide_margin(work):
+    cfg = work["dir"] / "fence.toml"
+    cfg.write_text("[supervisor]\ngeofence_margin = 1.0\n")
+    log_path = work["dir"] / "fence.mcap"
+    # the goal sits on the fence's corner (x <= 3.0, y >= -2.5): the seeker pushes toward the walls
+    code, out, err, twin = fly("--arena", work["open"], "--goal=2.9,-2.4", "--model", work["model"],
+                               "--config", str(cfg), "--log", str(log_path))
+    assert code == 0, err[-3000:]
+    data = read_flight_log(log_path)
+    events = [e for m in data.topic(flog.SUPERVISOR) for e in m.data.get("events", [])]
+    assert "command clamped" in events and not any("breach" in e for e in events)
+    assert twin["min_wall_distance"] > 1.0 - 0.1  # never past the fence's breach tolerance
+    assert data.summary["clamped_commands"] > 0
+
+
+# -- failsafes under faults ------------------------------------------------------------------------------
+
+
+def _profile(work, name: str, text: str) -> str:
+    path = work["dir"] / f"{name}.toml"
+    path.write_text(text)
+    return str(path)
+
+
+def test_pose_lost_hovers_then_lands(work):
+    prof = _profile(work, "poselost", "[motive]\ntracking_lost_ms = 4000\ntracking_lost_after_s = 7.0\n"
+                                      "tracking_lost_bodies = ['tello1']\n")
+    log_path = work["dir"] / "poselost.mcap"
+    code, out, err, twin = fly("--arena", work["open"], "--goal=3.0,0.0", "--model", work["model"], "--faults", prof,
+                               "--log", str(log_path))
+    assert code == 1, err[-3000:]
+    data = read_flight_log(log_path)
+    seq = states(data)
+    i = seq.index("HOLDING")
+    assert "pose stale" in reasons(data, "HOLDING")[0] and seq[i + 1] == "LANDING"
+    assert "drone pose lost" in reasons(data, "LANDING")[0]
+    assert data.summary["outcome"].startswith("aborted: drone pose lost")
+    assert twin["phase"] == "landed" and not twin["crashed"]
+
+
+def test_video_freeze_hovers_and_the_flight_goes_on(work):
+    prof = _profile(work, "freeze", "[tello]\nvideo_freeze = { after_s = 6.0, duration_s = 2.0, mode = 'stall' }\n")
+    log_path = work["dir"] / "freeze.mcap"
+    code, out, err, twin = fly("--arena", work["open"], "--goal=3.0,0.0", "--model", work["model"], "--faults", prof,
+                               "--log", str(log_path))
+    assert code == 0, err[-3000:]
+    data = read_flight_log(log_path)
+    holds = reasons(data, "HOLDING")
+    assert any(r.startswith("video stalled") for r in holds) and "goal reached" in holds
+    seq = states(data)
+    stall = next(i for i, m in enumerate(changes(data)) if m.data["reason"].startswith("video stalled"))
+    assert seq[stall + 1] == "FLYING"  # it resumed
+    assert twin["phase"] == "landed"
+
+
+# -- signals -------------------------------------------------------------------------------------------
+
+
+def test_sigint_mid_flight_lands_and_the_log_is_complete(work):
+    log_path = work["dir"] / "sigint.mcap"
+    proc = start_fly("--arena", work["open"], "--goal=3.0,0.0", "--model", work["model"], "--log", str(log_path))
+    wait_for_state(proc, log_path, "FLYING")
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    code, out, err, twin = finish(proc)
+    assert code == 1, err[-3000:]
+    data = read_flight_log(log_path)
+    assert data.complete and states(data)[-2:] == ["LANDING", "LANDED"]
+    assert reasons(data, "LANDING") == ["SIGINT received"]
+    assert data.summary["outcome"] == "aborted: SIGINT received"
+    assert twin["phase"] == "landed" and not twin["crashed"]
+    assert "outcome: aborted: SIGINT received" in out
+
+
+def test_second_sigint_cuts_the_motors(work):
+    log_path = work["dir"] / "sigint2.mcap"
+    proc = start_fly("--arena", work["open"], "--goal=3.0,0.0", "--model", work["model"], "--log", str(log_path))
+    wait_for_state(proc, log_path, "FLYING")
+    proc.send_signal(signal.SIGINT)
+    time.sleep(0.3)
+    proc.send_signal(signal.SIGINT)
+    code, out, err, twin = finish(proc)
+    assert code == 1
+    data = read_flight_log(log_path)
+    assert data.complete and states(data)[-1] == "EMERGENCY"
+    assert any(e.startswith("emergency") for e in twin["mock"]["events"])
+    assert twin["phase"] in ("falling", "crashed", "landed")
+
+
+def test_sigterm_lands(work):
+    log_path = work["dir"] / "sigterm.mcap"
+    proc = start_fly("--arena", work["open"], "--goal=3.0,0.0", "--model", work["model"], "--log", str(log_path))
+    wait_for_state(proc, log_path, "FLYING")
+    proc.send_signal(signal.SIGTERM)
+    code, out, err, twin = finish(proc)
+    data = read_flight_log(log_path)
+    assert code == 1 and reasons(data, "LANDING") == ["SIGTERM received"] and twin["phase"] == "landed"
+
+
+def test_sigkill_leaves_a_readable_log(work):
+    log_path = work["dir"] / "sigkill.mcap"
+    proc = start_fly("--arena", work["open"], "--goal=3.0,0.0", "--model", work["model"], "--log", str(log_path))
+    wait_for_state(proc, log_path, "FLYING")
+    time.sleep(1.5)
+    killed = time.time_ns()
+    proc.kill()
+    proc.wait(10)
+    data = read_flight_log(log_path)
+    assert not data.complete and data.summary is None
+    assert "FLYING" in states(data)
+    last = max(m.log_time for msgs in data.messages.values() for m in msgs)
+    assert killed - last < 1_000_000_000  # at most the last second is missing
+    assert data.topic(flog.CAMERA) and data.topic(flog.POLICY)
+    from tello_npe.flight.replay import analyse
+
+    report = analyse(data)
+    assert "log ends before the flight did" in report["outcome"] and report["distance_m"] > 0.2
+
+
+# -- preflight refusals ----------------------------------------------------------------------------------
+
+
+def test_refuses_an_invalid_model(work):
+    bad = work["dir"] / "bad.onnx"
+    bad.write_bytes(b"not onnx")
+    log_path = work["dir"] / "badmodel.mcap"
+    code, out, err, twin = fly("--arena", "lab", "--goal", "box", "--model", str(bad), "--log", str(log_path))
+    assert code == 3 and "model invalid" in out and "bad.json" in out
+    assert not twin["flew"]
+    data = read_flight_log(log_path)
+    assert states(data)[-1] == "LANDED" and data.summary["outcome"].startswith("refused: model invalid")
+
+
+def test_refuses_a_goal_outside_the_geofence(work):
+    code, out, err, twin = fly("--arena", "lab", "--goal=9,0", "--model", work["model"],
+                               "--log", str(work["dir"] / "far.mcap"))
+    assert code == 3 and "goal at (9.00, 0.00) is outside the geofence" in out and not twin["flew"]
+
+
+def test_refuses_low_battery(work):
+    prof = _profile(work, "flat", "[tello]\nbattery_sag = { percent = 90.0 }\n")
+    code, out, err, twin = fly("--arena", "lab", "--goal", "box", "--model", work["model"], "--faults", prof,
+                               "--log", str(work["dir"] / "flat.mcap"))
+    assert code == 3 and "battery" in out and "below the 25% needed to take off" in out and not twin["flew"]
+
+
+def test_refuses_without_a_pose_or_video(work):
+    cfg = work["dir"] / "quick.toml"
+    cfg.write_text("[supervisor]\npreflight_timeout = 4.0\n")
+    prof = _profile(work, "novideo", "[tello]\nvideo_freeze = { after_s = 0.0, duration_s = 600.0, mode = 'stall' }\n")
+    code, out, err, twin = fly("--arena", "lab", "--goal", "box", "--model", work["model"], "--drone", "nobody",
+                               "--config", str(cfg), "--faults", prof, "--log", str(work["dir"] / "blind.mcap"))
+    assert code == 3 and not twin["flew"]
+    assert "no fresh pose of the drone (last never)" in out and "no video" in out
