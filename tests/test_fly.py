@@ -357,3 +357,18 @@ def test_refuses_without_a_pose_or_video(work):
                                "--config", str(cfg), "--faults", prof, "--log", str(work["dir"] / "blind.mcap"))
     assert code == 3 and not twin["flew"]
     assert "no fresh pose of the drone (last never)" in out and "no video" in out
+
+
+def test_dry_run_runs_everything_but_takeoff(work):
+    log_path = work["dir"] / "dry.mcap"
+    proc = start_fly("--arena", "lab", "--goal", "box", "--model", work["model"], "--dry-run", "--log", str(log_path))
+    wait_for_state(proc, log_path, "FLYING")
+    time.sleep(1.0)
+    proc.send_signal(signal.SIGINT)
+    code, out, err, twin = finish(proc)
+    assert code == 0, err[-3000:]
+    assert not twin["flew"] and twin["mock"]["rc"] == 0 and "takeoff" not in twin["mock"]["events"]
+    data = read_flight_log(log_path)
+    assert data.complete and data.meta("flight", "dry_run") is True
+    assert data.topic(flog.POLICY)  # the policy ran on the live camera and poses
+    assert not data.topic(flog.RC) or all(m.data["kind"] == "emergency" for m in data.topic(flog.RC))

@@ -88,6 +88,7 @@ class TelloLink:
         self._state_obj = None
         self._state_time: float | None = None
         self._reader = None
+        self._opener: threading.Thread | None = None
         self._jobs: queue.SimpleQueue = queue.SimpleQueue()
         self._busy: str | None = None
         self._worker = threading.Thread(target=self._work, name="tello-commands", daemon=True)
@@ -102,7 +103,8 @@ class TelloLink:
 
     def start_video(self) -> None:
         """Open djitellopy's frame reader on a thread (its open probes the stream for a few seconds)."""
-        threading.Thread(target=self._open_video, name="tello-video-open", daemon=True).start()
+        self._opener = threading.Thread(target=self._open_video, name="tello-video-open", daemon=True)
+        self._opener.start()
 
     def _open_video(self) -> None:
         from djitellopy.tello import BackgroundFrameRead
@@ -183,10 +185,15 @@ class TelloLink:
     def close(self) -> None:
         """Stop the frame reader and the worker; never land from here (the supervisor did that)."""
         self._jobs.put(None)
+        if self._opener is not None:  # never leave PyAV half-way through opening the stream
+            self._opener.join(timeout=8.0)
         reader = self._reader
         if reader is not None:
             reader._on_frame = None
-            reader.stopped = True
+            reader.stopped = True  # the decoder thread ends after its next frame
+            worker = getattr(reader, "worker", None)
+            if worker is not None and worker.is_alive():
+                worker.join(timeout=1.0)
         # djitellopy's end()/__del__ would land (blocking ~21 s with no drone) and streamoff
         self.tello.is_flying = False
         self.tello.stream_on = False

@@ -1,0 +1,114 @@
+"""The flight's pure parts (no drone, no sockets): goals, settings, frame-stack stamps, import hygiene."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tello_npe.arena import load_arena
+from tello_npe.flight.fly import FlightSettings, _stack_stamps, load_config, parse_goal
+from tello_npe.flight.supervisor import SupervisorConfigError
+from tello_npe.flight.tello_link import parse_address
+from tello_npe.observation import TimedFrameStack
+
+LAB = load_arena("lab")
+
+
+def test_goal_forms():
+    g = parse_goal("box", LAB)
+    assert g.body == "box" and g.position is None and g.radius == LAB.goals["box"].radius
+    g = parse_goal("mocap:marker7", LAB)
+    assert g.body == "marker7" and g.radius is None
+    assert parse_goal("1.5,-2", LAB).position == (1.5, -2.0, 0.0)
+    assert parse_goal(" 1,2,0.5 ", LAB).position == (1.0, 2.0, 0.5)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("1,x", "coordinates must be numbers"),
+    ("1,2,3,4", "expected X,Y or X,Y,Z"),
+    ("nan,1", "expected X,Y or X,Y,Z"),
+    ("kitchen", "not a rigid body"),
+    ("mocap:", "no rigid body name"),
+])
+def test_bad_goals_say_why(text, message):
+    with pytest.raises(ValueError, match=message):
+        parse_goal(text, LAB)
+
+
+def test_tello_address():
+    assert parse_address("192.168.10.1") == ("192.168.10.1", 8889)
+    assert parse_address("127.0.0.21:9000") == ("127.0.0.21", 9000)
+    for bad in ("", ":80", "h:x", "h:70000"):
+        with pytest.raises(ValueError):
+            parse_address(bad)
+
+
+def test_config_file_has_both_tables(tmp_path):
+    p = tmp_path / "flight.toml"
+    p.write_text("[supervisor]\nvideo_hold_age = 0.5\n[flight]\nrate_hz = 10\nheading_deg = 90\nkp_altitude = 2\n")
+    sup, flight = load_config(str(p), LAB)
+    assert sup.video_hold_age == 0.5 and sup.geofence_margin == LAB.geofence_margin
+    assert flight.rate_hz == 10 and flight.heading == pytest.approx(math.pi / 2) and flight.kp_altitude == 2
+    p.write_text("[supervisor]\ngeofence_margin = 0.8\n")
+    assert load_config(str(p), LAB)[0].geofence_margin == 0.8  # the file wins over the arena
+    assert load_config(None, LAB)[1] == FlightSettings()
+
+
+@pytest.mark.parametrize("text, message", [
+    ("[flight]\nrate = 3\n", "[flight] unknown key 'rate'"),
+    ("[flight]\nheading = 1\n", "[flight] unknown key 'heading'"),
+    ("[flight]\nkp_heading = 'x'\n", "must be a number"),
+    ("[fly]\nx = 1\n", "unknown table(s) ['fly']"),
+    ("[supervisor]\nvideo_land_age = 0.1\n", "must not exceed 'video_land_age'"),
+])
+def test_bad_config_names_file_and_key(tmp_path, text, message):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(SupervisorConfigError) as e:
+        load_config(str(p), LAB)
+    assert str(p) in str(e.value) and message in str(e.value)
+
+
+def test_logged_stack_stamps_are_the_frames_the_stack_uses():
+    """The log names the frames of each decision's stack; they must be exactly what TimedFrameStack stacked."""
+    rng = np.random.default_rng(0)
+    stack = TimedFrameStack(depth=4, size=8, interval=0.3)
+    history: list[tuple[float, int]] = []
+    frames: dict[int, np.ndarray] = {}
+    t = 0.0
+    for k in range(120):
+        t += rng.uniform(0.02, 0.06)  # jittery 30 Hz video with gaps
+        rgb = rng.integers(0, 256, (8, 8, 3), dtype=np.uint8)
+        stack.push(t, rgb)
+        history.append((t, k))
+        frames[k] = rgb.transpose(2, 0, 1)
+        del history[: max(0, len(history) - stack._history.maxlen)]
+        stamps = _stack_stamps(history, t, 4, 0.3)
+        expected = np.concatenate([frames[s] for s in stamps], axis=0)
+        assert np.array_equal(stack.stacked(t), expected), k
+
+
+def test_flight_code_imports_no_torch_pybullet_or_sim():
+    code = ("import sys, tello_npe.flight.fly, tello_npe.flight.replay, tello_npe.flight.log, "
+            "tello_npe.flight.supervisor, tello_npe.flight.tello_link, tello_npe.flight.simstack, "
+            "tello_npe.flight.summary, tello_npe.policy.runtime; "
+            "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'pybullet', 'sim', 'gymnasium')]; "
+            "print(bad); sys.exit(1 if bad else 0)")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       cwd=Path(__file__).resolve().parents[1])
+    assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_fly_usage_errors_exit_2(capsys):
+    from tello_npe import cli
+
+    assert cli.main(["fly", "--goal", "kitchen", "--model", "x.onnx"]) == 2
+    assert "not a rigid body" in capsys.readouterr().err
+    assert cli.main(["fly", "--faults", "lossy", "--model", "x.onnx"]) == 2
+    assert "--faults needs --sim" in capsys.readouterr().err
+    assert cli.main(["fly", "--tello", "h:x", "--model", "x.onnx"]) == 2
