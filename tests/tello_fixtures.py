@@ -103,6 +103,7 @@ def start_rig(host: str = MOCK_HOST, port: int = MOCK_PORT, arena: str = "lab", 
     from tello_npe.arena import load_arena
 
     _wait_for_djitellopy_ports()
+    release_frame_readers(only_stopped=True)  # left blocked by an earlier test, they would hold 11111
     twin = Twin(load_arena(arena), seed=seed)
     if layout is not None:
         twin.reset(layout=layout)
@@ -131,8 +132,9 @@ def _reader_threads() -> list[tuple[threading.Thread, Any]]:
     return out
 
 
-def release_frame_readers(timeout: float = 4.0, client_ip: str = "127.0.0.1") -> None:
-    """Stop every live djitellopy frame reader in this process, feeding it key frames until it notices.
+def release_frame_readers(timeout: float = 4.0, client_ip: str = "127.0.0.1", only_stopped: bool = False) -> None:
+    """Stop every live djitellopy frame reader in this process, feeding it key frames until it notices
+    (``only_stopped``: only those already told to stop, e.g. by ``streamoff()``, and stuck since).
 
     djitellopy's reader checks its stop flag only after it decodes a frame,
     so a reader whose stream has stopped would block forever holding its
@@ -141,7 +143,7 @@ def release_frame_readers(timeout: float = 4.0, client_ip: str = "127.0.0.1") ->
     """
     from sim.video import H264Encoder, packetise
 
-    readers = _reader_threads()
+    readers = [(t, r) for t, r in _reader_threads() if r.stopped or not only_stopped]
     if not readers:
         return
     ports = set()
