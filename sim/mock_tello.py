@@ -866,6 +866,7 @@ class MockTello:
                     enc = H264Encoder(size[0], size[1], fps, gop=self.config.gop, bitrate_mbps=self._bitrate,
                                       threads=self.config.encoder_threads)
                     generation, present, clean_frames = gen, False, 0
+                    last_rgb = None  # the size may have changed
                     next_t = self.clock()
                 frozen = self.faults.video_freeze(self._since(self._t_streamon))
                 if frozen == "stall":

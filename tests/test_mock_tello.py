@@ -221,3 +221,23 @@ def test_clean_shutdown_leaves_no_thread_or_port_behind():
             s.bind(addr)
         finally:
             s.close()
+
+
+def test_video_settings_apply_setresolution_setfps_setbitrate(tello_rig):
+    from djitellopy import Tello
+
+    tello, mock = tello_rig.tello, tello_rig.mock
+    tello.set_video_resolution(Tello.RESOLUTION_480P)
+    tello.set_video_fps(Tello.FPS_15)
+    tello.set_video_bitrate(Tello.BITRATE_2MBPS)
+    tello.streamon()
+    reader = tello.get_frame_read()
+    assert tello_rig.wait_until(lambda: reader.frame.shape == (480, 640, 3), 5.0)
+    n0 = mock.stats.video_frames
+    time.sleep(1.0)
+    assert 13 <= mock.stats.video_frames - n0 <= 17  # 15 fps
+    tello.set_video_resolution(Tello.RESOLUTION_720P)  # mid-stream: a new IDR with the new size
+    tello.set_video_fps(Tello.FPS_30)
+    assert tello_rig.wait_until(lambda: reader.frame.shape == (720, 960, 3), 3.0)
+    tello.set_wifi_credentials("lab", "secret")  # accepted, nothing to reboot
+    tello.connect_to_wifi("lab", "secret")
