@@ -16,7 +16,7 @@ import time
 EXTERNAL = {
     "mocap": ("mocap.bench", "main"),
     "tello": ("sim.bench_tello", "main"),
-    "flight": ("tello_npe.flight.bench", "main"),
+    "flight": ("tello_npe.flight.benchmark", "main"),
 }
 
 
