@@ -259,6 +259,7 @@ class Flight:
         self._loop_times: list[float] = []
         self._battery: float | None = None
         self._emergency_sent = 0
+        self._preprocess_ms = None
 
     # -- helpers -------------------------------------------------------------------------------------
 
@@ -319,6 +320,7 @@ class Flight:
             from tello_npe.observation import preprocess_frame
 
             chw = preprocess_frame(frame, self.policy.image_size)
+            self._preprocess_ms = (time.perf_counter() - t_frame) * 1e3  # from the frame's arrival
             self._stack.push(t_frame, chw.transpose(1, 2, 0))
             self._stack_stamps.append((t_frame, self.ns(t_frame)))
             del self._stack_stamps[: max(0, len(self._stack_stamps) - self._stack._history.maxlen)]
@@ -419,7 +421,8 @@ class Flight:
         record = {"frame_ns": self.ns(t_frame), "stack_ns": stamps, "distance": distance, "bearing": bearing,
                   "goal_features": gf, "q_forward": act.q_forward, "q_lateral": act.q_lateral,
                   "action": [act.forward, act.lateral], "velocity": list(velocity), "finite": finite,
-                  "inference_ms": inference}
+                  "inference_ms": inference, "since_frame_ms": (t0 - t_frame) * 1e3,
+                  "preprocess_ms": self._preprocess_ms}
         return velocity, record
 
     def _execute(self, d: Decision, state_age) -> tuple[str, tuple] | None:
@@ -579,7 +582,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="the Tello's address (default its own 192.168.10.1:8889)")
     parser.add_argument("--zenoh", default=None, metavar="CONFIG",
                         help="Zenoh config for the mocap poses: loopback (default), production-client, or a file")
-    parser.add_argument("--model", default=None, help="exported policy (models/NAME.onnx, card beside it)")
+    parser.add_argument("--model", default=None,
+                        help="exported policy (models/NAME.onnx, card beside it); default models/npe.onnx")
     parser.add_argument("--drone", default="tello1", help="the drone's rigid-body name in Motive (default tello1)")
     parser.add_argument("--config", default=None, metavar="TOML",
                         help="settings file with [supervisor] thresholds and [flight] loop settings")
@@ -630,15 +634,14 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_USAGE
 
     policy, model_error = None, None
-    if args.model is None:
-        model_error = "no --model given"
-    else:
-        try:
-            from tello_npe.policy.runtime import Policy
+    try:
+        from tello_npe.policy.runtime import DEFAULT_MODEL, Policy
 
-            policy = Policy.load(args.model)
-        except Exception as e:  # ModelCardError names file and field; anything else too
-            model_error = str(e)
+        if args.model is None:
+            args.model = str(DEFAULT_MODEL)
+        policy = Policy.load(args.model)
+    except Exception as e:  # ModelCardError names file and field; anything else too
+        model_error = str(e)
 
     sim = None
     zenoh_spec, zenoh_connect = args.zenoh, None
