@@ -258,6 +258,20 @@ def test_video_freeze_hovers_and_the_flight_goes_on(work):
     assert twin["phase"] == "landed"
 
 
+def test_lost_link_lands_and_keeps_trying(work):
+    prof = _profile(work, "linkloss", "[tello]\nlink_loss = { after_s = 5.0, duration_s = 2.0 }\n")
+    log_path = work["dir"] / "linkloss.mcap"
+    code, out, err, twin = fly("--arena", work["open"], "--goal=3.0,0.0", "--model", work["model"], "--faults", prof,
+                               "--log", str(log_path))
+    assert code == 1, err[-3000:]
+    data = read_flight_log(log_path)
+    assert reasons(data, "LANDING")[0].startswith("no Tello state")
+    lands = [m for m in data.topic(flog.RC) if m.data["kind"] == "land"]
+    assert len(lands) >= 2  # the first land went into the lost link; it was sent again
+    assert states(data)[-1] == "LANDED"
+    assert twin["phase"] == "landed" and not twin["crashed"]
+
+
 # -- signals -------------------------------------------------------------------------------------------
 
 

@@ -134,6 +134,17 @@ def test_no_tello_state_lands_and_keeps_trying():
     assert d.state is State.LANDED and d.outcome.kind == "aborted"
 
 
+def test_drifting_out_of_the_fence_while_landing_spoils_a_success():
+    s = airborne()
+    s.step(ok(1.0, position=(2.5, 0.0, 1.0)))
+    d = s.step(ok(1.6, position=(2.6, 0.0, 1.0)))
+    assert d.state is State.LANDING and d.outcome.success
+    d = s.step(ok(2.0, position=(3.85, 0.0, 0.6)))  # commands lost, the drone kept going
+    assert any("while landing" in e for e in d.events)
+    d = s.step(ok(3.0, position=(3.9, 0.0, 0.0), landed=True))
+    assert d.state is State.LANDED and str(d.outcome) == "aborted: geofence breach while landing"
+
+
 def test_landing_confirmed_by_a_low_pose_after_settling():
     s = airborne()
     s.step(ok(1.0, signals=("SIGTERM",)))

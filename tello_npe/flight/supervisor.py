@@ -352,6 +352,10 @@ def _age(age: float | None) -> str:
     return "never" if age is None else f"{age:.2f} s ago"
 
 
+def _for(age: float | None) -> str:
+    return "ever" if age is None else f"{age:.2f} s"
+
+
 class Supervisor:
     """Decides every command of one flight. Call `step(inputs)` once per loop tick."""
 
@@ -374,6 +378,7 @@ class Supervisor:
         self._nonfinite_run = 0
         self._last_velocity = (0.0, 0.0, 0.0, 0.0)
         self._goal_reached = False
+        self._landing_breach = False
 
     # -- public --------------------------------------------------------------------------------------
 
@@ -500,7 +505,7 @@ class Supervisor:
         if x.takeoff_result is not None and x.takeoff_result != "ok":
             return self._land(x, f"takeoff failed: {x.takeoff_result}", events)
         if x.state_age is None or x.state_age > c.state_land_age:
-            return self._land(x, f"no Tello state for {_age(x.state_age)}", events)
+            return self._land(x, f"no Tello state for {_for(x.state_age)}", events)
         if x.pose_age is None or x.pose_age > c.pose_land_age:
             return self._land(x, f"drone pose lost ({_age(x.pose_age)})", events)
         if x.video_age is None or x.video_age > c.video_land_age:
@@ -524,7 +529,7 @@ class Supervisor:
         if out:
             return out
         if x.state_age is None or x.state_age > c.state_land_age:
-            return self._land(x, f"no Tello state for {_age(x.state_age)}", events)
+            return self._land(x, f"no Tello state for {_for(x.state_age)}", events)
         if x.battery is not None and x.battery < c.min_battery_flight:
             return self._land(x, f"battery low ({x.battery:.0f}% < {c.min_battery_flight:.0f}%)", events)
         if self.flight_time(x.now) > c.max_flight_time:
@@ -580,6 +585,15 @@ class Supervisor:
         if x.landed:
             self._go(State.LANDED, "landing confirmed")
             return _NONE, ()
+        fresh = x.position is not None and x.pose_age is not None and x.pose_age <= c.pose_hold_age \
+            and _finite(x.position)
+        if fresh and not self._landing_breach:
+            excess = self.geofence.excess(x.position, horizontal_only=True)
+            if excess > c.breach_tolerance:  # drifting out while landing (e.g. commands lost): not a success
+                self._landing_breach = True
+                events.append(f"geofence breach by {excess:.2f} m while landing")
+                if self.outcome is not None and self.outcome.success:
+                    self.outcome = Outcome("aborted", "geofence breach while landing")
         low = (x.position is not None and x.pose_age is not None and x.pose_age <= c.pose_hold_age
                and _finite(x.position) and float(x.position[2]) < c.landed_height)
         if low:
