@@ -89,6 +89,10 @@ class FlightSettings:
     """JPEG quality of logged camera frames."""
     log_flush_interval: float = 0.5
     """The log closes a chunk at least this often (s): a killed flight loses at most this much."""
+    gil_switch_interval: float = 0.0001
+    """Python's thread switch interval during the flight (s; default 5 ms): short, so that the loop gets the
+    GIL back quickly after onnxruntime and OpenCV release it, instead of waiting on the decoder, Zenoh and
+    log threads."""
 
     @classmethod
     def from_dict(cls, data: dict, source: str) -> "FlightSettings":
@@ -450,8 +454,7 @@ class Flight:
             self.link.request_takeoff()
             return ("takeoff", ())
         if a is Action.LAND:
-            fresh = state_age is not None and state_age <= self.cfg.state_land_age
-            self.link.request_land(fresh)
+            self.link.request_land()
             return ("land", ())
         return None
 
@@ -479,7 +482,7 @@ class Flight:
     def run(self) -> int:
         old = {s: signal.signal(s, self.on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         old_switch = sys.getswitchinterval()
-        sys.setswitchinterval(0.0005)  # the loop thread gets the GIL back quickly from log/decoder threads
+        sys.setswitchinterval(self.settings.gil_switch_interval)
         errors_in_a_row = 0
         try:
             while not self.supervisor.done:

@@ -14,10 +14,11 @@
   the supervisor's back.
 - rc: sent with `send_command_without_return`, not `send_rc_control`, whose
   1 ms rate limit would silently drop a hover right after an rc.
-- Landing, "keep trying": while a land is pending and the Tello state is
-  stale (a link problem), each land the supervisor asks for is also sent as
-  a bare datagram; with fresh state the drone is known to be landing and the
-  pending command just waits for its `ok`.
+- Landing, "keep trying": the supervisor asks for a land every second until
+  it is confirmed (an `ok`, or mocap shows the drone on the floor). While a
+  land command waits for its reply, each new request sends the datagram
+  again: a command lost on the link is not waited for 12 s. A drone already
+  landing answers `error not flying` to the extra ones, which is harmless.
 """
 
 from __future__ import annotations
@@ -143,14 +144,15 @@ class TelloLink:
             self._busy = "takeoff"
             self._jobs.put("takeoff")
 
-    def request_land(self, state_fresh: bool) -> None:
+    def request_land(self) -> None:
+        """Land; called again by the supervisor every `land_retry` s until the landing is confirmed."""
         if self.land_confirmed:
             return
         if self._busy is None:
             self._busy = "land"
             self._jobs.put("land")
-        elif self._busy == "land" and not state_fresh:
-            self.tello.send_command_without_return("land")  # keep trying through a bad link
+        else:  # a land (or the takeoff) is waiting for its reply: the datagram may have been lost, send again
+            self.tello.send_command_without_return("land")
 
     def emergency(self) -> None:
         self.tello.send_command_without_return("emergency")
