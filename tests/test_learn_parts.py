@@ -141,3 +141,18 @@ def test_every_setting_has_a_docstring():
     docs = _field_docs(Settings)
     missing = [f for f in Settings.__dataclass_fields__ if not docs.get(f)]
     assert not missing
+
+
+def test_paper_preset_and_flags():
+    import argparse
+
+    from tello_npe.learn import train as train_mod
+
+    parser = argparse.ArgumentParser()
+    train_mod.add_arguments(parser)
+    s = train_mod.settings_from_args(parser.parse_args(["--out", "x", "--preset", "paper", "--seed", "4"]))
+    assert (s.image_size, s.frame_stack, s.batch_size, s.target_update_interval, s.seed) == (224, 4, 64, 4, 4)
+    assert s.alpha_schedule()(8000) == pytest.approx(0.9) and s.teacher_act_start == 0.0
+    assert QNetwork(s.network_config()).concat_features == 20_800
+    d = train_mod.settings_from_args(parser.parse_args(["--out", "x", "--method", "d3qn", "--no-augment"]))
+    assert d.method == "d3qn" and d.augment is False and d.alpha_schedule()(0) == 1.0

@@ -71,9 +71,9 @@ class Settings:
     max_minutes: float = 0.0
     """stop (and save) after this many minutes of wall clock; 0 = no limit"""
 
-    image_size: int = 64
+    image_size: int = 48
     """side of the square camera frames fed to the network, pixels (the paper: 224)"""
-    frame_stack: int = 4
+    frame_stack: int = 3
     """frames stacked per observation (the paper: 4)"""
     conv_channels: str = "32,64"
     """conv encoder output channels per layer"""
@@ -95,7 +95,7 @@ class Settings:
 
     learning_rate: float = 1e-4
     """Adam learning rate (the paper: 1e-4)"""
-    batch_size: int = 64
+    batch_size: int = 32
     """minibatch size (the paper: 64)"""
     gamma: float = 0.99
     """discount"""
@@ -103,12 +103,12 @@ class Settings:
     """replay capacity in frames (= transitions); the paper's code 10,000"""
     learning_starts: int = 1_000
     """environment steps before the first update"""
-    train_frequency: int = 1
+    train_frequency: int = 2
     """environment steps per update round (the paper: 1)"""
     gradient_steps: int = 1
     """gradient steps per update round"""
-    target_update_interval: int = 4
-    """gradient steps between hard copies of the online network into the target (the paper: 4)"""
+    target_update_interval: int = 500
+    """gradient steps between hard copies of the online network into the target (the paper: 4, which diverges here)"""
     max_grad_norm: float = 10.0
     """gradient-norm clip; 0 = none"""
     td_loss: str = "mse"
@@ -118,22 +118,22 @@ class Settings:
     """alpha at gradient step 0 (loss = alpha TD + (1 - alpha) imitation)"""
     alpha_increment: float = 0.05
     """alpha added every alpha_interval gradient steps"""
-    alpha_interval: int = 500
-    """gradient steps between alpha increments"""
-    alpha_cap: float = 0.9
-    """largest alpha"""
+    alpha_interval: int = 2000
+    """gradient steps between alpha increments (the paper: 500)"""
+    alpha_cap: float = 0.5
+    """largest alpha (the paper: 0.9)"""
 
-    eps_start: float = 1.0
+    eps_start: float = 0.3
     """epsilon of the epsilon-greedy agent at step 0"""
     eps_end: float = 0.05
     """final epsilon"""
-    eps_steps: int = 20_000
+    eps_steps: int = 5_000
     """environment steps over which epsilon falls linearly"""
-    teacher_act_start: float = 0.0
+    teacher_act_start: float = 0.5
     """probability that the teacher's action is executed instead of the agent's, at step 0 (the paper: 0)"""
     teacher_act_end: float = 0.0
     """that probability after teacher_act_steps"""
-    teacher_act_steps: int = 10_000
+    teacher_act_steps: int = 20_000
     """environment steps over which the teacher's probability falls linearly"""
 
     augment: bool = True
@@ -145,8 +145,8 @@ class Settings:
     noise_std: float = 5.0
     """Gaussian noise std in 0..255 units"""
 
-    threads: int = 2
-    """torch intra-op threads (the machine has 2 cores)"""
+    threads: int = 1
+    """torch intra-op threads; 1 is as fast as 2 on the shared 2-core machine and never stalls under load"""
     checkpoint_every: int = 25
     """episodes between checkpoints"""
     eval_every: int = 50
@@ -172,6 +172,17 @@ class Settings:
 
     def arenas(self) -> list[str]:
         return [a.strip() for a in self.arena.split(",") if a.strip()]
+
+
+PRESETS: dict[str, dict] = {
+    "cpu": {},
+    # The authors' code (REFERENCE.md §1): 224x224x4, batch 64, one update per step, target copy every 4
+    # updates, alpha 0.1 +0.05 / 500 updates up to 0.9, replay 10,000, the teacher never acts. For a GPU.
+    "paper": dict(image_size=224, frame_stack=4, batch_size=64, train_frequency=1, target_update_interval=4,
+                  buffer_size=10_000, alpha_interval=500, alpha_cap=0.9, eps_start=1.0, eps_steps=20_000,
+                  teacher_act_start=0.0, teacher_act_end=0.0),
+}
+"""Named starting points; flags given on the command line override them."""
 
 
 def _field_docs(cls) -> dict[str, str]:
@@ -201,7 +212,7 @@ def add_settings_arguments(parser: argparse.ArgumentParser, cls=Settings) -> Non
 
 
 def settings_from_args(args: argparse.Namespace, base: Settings | None = None) -> Settings:
-    base = base or Settings()
+    base = base or Settings(**PRESETS[getattr(args, "preset", None) or "cpu"])
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Settings)
              if getattr(args, f.name, None) is not None}
     return dataclasses.replace(base, **given)
@@ -551,6 +562,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="continue the run in --out from its checkpoint (its settings; flags given override; "
                              "the replay memory refills)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
+    parser.add_argument("--preset", choices=sorted(PRESETS), default=None,
+                        help="cpu: the measured CPU defaults; paper: the authors' configuration (224x224, for a GPU)")
     add_settings_arguments(parser)
 
 
