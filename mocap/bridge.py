@@ -267,21 +267,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="seconds between clock-sync echoes (0: off; latency is then server-side only)")
     parser.add_argument("--status-interval", type=float, default=1.0)
     parser.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
-                        help="override the config's Zenoh listen endpoints (repeatable)")
+                        help="override the config's Zenoh listen endpoints (repeatable; 'none': no listener)")
     parser.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
-                        help="override the config's Zenoh connect endpoints (repeatable)")
+                        help="override the config's Zenoh connect endpoints (repeatable; 'none': connect nowhere)")
     parser.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: run until Ctrl-C)")
     parser.add_argument("--quiet", action="store_true", help="do not print the status line")
 
 
 def run(args: argparse.Namespace) -> int:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+
+    def endpoints(values):
+        return None if values is None else [v for v in values if v != "none"]
+
     try:
         bridge = Bridge(args.server, multicast=args.multicast, local_address=args.local_address,
                         command_port=args.command_port, data_port=args.data_port,
                         multicast_group=args.multicast_group, up_axis=args.up_axis,
-                        zenoh_config=args.zenoh, zenoh_listen=args.zenoh_listen,
-                        zenoh_connect=args.zenoh_connect, bitstream=args.bitstream,
+                        zenoh_config=args.zenoh, zenoh_listen=endpoints(args.zenoh_listen),
+                        zenoh_connect=endpoints(args.zenoh_connect), bitstream=args.bitstream,
                         echo_interval=args.echo_interval, status_interval=args.status_interval)
         bridge.start()
     except (OSError, ValueError) as exc:
