@@ -49,7 +49,9 @@ def synthetic_frame(n_bodies: int, frame_number: int = 1, labeled: int = 0) -> n
     lms = tuple(nn.LabeledMarker(((i % n_bodies + 1) << 16) | (i + 1), (0.1 * i, 1.0, -0.4), 0.014, 2, 0.0001)
                 for i in range(labeled))
     return nn.FrameOfData(frame_number=frame_number, rigid_bodies=rbs, labeled_markers=lms, timestamp=12.5,
-                          stamp_camera_mid_exposure=10_000, stamp_data_received=20_000, stamp_transmit=30_000)
+                          stamp_camera_mid_exposure=10_000, stamp_data_received=20_000, stamp_transmit=30_000,
+                          precision_timestamp_secs=1_765_000_000, precision_timestamp_frac_secs=123_456,
+                          params=frame_number % 4)
 
 
 def synthetic_model_definitions(n_bodies: int) -> nn.ModelDefinitions:
@@ -148,6 +150,12 @@ def bench_parse(capture: Path = DEFAULT_CAPTURE, min_time: float = 1.0) -> list[
             w = [(r.id, r.position, r.orientation) for r in want.rigid_bodies]
             if g != w:
                 problem = "decodes different rigid bodies (misreads this bitstream)"
+                break
+            sfx = got.suffix
+            if (sfx.stamp_transmit, sfx.param & 0xFFFF, sfx.tracked_models_changed) != \
+                    (want.stamp_transmit, want.params & 0xFFFF, want.tracked_models_changed):
+                problem = (f"misreads the frame suffix: params {sfx.param} / models changed "
+                           f"{sfx.tracked_models_changed}, sent {want.params} / {want.tracked_models_changed}")
                 break
         if problem:
             lines.append(f"  natnet {version} (PyPI): cannot parse these frames: {problem}")
@@ -267,8 +275,34 @@ def _subscriber_main(argv) -> int:
     return 0
 
 
+def _motive_main(argv) -> int:
+    """Child process: the minimal Motive, until stdin closes."""
+    address, rate_hz, n_bodies = argv[0], float(argv[1]), int(argv[2])
+    motive = _MiniMotive(address, rate_hz, n_bodies).start()
+    print(f"port {motive.port}", flush=True)
+    sys.stdin.read()
+    motive.stop()
+    print(f"sent {motive.sent}", flush=True)
+    return 0
+
+
+class _MotiveProcess:
+    def __init__(self, address, rate_hz, n_bodies):
+        self.proc = subprocess.Popen([sys.executable, "-m", "mocap.bench", "_motive", address, str(rate_hz),
+                                      str(n_bodies)], stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        self.port = int(self.proc.stdout.readline().split()[1])
+        self.sent = 0
+
+    def stop(self):
+        out, _ = self.proc.communicate(timeout=10)
+        self.sent = int(out.split()[-1]) if out.strip() else 0
+
+
 def bench_latency(seconds: float = 10.0, rate_hz: float = 240.0, n_bodies: int = 2,
                   separate_process: bool = True, address: str = "127.0.0.12") -> list[str]:
+    """Motive stand-in, bridge and subscriber each in their own process (as in the
+    lab: Motive and the flight on other machines), or all in one with
+    ``separate_process=False``."""
     import zenoh
 
     from mocap import wire
@@ -276,7 +310,8 @@ def bench_latency(seconds: float = 10.0, rate_hz: float = 240.0, n_bodies: int =
     from mocap.zenoh_config import load_config
 
     endpoint = f"tcp/{address}:{_free_port(address)}"
-    motive = _MiniMotive(address, rate_hz, n_bodies).start()
+    motive = _MotiveProcess(address, rate_hz, n_bodies) if separate_process else \
+        _MiniMotive(address, rate_hz, n_bodies).start()
     received: dict[int, int] = {}
 
     def on_published(frame, received_ns):
@@ -311,7 +346,8 @@ def bench_latency(seconds: float = 10.0, rate_hz: float = 240.0, n_bodies: int =
         motive.stop()
     t_warm = min((t for _, t in arrivals), default=0) + int(warm * 1e9)
     lat = sorted((t - received[f]) / 1e6 for f, t in arrivals if f in received and t >= t_warm)
-    where = "a separate subscriber process" if separate_process else "a subscriber session in the bridge's process"
+    where = ("Motive stand-in, bridge and subscriber in 3 processes" if separate_process
+             else "Motive stand-in, bridge and subscriber in one process")
     lines = [f"== bridge added latency: datagram received -> Zenoh subscriber ({where})",
              f"   {rate_hz:.0f} Hz, {n_bodies} bodies, loopback TCP, {seconds:.0f} s after {warm:.0f} s warm-up"]
     if not lat:
@@ -433,6 +469,8 @@ def main(argv=None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] == "_subscribe":
         return _subscriber_main(argv[1:])
+    if argv and argv[0] == "_motive":
+        return _motive_main(argv[1:])
     p = argparse.ArgumentParser(prog="python -m mocap.bench", description=__doc__.splitlines()[0])
     p.add_argument("what", choices=("parse", "latency", "fuzz", "all"))
     p.add_argument("--capture", type=Path, default=DEFAULT_CAPTURE, help="pcapng of real Motive traffic")

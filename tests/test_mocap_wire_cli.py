@@ -90,3 +90,13 @@ def test_bridge_help_lists_the_flags():
     r = subprocess.run([sys.executable, "-m", "mocap", "--server", "127.0.0.10", "--zenoh", "/no/such.json5"],
                        cwd=REPO, env=_env(), capture_output=True, text=True)
     assert r.returncode == 1 and "no/such.json5" in r.stdout
+
+
+def test_mocap_stands_alone():
+    """mocap imports nothing of tello_npe or sim (it runs on the Motive PC by itself)."""
+    code = ("import sys, mocap.natnet, mocap.client, mocap.wire, mocap.frames, mocap.pcapng, mocap.bridge, "
+            "mocap.pose_source, mocap.zenoh_config, mocap.bench, mocap.__main__\n"
+            "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('tello_npe', 'sim'))\n"
+            "print(bad); sys.exit(1 if bad else 0)")
+    r = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=_env(), capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
