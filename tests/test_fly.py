@@ -317,11 +317,11 @@ def test_second_sigint_cuts_the_motors(work):
     time.sleep(0.3)
     proc.send_signal(signal.SIGINT)
     code, out, err, twin = finish(proc)
-    assert code == 1
+    assert code == 1, err[-3000:]
     data = read_flight_log(log_path)
-    assert data.complete and states(data)[-1] == "EMERGENCY"
-    assert any(e.startswith("emergency") for e in twin["mock"]["events"])
-    assert twin["phase"] in ("falling", "crashed", "landed")
+    assert data.complete and states(data)[-1] == "EMERGENCY", states(data)
+    assert any(e.startswith("emergency") for e in twin["mock"]["events"]), json.dumps(twin)
+    assert twin["phase"] in ("falling", "crashed", "landed"), twin
 
 
 def test_sigterm_lands(work):

@@ -530,7 +530,7 @@ class Flight:
         """The loop itself failed: land by hand."""
         for _ in range(3):
             try:
-                self.link.tello.send_command_without_return("land")
+                self.link.land_now()
             except Exception:
                 pass
             time.sleep(0.05)

@@ -23,7 +23,7 @@ LEVELS = (-1.0, -0.5, 0.0, 0.5, 1.0)
 
 
 def build(out: str | Path, image_size: int = 64, frame_stack: int = 4, distance_scale: float = 10.0,
-          slow_radius: float = 1.5, max_speed: float = 1.0, step_seconds: float = 0.3,
+          slow_radius: float = 0.75, max_speed: float = 1.0, step_seconds: float = 0.3,
           nan: bool = False) -> Path:
     """Write out (ONNX) and its card beside it; returns the ONNX path. `nan=True`: every Q-value is NaN."""
     import numpy as np

@@ -116,6 +116,7 @@ class SimStack:
         """The twin's ground truth now (also kept in `final`)."""
         if self.proc is None or self.proc.poll() is not None:
             return None
+        time.sleep(0.5)  # let the devices take in the last datagrams sent (an emergency just before exit)
         try:
             self.proc.stdin.write("report\n")
             self.proc.stdin.flush()

@@ -154,6 +154,10 @@ class TelloLink:
         else:  # a land (or the takeoff) is waiting for its reply: the datagram may have been lost, send again
             self.tello.send_command_without_return("land")
 
+    def land_now(self) -> None:
+        """A bare `land` datagram, for when nothing else works."""
+        self.tello.send_command_without_return("land")
+
     def emergency(self) -> None:
         self.tello.send_command_without_return("emergency")
 

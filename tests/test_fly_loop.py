@@ -1,0 +1,151 @@
+"""The flight loop (`Flight`) against a stand-in drone and Motive in this process: no UDP, no djitellopy.
+
+The stand-ins are only the drone (kinematic, answering takeoff/land at once) and Motive (its poses); the
+loop, the supervisor, the policy runtime, the observation code and the MCAP log are the real ones. This
+covers what the `--sim` tests cannot reach cheaply: an exception inside the loop, and a loop that keeps
+failing.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from mocap.wire import Pose
+from tello_npe.arena import load_arena
+from tello_npe.flight import log as flog
+from tello_npe.flight.fly import FlightSettings, Flight, FrameSlot, parse_goal
+from tello_npe.flight.log import read_flight_log
+from tello_npe.flight.supervisor import State, SupervisorConfig
+
+pytest.importorskip("onnx")
+
+
+class StandInDrone:
+    """Takes rc as velocity (0.04 m/s per unit), takeoff/land in 0.2 s, a state packet per poll."""
+
+    def __init__(self):
+        self.position = np.array([-3.0, 0.0, 0.0])
+        self.velocity = np.zeros(3)
+        self.takeoff_result = None
+        self.land_confirmed = False
+        self.sent: list = []
+        self._t = time.perf_counter()
+        self._lock = threading.Lock()
+
+    def step(self) -> None:
+        with self._lock:
+            now = time.perf_counter()
+            self.position += self.velocity * (now - self._t)
+            self._t = now
+
+    def poll_state(self, now):
+        return {"bat": 80, "h": int(self.position[2] * 100)}, 0.01, True
+
+    def send_rc(self, a, b, c, d):
+        self.step()
+        self.sent.append(("rc", a, b, c, d))
+        with self._lock:
+            self.velocity = np.array([b * 0.04, -a * 0.04, c * 0.01])  # yaw stays 0: body = world
+
+    def request_takeoff(self):
+        self.sent.append(("takeoff",))
+        self.position[2] = 1.0
+        self.takeoff_result = "ok"
+
+    def request_land(self):
+        self.sent.append(("land",))
+        with self._lock:
+            self.velocity[:] = 0
+            self.position[2] = 0.0
+        self.land_confirmed = True
+
+    def land_now(self):
+        self.sent.append(("land-now",))
+
+    def emergency(self):
+        self.sent.append(("emergency",))
+
+
+class StandInMotive:
+    def __init__(self, drone: StandInDrone, fail_after: int | None = None, fail_always_after: int | None = None):
+        self.drone, self.calls, self.frame = drone, 0, 0
+        self.fail_after, self.fail_always_after = fail_after, fail_always_after
+
+    def latest_with_age(self, name):
+        self.calls += 1
+        if self.fail_after is not None and self.calls == self.fail_after:
+            raise RuntimeError("mocap exploded")
+        if self.fail_always_after is not None and self.calls >= self.fail_always_after:
+            raise RuntimeError("mocap keeps exploding")
+        self.drone.step()
+        self.frame += 1
+        return Pose(name, 1, self.frame, 0, tuple(self.drone.position), (0.0, 0.0, 0.0, 1.0)), 0.005
+
+
+def _flight(tmp_path, motive_kw: dict):
+    from tello_npe.flight.reference_policy import build
+    from tello_npe.policy.runtime import Policy
+
+    arena = load_arena("lab")
+    drone = StandInDrone()
+    wake = threading.Event()
+    frames = FrameSlot(wake)
+    policy = Policy(build(tmp_path / "seeker.onnx", image_size=32))
+    flight = Flight(arena=arena, goal=parse_goal("-1.5,-2.5", arena), link=drone,
+                    poses=StandInMotive(drone, **motive_kw), policy=policy, model_error=None,
+                    supervisor_config=SupervisorConfig(), settings=FlightSettings(), drone="tello1", dry_run=False,
+                    log_path=tmp_path / "loop.mcap", metadata={"twin": False, "drone": "tello1"}, obstacles=(),
+                    body_radius=0.1, wake=wake, frames=frames, quiet=True)
+    stop = threading.Event()
+
+    def camera():  # 30 Hz frames
+        rgb = np.full((72, 96, 3), 90, np.uint8)
+        while not stop.wait(1 / 30):
+            frames.put(rgb, time.perf_counter())
+
+    threading.Thread(target=camera, daemon=True).start()
+    return flight, drone, stop
+
+
+def test_the_loop_flies_the_stand_in_to_the_goal(tmp_path):
+    flight, drone, stop = _flight(tmp_path, {})
+    try:
+        code = flight.run()
+    finally:
+        stop.set()
+    assert code == 0 and str(flight.supervisor.outcome) == "success"
+    assert math.hypot(drone.position[0] + 1.5, drone.position[1] + 2.5) < 0.5
+    kinds = [s[0] for s in drone.sent]
+    assert kinds[0] == "takeoff" and kinds[-1] == "land" and kinds.count("rc") > 20
+
+
+def test_an_exception_in_the_loop_lands(tmp_path):
+    flight, drone, stop = _flight(tmp_path, {"fail_after": 40})
+    try:
+        code = flight.run()
+    finally:
+        stop.set()
+    assert code == 1
+    assert str(flight.supervisor.outcome) == "aborted: exception: RuntimeError: mocap exploded"
+    assert ("land",) in drone.sent and flight.supervisor.state is State.LANDED
+    data = read_flight_log(tmp_path / "loop.mcap")
+    assert data.complete
+    assert any("exception: RuntimeError: mocap exploded" in m.data.message for m in data.topic(flog.EVENTS))
+    assert data.summary["outcome"] == "aborted: exception: RuntimeError: mocap exploded"
+
+
+def test_a_loop_that_keeps_failing_lands_by_hand_and_still_closes_its_log(tmp_path):
+    flight, drone, stop = _flight(tmp_path, {"fail_always_after": 40})
+    try:
+        code = flight.run()
+    finally:
+        stop.set()
+    assert code == 1
+    assert drone.sent.count(("land-now",)) >= 3
+    data = read_flight_log(tmp_path / "loop.mcap")
+    assert data.complete and data.summary is not None
