@@ -95,11 +95,17 @@ class Bridge:
                 self._zenoh_spec, listen=self._zenoh_listen, connect=self._zenoh_connect)
             self._session = zenoh.open(cfg)
             self._own_session = True
-        self._status_pub = self._session.declare_publisher(
-            wire.STATUS_KEY, congestion_control=zenoh.CongestionControl.DROP,
-            priority=zenoh.Priority.DATA)
-        self._stop.clear()
-        self.client.start()
+        try:
+            self._status_pub = self._session.declare_publisher(
+                wire.STATUS_KEY, congestion_control=zenoh.CongestionControl.DROP,
+                priority=zenoh.Priority.DATA)
+            self._stop.clear()
+            self.client.start()
+        except Exception:
+            if self._own_session:
+                self._session.close()
+                self._session = None
+            raise
         self._status_thread = threading.Thread(target=self._status_loop, name="mocap-status", daemon=True)
         self._status_thread.start()
         return self
@@ -288,8 +294,8 @@ def run(args: argparse.Namespace) -> int:
                         zenoh_connect=endpoints(args.zenoh_connect), bitstream=args.bitstream,
                         echo_interval=args.echo_interval, status_interval=args.status_interval)
         bridge.start()
-    except (OSError, ValueError) as exc:
-        print(f"bridge: {exc}")
+    except Exception as exc:       # OSError (sockets, files), ValueError, zenoh.ZError
+        print(f"bridge: cannot start: {exc}")
         return 1
     stop = threading.Event()
 

@@ -171,3 +171,21 @@ def test_pose_goes_stale_when_motive_stops():
         report = src.staleness()
         assert report["tello1"]["stale"] and report["tello1"]["age"] > 0.2
         assert src.is_stale("nobody") and src.age("nobody") is None
+
+
+def test_bridge_and_pose_source_share_one_session():
+    """In-process use (the flight's --sim mode): one Zenoh session for both."""
+    from mocap.zenoh_config import open_session
+
+    session = open_session(None, listen=[], connect=[])
+    motive = SimulatedMotive(lambda: {"tello1": TELLO}, address=MOTIVE_ADDR, rate_hz=120).start()
+    try:
+        with Bridge(MOTIVE_ADDR, command_port=motive.command_address[1], local_address=BRIDGE_ADDR,
+                    data_port=0, session=session) as bridge, PoseSource(session) as source:
+            pose = source.wait_for("tello1", 5.0)
+            assert pose is not None and pose.position == pytest.approx(TELLO[0], abs=1e-6)
+            assert bridge.session is session
+        assert not session.is_closed()      # neither closed a session it did not open
+    finally:
+        motive.stop()
+        session.close()
