@@ -87,7 +87,7 @@ class StandInMotive:
         return Pose(name, 1, self.frame, 0, tuple(self.drone.position), (0.0, 0.0, 0.0, 1.0)), 0.005
 
 
-def _flight(tmp_path, motive_kw: dict):
+def _flight(tmp_path, motive_kw: dict, settings: FlightSettings = FlightSettings()):
     from tello_npe.flight.reference_policy import build
     from tello_npe.policy.runtime import Policy
 
@@ -98,7 +98,7 @@ def _flight(tmp_path, motive_kw: dict):
     policy = Policy(build(tmp_path / "seeker.onnx", image_size=32))
     flight = Flight(arena=arena, goal=parse_goal("-1.5,-2.5", arena), link=drone,
                     poses=StandInMotive(drone, **motive_kw), policy=policy, model_error=None,
-                    supervisor_config=SupervisorConfig(), settings=FlightSettings(), drone="tello1", dry_run=False,
+                    supervisor_config=SupervisorConfig(), settings=settings, drone="tello1", dry_run=False,
                     log_path=tmp_path / "loop.mcap", metadata={"twin": False, "drone": "tello1"}, obstacles=(),
                     body_radius=0.1, wake=wake, frames=frames, quiet=True)
     stop = threading.Event()
@@ -149,3 +149,15 @@ def test_a_loop_that_keeps_failing_lands_by_hand_and_still_closes_its_log(tmp_pa
     assert drone.sent.count(("land-now",)) >= 3
     data = read_flight_log(tmp_path / "loop.mcap")
     assert data.complete and data.summary is not None
+
+
+def test_a_configured_rate_decides_at_that_rate(tmp_path):
+    flight, drone, stop = _flight(tmp_path, {}, FlightSettings(rate_hz=10.0))
+    try:
+        code = flight.run()
+    finally:
+        stop.set()
+    assert code == 0
+    pol = read_flight_log(tmp_path / "loop.mcap").topic(flog.POLICY)
+    rate = (len(pol) - 1) / ((pol[-1].log_time - pol[0].log_time) / 1e9)
+    assert 8.0 <= rate <= 10.5, rate

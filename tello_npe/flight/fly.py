@@ -328,11 +328,12 @@ class Flight:
             self._stack.push(t_frame, chw.transpose(1, 2, 0))
             self._stack_stamps.append((t_frame, self.ns(t_frame)))
             del self._stack_stamps[: max(0, len(self._stack_stamps) - self._stack._history.maxlen)]
-        due = frame is not None and (self.settings.rate_hz <= 0 or now - self._last_decision_t >=
-                                     1.0 / self.settings.rate_hz - 1e-4)
-        if self.settings.rate_hz > 0 and not due and self.frames.last_arrival is not None and self._stack is not None \
-                and len(self._stack) and now - self._last_decision_t >= 1.0 / self.settings.rate_hz:
-            due, t_frame = True, self._stack_stamps[-1][0]
+        if self.settings.rate_hz <= 0:  # at the video rate: on every new frame
+            due = frame is not None
+        else:  # at the configured rate, over the newest frame (its arrival starts the latency clock)
+            due = bool(self._stack_stamps) and now - self._last_decision_t >= 1.0 / self.settings.rate_hz - 1e-4
+            if due:
+                t_frame = self._stack_stamps[-1][0]
         airborne = self.supervisor.state in (State.FLYING, State.HOLDING)
         if due and airborne and self.policy is not None and position is not None and goal is not None:
             self._last_decision_t = now
