@@ -22,13 +22,14 @@ raised for any input bytes.
 
 Speed: the frame parser uses precompiled :class:`struct.Struct` objects and
 ``unpack_from``/``iter_unpack`` on a memoryview; a frame with a few rigid
-bodies parses in well under 15 µs in CPython (see ``python -m mocap.bench``).
+bodies parses in about 5-7 µs in CPython (see ``python -m mocap.bench parse``):
+marker arrays are bounds-checked at parse time but decoded only when read.
 """
 
 from __future__ import annotations
 
 import struct
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from collections.abc import Sequence
 from typing import NamedTuple, Union
 
@@ -43,7 +44,8 @@ __all__ = [
     "MarkerSetDescription", "SkeletonDescription", "OtherDescription", "ModelDefinitions",
     "Connect", "Discovery", "KeepAlive", "RequestModelDefinitions", "RequestFrame",
     "Disconnect", "EchoRequest", "EchoResponse", "Request", "Response", "MessageString",
-    "UnrecognizedRequest", "message_id", "parse", "parse_frame", "parse_server_info",
+    "UnrecognizedRequest", "Packed", "DD_MARKERSET", "DD_RIGIDBODY", "DD_SKELETON", "DD_FORCEPLATE",
+    "DD_DEVICE", "DD_CAMERA", "DD_ASSET", "message_id", "parse", "parse_frame", "parse_server_info",
     "parse_model_definitions", "pack_frame", "pack_server_info", "pack_model_definitions",
     "pack_connect", "pack_discovery", "pack_keep_alive", "pack_request_model_definitions",
     "pack_request_frame", "pack_disconnect", "pack_echo_request", "pack_echo_response",
@@ -187,7 +189,7 @@ class LabeledMarker(NamedTuple):
 
 class MarkerSet(NamedTuple):
     name: str
-    markers: tuple           # of (x, y, z)
+    markers: tuple           # of (x, y, z); a Packed sequence when parsed
 
 
 class Skeleton(NamedTuple):
@@ -209,6 +211,10 @@ class AnalogDevice(NamedTuple):
 
 
 class FrameOfData(NamedTuple):
+    """A frame. When parsed, the marker arrays (``unlabeled_markers``,
+    ``labeled_markers``, each marker set's and asset's markers) are
+    :class:`Packed` sequences: checked, decoded when read, equal to tuples."""
+
     frame_number: int
     marker_sets: tuple = ()
     unlabeled_markers: tuple = ()

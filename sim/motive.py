@@ -32,7 +32,6 @@ monotonic clock at ``clock_frequency``.
 from __future__ import annotations
 
 import argparse
-import math
 import random
 import socket
 import struct

@@ -19,7 +19,7 @@ from mocap.bridge import Bridge
 from mocap.pose_source import PoseSource
 from mocap.zenoh_config import load_config
 from sim.motive import SimulatedMotive
-from test_mocap_helpers import free_port, wait_until
+from test_mocap_helpers import free_port
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs the openssl CLI")
 
