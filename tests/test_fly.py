@@ -213,7 +213,7 @@ def test_geofence_holds_with_a_wide_margin(work):
     assert code == 0, err[-3000:]
     data = read_flight_log(log_path)
     events = [e for m in data.topic(flog.SUPERVISOR) for e in m.data.get("events", [])]
-    assert "command clamped" in events and not any("breach" in e for e in events)
+    assert "geofence clamp" in events and not any("breach" in e for e in events)
     assert twin["min_wall_distance"] > 1.0 - 0.1  # never past the fence's breach tolerance
     assert data.summary["clamped_commands"] > 0
 

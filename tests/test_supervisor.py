@@ -262,7 +262,8 @@ def test_command_toward_a_wall_is_clamped_and_slides_along_it():
     s = airborne()
     # 0.2 m from the fence's +x face, heading +x (yaw 0), asking 0.8 m/s forward and 0.5 left
     d = s.step(ok(1.0, position=(3.5, -2.0, 1.0), velocity=(0.8, 0.5, 0.0, 0.0), goal=(-3.0, 3.0, 0.5)))
-    assert d.command.action is Action.RC and d.command.clamped
+    assert d.command.action is Action.RC and d.command.clamped and d.command.fenced
+    assert d.events == ("geofence clamp",)
     vx, vy = d.command.velocity[:2]
     assert vx == pytest.approx((FENCE.hi[0] - 3.5) / CFG.prediction_horizon, abs=1e-6)
     assert vy == pytest.approx(0.5)  # the lateral part is untouched

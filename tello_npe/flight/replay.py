@@ -48,7 +48,20 @@ def analyse(data: FlightLogData) -> dict:
     all_times = [m.log_time for msgs in data.messages.values() for m in msgs]
     t0 = min(all_times) if all_times else 0
     t_end = max(all_times) if all_times else 0
-    sup = data.topic(flog.SUPERVISOR)
+    records = data.topic(flog.SUPERVISOR)
+    sup = []  # the state changes (the channel also carries event-only records)
+    for m in records:
+        if m.data.get("changed") is False:
+            continue
+        if sup and (sup[-1].data.get("state"), sup[-1].data.get("reason")) == (m.data.get("state"),
+                                                                               m.data.get("reason")):
+            continue
+        sup.append(m)
+    events: dict[str, int] = {}
+    for m in records:
+        for e in m.data.get("events", []):
+            key = e.split(" by ")[0].split(" (")[0]
+            events[key] = events.get(key, 0) + 1
     timeline = [{"t": round(_t(m.log_time, t0), 3), "state": m.data.get("state"), "reason": m.data.get("reason", "")}
                 for m in sup]
     start = next((m.log_time for m in sup if m.data.get("state") in ("TAKING_OFF",)), None)
@@ -104,6 +117,7 @@ def analyse(data: FlightLogData) -> dict:
         "latency_ms_p50": None if not latencies else round(percentile(latencies, 50), 3),
         "latency_ms_p99": None if not latencies else round(percentile(latencies, 99), 3),
         "commands": rc_kinds,
+        "events": events,
         "nonfinite_outputs": sum(1 for m in policy if m.data.get("finite") is False),
         "camera_frames": len(data.topic(flog.CAMERA)),
     }
@@ -183,6 +197,8 @@ def format_report(report: dict) -> str:
     lines.append(f"decisions: {report['decisions']} at {rate}; decision latency {lat}; holding "
                  f"{report['holding_s']:.1f} s; commands {report['commands']}; non-finite outputs "
                  f"{report['nonfinite_outputs']}; camera frames {report['camera_frames']}")
+    if report.get("events"):
+        lines.append("supervisor events: " + ", ".join(f"{k} x{v}" for k, v in sorted(report["events"].items())))
     if "agreement" in report:
         a = report["agreement"]
         pct = (lambda v: "n/a" if v is None else f"{100 * v:.1f}%")

@@ -280,6 +280,8 @@ class Command:
     """Body frame: vx forward, vy left, vz up (m/s), yaw rate CCW (rad/s). Zero unless action is RC."""
     clamped: bool = False
     """True when the geofence or a speed cap changed the requested velocity."""
+    fenced: bool = False
+    """True when the geofence clamp changed it."""
 
 
 @dataclass(frozen=True)
@@ -368,7 +370,8 @@ class Supervisor:
         self.outcome: Outcome | None = None
         self.transitions: list[Transition] = []
         self.nonfinite_count = 0  # over the whole flight
-        self.clamp_count = 0
+        self.clamp_count = 0  # ticks whose command the geofence clamped
+        self._fencing = False
         self._started: float | None = None
         self._takeoff_time: float | None = None
         self._landing_since: float | None = None
@@ -572,9 +575,11 @@ class Supervisor:
         command = self._clamp(x, velocity)
         if x.velocity is not None:
             self._last_velocity = tuple(float(v) for v in x.velocity)
-        if command.clamped:
+        if command.fenced:
             self.clamp_count += 1
-            events.append("command clamped")
+            if not self._fencing:  # one event when a clamp starts, not one per tick
+                events.append("geofence clamp")
+        self._fencing = command.fenced
         self._go(State.FLYING, "dry run" if self.dry_run else "policy")
         return command, ()
 
@@ -645,7 +650,7 @@ class Supervisor:
             clamped = True
             vx, vy = world_to_body(wx2, wy2, yaw)
             vz = vz2
-        return Command(Action.RC, (vx, vy, vz, wz), clamped)
+        return Command(Action.RC, (vx, vy, vz, wz), clamped, fenced)
 
 
 def _box(fence: Geofence) -> str:
