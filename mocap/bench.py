@@ -313,9 +313,11 @@ def bench_latency(seconds: float = 10.0, rate_hz: float = 240.0, n_bodies: int =
     motive = _MotiveProcess(address, rate_hz, n_bodies) if separate_process else \
         _MiniMotive(address, rate_hz, n_bodies).start()
     received: dict[int, int] = {}
+    processing: list[int] = []
 
     def on_published(frame, received_ns):
         received[frame.frame_number] = received_ns
+        processing.append(time.monotonic_ns() - received_ns)
 
     bridge = Bridge(address, command_port=motive.port, local_address=address, data_port=0,
                     zenoh_listen=[endpoint], zenoh_connect=[], on_published=on_published).start()
@@ -355,6 +357,11 @@ def bench_latency(seconds: float = 10.0, rate_hz: float = 240.0, n_bodies: int =
     q = lambda p: lat[min(len(lat) - 1, int(round(p * (len(lat) - 1))))]  # noqa: E731
     sent = motive.sent
     lines.append(f"   samples {len(lat)}  p50 {q(0.5):.3f} ms  p90 {q(0.9):.3f} ms  p99 {q(0.99):.3f} ms  max {lat[-1]:.3f} ms")
+    proc_ms = sorted(v / 1e6 for v in processing)
+    if proc_ms:
+        pq = lambda p: proc_ms[min(len(proc_ms) - 1, int(round(p * (len(proc_ms) - 1))))]  # noqa: E731
+        lines.append(f"   of which in the bridge (received -> {n_bodies} puts returned): p50 {pq(0.5):.3f} ms  "
+                     f"p99 {pq(0.99):.3f} ms")
     lines.append(f"   frames sent {sent}, bridge frames {status['frames']}, dropped {status['dropped_frames']}, "
                  f"malformed {status['malformed_datagrams']}")
     return lines
