@@ -264,9 +264,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--up-axis", choices=("y", "z"), default="y",
                         help="the up axis Motive streams (its Streaming > Up Axis setting; default y)")
     parser.add_argument("--local-address", default="",
-                        help="local interface address to bind and join multicast on (default: any)")
-    parser.add_argument("--command-port", type=int, default=nn.COMMAND_PORT)
-    parser.add_argument("--data-port", type=int, default=nn.DATA_PORT)
+                        help="local address to bind and join multicast on (default: the one routing to --server)")
+    parser.add_argument("--command-port", type=int, default=nn.COMMAND_PORT, help="Motive's command port")
+    parser.add_argument("--data-port", type=int, default=nn.DATA_PORT, help="multicast data port")
     parser.add_argument("--multicast-group", default=nn.MULTICAST_GROUP)
     parser.add_argument("--bitstream", default=None, help="ask Motive (unicast, 4.0+) for this bitstream, e.g. 4.1")
     parser.add_argument("--echo-interval", type=float, default=1.0,

@@ -10,8 +10,9 @@ What it does, in order:
    ids to names; requests them again when a frame says the tracked models
    changed, or when a frame carries an id it has no name for;
 4. receives frames: unicast on the command socket (Motive answers the address
-   the connect came from) and, in both modes, on the data socket (multicast:
-   bound to the data port and joined to 239.255.42.99);
+   the connect came from; a second socket on an ephemeral port is read too),
+   multicast on the data socket, bound to the data port and joined to
+   239.255.42.99 on the local address;
 5. sends NAT_KEEPALIVE every ``keepalive_interval`` (unicast) and, if
    ``echo_interval`` > 0, echo requests to estimate the server clock offset
    (minimum round trip of the last few pings), from which the latency from
@@ -90,8 +91,16 @@ class ClockSync:
         return server_ticks * 1_000_000_000 // frequency + off
 
 
-def _bind_address(local_address: str) -> str:
-    return local_address or "0.0.0.0"
+def route_address(server: str, port: int = nn.COMMAND_PORT) -> str:
+    """The local address the kernel would send to ``server`` from (no packet is sent)."""
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        s.connect((server, port))
+        return s.getsockname()[0]
+    except OSError:
+        return "0.0.0.0"
+    finally:
+        s.close()
 
 
 class NatNetClient:
@@ -148,7 +157,9 @@ class NatNetClient:
     def start(self) -> "NatNetClient":
         if self._thread is not None:
             raise RuntimeError("client already started")
-        bind = _bind_address(self.local_address)
+        # no local address given: the one that routes to the server (loopback for a
+        # local Motive), never every interface
+        bind = self.local_address or route_address(self.server, self.command_port)
         cmd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         cmd.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         cmd.bind((bind, 0))
@@ -161,7 +172,9 @@ class NatNetClient:
             mreq = socket.inet_aton(self.multicast_group) + iface
             data.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, mreq)
         else:
-            data.bind((bind, self.data_port))
+            # unicast: Motive answers the command socket's address; this socket only
+            # catches frames a server might send elsewhere, on an ephemeral port
+            data.bind((bind, 0))
         cmd.setblocking(False)
         data.setblocking(False)
         self._cmd, self._data = cmd, data
