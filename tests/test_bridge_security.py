@@ -116,6 +116,15 @@ def test_production_profile_on_loopback(pki):
             assert seen_ids and 99 not in seen_ids, "the forged pose must not reach anyone"
             assert source.latest("tello1").id != 99
             assert source.rejected == 0
+            # ...while a session that logs in as the bridge may (a bridge behind a separate router)
+            relay = zenoh.open(client_config(pki, endpoint, "mocap-bridge", "bridge-test-pw"))
+            opened.append(relay)
+            relayed = wire.encode_pose(wire.Pose("relay1", 77, 5, 0, (1.0, 1.0, 1.0), (0.0, 0.0, 0.0, 1.0)))
+            time.sleep(0.2)
+            for _ in range(10):
+                relay.put(wire.pose_key("relay1"), relayed)
+                time.sleep(0.01)
+            assert source.wait_for("relay1", 2.0) is not None and 77 in seen_ids
             watcher.undeclare()
             # it hears its own put (local delivery) and nothing from the bridge
             assert [smp.payload.to_bytes() for smp in heard] == [b"forged"]
