@@ -8,7 +8,7 @@ Observation, actions, reward and episode ends follow the method
                 "goal": [distance / scale, bearing / pi] float32}
 - action: MultiDiscrete([5, 5]) = (forward level, lateral level), levels
   `actions.LEVELS` times `max_speed`; no yaw; altitude and heading are held
-  by small proportional controllers, as the flight holds them from mocap.
+  by `actions.hold_altitude_and_heading`, the flight's own controllers.
 - reward: 0.1 * (previous distance - distance) - 0.002 per step; +10 and
   the end on reaching the goal; -1 and the end on a collision (clearance to
   an obstacle below the arena's collision clearance) or leaving the bounds;
@@ -31,15 +31,12 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from tello_npe.actions import N_LEVELS, action_to_velocity
+from tello_npe.actions import N_LEVELS, action_to_velocity, hold_altitude_and_heading
 from tello_npe.apf import APFParams, apf_action
 from tello_npe.arena import DEFAULT_ALTITUDE, Arena, load_arena
 from tello_npe.geometry import goal_vector
 from tello_npe.observation import DEFAULT_DISTANCE_SCALE, FrameStack, goal_features
 from sim.twin import MotionParams, Twin
-
-ALTITUDE_GAIN = 1.5  # 1/s: vz = gain * (altitude - z)
-HEADING_GAIN = 2.0  # 1/s: yaw rate = gain * (start yaw - yaw)
 
 
 class TelloNPEEnv(gym.Env):
@@ -114,8 +111,8 @@ class TelloNPEEnv(gym.Env):
         vx, vy = action_to_velocity(forward, lateral, self.max_speed)
         before = self.twin.position.copy()
         # Hold altitude and heading as the flight does; the twin's lag does the rest.
-        vz = ALTITUDE_GAIN * (self.altitude - before[2])
-        yaw_rate = HEADING_GAIN * math.remainder(self.twin.layout.start_yaw - self.twin.yaw, 2 * math.pi)
+        vz, yaw_rate = hold_altitude_and_heading(before[2], self.twin.yaw, self.altitude,
+                                                 self.twin.layout.start_yaw)
         self.twin.set_velocity_target(vx, vy, vz, yaw_rate)
         self.twin.step(self.step_seconds)
         self._steps += 1

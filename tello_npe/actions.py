@@ -74,3 +74,15 @@ def rc_to_velocity(a: int, b: int, c: int, d: int, scale: RcScale = RcScale()) -
         clamp(c) * scale.vertical_per_unit,
         -clamp(d) * scale.yaw_rate_per_unit,
     )
+
+
+# Altitude and heading are not the policy's: both training and flight hold
+# them with the same proportional controllers, so the policy sees in flight
+# the vertical and yaw behaviour it saw in training.
+ALTITUDE_GAIN = 1.5  # 1/s: vz = gain * (altitude - z)
+HEADING_GAIN = 2.0  # 1/s: yaw rate = gain * wrapped(heading - yaw)
+
+
+def hold_altitude_and_heading(z: float, yaw: float, altitude: float, heading: float) -> tuple[float, float]:
+    """(vz, yaw rate) that hold `altitude` (m) and `heading` (rad), from the measured z and yaw."""
+    return ALTITUDE_GAIN * (altitude - z), HEADING_GAIN * math.remainder(heading - yaw, 2 * math.pi)
