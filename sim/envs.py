@@ -24,7 +24,6 @@ at 1 m/s; flying straight at full speed for 10 m costs 10.
 
 from __future__ import annotations
 
-import math
 from typing import Any
 
 import gymnasium as gym
