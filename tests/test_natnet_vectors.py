@@ -6,6 +6,7 @@ Vectors are read in place from ../shared/vectors (never copied).
 from __future__ import annotations
 
 import math
+import os
 import re
 from decimal import ROUND_HALF_UP, Decimal
 from pathlib import Path
@@ -18,6 +19,9 @@ from mocap.frames import to_world, yup_to_world
 from mocap.pcapng import udp_datagrams
 
 VECTORS = Path(__file__).resolve().parents[2] / "shared" / "vectors" / "natnet-3.0-motive-2.1"
+# Outside CI a checkout without ../shared skips these; in CI the vectors must be there.
+if os.environ.get("CI") and not VECTORS.is_dir():
+    raise RuntimeError(f"CI: the real NatNet captures are missing at {VECTORS}")
 pytestmark = pytest.mark.skipif(not VECTORS.is_dir(), reason=f"no vectors at {VECTORS}")
 
 
