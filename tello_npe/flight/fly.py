@@ -38,6 +38,7 @@ here imports torch, PyBullet or `sim`.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import math
 import os
@@ -264,6 +265,7 @@ class Flight:
         self._battery: float | None = None
         self._emergency_sent = 0
         self._preprocess_ms = None
+        self._ticks = 0
 
     # -- helpers -------------------------------------------------------------------------------------
 
@@ -398,6 +400,9 @@ class Flight:
         self._last_decision = decision
         self._loop_times.append(now)
         self._status(now, decision, goal, position, pose_age, record)
+        self._ticks += 1
+        if gc.get_count()[0] > 700:
+            gc.collect(0 if self._ticks % 50 else 1)
         return decision
 
     def _decide(self, t_frame, position, yaw, goal, goal_vector):
@@ -484,6 +489,10 @@ class Flight:
         old = {s: signal.signal(s, self.on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
         old_switch = sys.getswitchinterval()
         sys.setswitchinterval(self.settings.gil_switch_interval)
+        # garbage collection off the critical path: collected by hand after each command went out
+        gc.freeze()
+        gc_was_enabled = gc.isenabled()
+        gc.disable()
         errors_in_a_row = 0
         try:
             while not self.supervisor.done:
@@ -506,6 +515,9 @@ class Flight:
                     self.link.emergency()
         finally:
             sys.setswitchinterval(old_switch)
+            if gc_was_enabled:
+                gc.enable()
+            gc.unfreeze()
             for s, h in old.items():
                 signal.signal(s, h)
             if not self.supervisor.done and not self.dry_run:
