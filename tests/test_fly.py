@@ -80,8 +80,8 @@ def _wait_for_ports(timeout: float = 60.0) -> None:
         time.sleep(0.5)
 
 
-def start_fly(*args: str) -> subprocess.Popen:
-    cmd = [sys.executable, "-m", "tello_npe.cli", "fly", "--sim", "--quiet", *args]
+def start_fly(*args: str, sim: bool = True) -> subprocess.Popen:
+    cmd = [sys.executable, "-m", "tello_npe.cli", "fly", *(["--sim"] if sim else []), "--quiet", *args]
     env = dict(os.environ, PYTHONPATH=str(ROOT), PYTHONFAULTHANDLER="1")
     if NETNS:
         cmd = ["unshare", "-rn", "sh", "-c", 'ip link set lo up && exec "$@"', "sh", *cmd]
@@ -404,3 +404,14 @@ def test_dry_run_runs_everything_but_takeoff(work):
     assert data.complete and data.meta("flight", "dry_run") is True
     assert data.topic(flog.POLICY)  # the policy ran on the live camera and poses
     assert not data.topic(flog.RC) or all(m.data["kind"] == "emergency" for m in data.topic(flog.RC))
+
+
+def test_refuses_when_no_tello_answers(work):
+    log_path = work["dir"] / "nodrone.mcap"
+    proc = start_fly("--tello", "127.0.0.29", "--arena", "lab", "--goal", "box", "--model", work["model"],
+                     "--log", str(log_path), sim=False)
+    code, out, err, twin = finish(proc, timeout=60)
+    assert code == 3, err[-2000:]
+    assert "refused: the Tello at 127.0.0.29:8889 does not answer" in out
+    data = read_flight_log(log_path)
+    assert data.complete and data.meta("flight", "twin") is False and states(data)[-1] == "LANDED"

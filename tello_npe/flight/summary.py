@@ -93,7 +93,7 @@ class FlightSummary:
     log_path: str = ""
 
     def line(self) -> str:
-        clear = "n/a (no known obstacles)" if self.min_clearance_m is None else f"{self.min_clearance_m:.2f} m"
+        clear = "n/a" if self.min_clearance_m is None else f"{self.min_clearance_m:.2f} m"
         return (f"outcome: {self.outcome} | duration {self.duration_s:.1f} s | distance {self.distance_m:.2f} m | "
                 f"min clearance {clear} | log {self.log_path}")
 
