@@ -151,6 +151,7 @@ def wait_for_state(proc: subprocess.Popen, log_path: Path, state: str, timeout: 
 # -- flights that reach the goal ------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_lab_flight_reaches_the_goal_lands_and_logs_everything(work, capsys):
     log_path = work["dir"] / "lab.mcap"
     code, out, err, twin = fly("--arena", "lab", "--goal=-1.5,-2.5", "--model", work["model"], "--seed", "0",
@@ -192,6 +193,7 @@ def test_lab_flight_reaches_the_goal_lands_and_logs_everything(work, capsys):
     assert report["outcome"] == "success" and report["min_clearance_m"] > 0.5
 
 
+@pytest.mark.slow
 def test_goal_box_is_the_live_rigid_body(work):
     log_path = work["dir"] / "box.mcap"
     code, out, err, twin = fly("--arena", work["open"], "--goal", "box", "--model", work["model"], "--seed", "1",
@@ -203,6 +205,7 @@ def test_goal_box_is_the_live_rigid_body(work):
     assert boxes and abs(boxes[-1].data.pose.position.x - 3.0) < 0.01
 
 
+@pytest.mark.slow
 def test_geofence_holds_with_a_wide_margin(work):
     cfg = work["dir"] / "fence.toml"
     cfg.write_text("[supervisor]\ngeofence_margin = 1.0\n")
@@ -227,6 +230,7 @@ def _profile(work, name: str, text: str) -> str:
     return str(path)
 
 
+@pytest.mark.slow
 def test_pose_lost_hovers_then_lands(work):
     prof = _profile(work, "poselost", "[motive]\ntracking_lost_ms = 4000\ntracking_lost_after_s = 7.0\n"
                                       "tracking_lost_bodies = ['tello1']\n")
@@ -243,6 +247,7 @@ def test_pose_lost_hovers_then_lands(work):
     assert twin["phase"] == "landed" and not twin["crashed"]
 
 
+@pytest.mark.slow
 def test_video_freeze_hovers_and_the_flight_goes_on(work):
     prof = _profile(work, "freeze", "[tello]\nvideo_freeze = { after_s = 6.0, duration_s = 2.0, mode = 'stall' }\n")
     log_path = work["dir"] / "freeze.mcap"
@@ -258,6 +263,7 @@ def test_video_freeze_hovers_and_the_flight_goes_on(work):
     assert twin["phase"] == "landed"
 
 
+@pytest.mark.slow
 def test_lost_link_lands_and_keeps_trying(work):
     prof = _profile(work, "linkloss", "[tello]\nlink_loss = { after_s = 5.0, duration_s = 2.0 }\n")
     log_path = work["dir"] / "linkloss.mcap"
@@ -272,6 +278,7 @@ def test_lost_link_lands_and_keeps_trying(work):
     assert twin["phase"] == "landed" and not twin["crashed"]
 
 
+@pytest.mark.slow
 def test_non_finite_policy_output_hovers_is_recorded_and_lands(work):
     from tello_npe.flight.reference_policy import build
 
@@ -293,6 +300,7 @@ def test_non_finite_policy_output_hovers_is_recorded_and_lands(work):
 # -- signals -------------------------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_sigint_mid_flight_lands_and_the_log_is_complete(work):
     log_path = work["dir"] / "sigint.mcap"
     proc = start_fly("--arena", work["open"], "--goal=3.0,0.0", "--model", work["model"], "--log", str(log_path))
@@ -309,6 +317,7 @@ def test_sigint_mid_flight_lands_and_the_log_is_complete(work):
     assert "outcome: aborted: SIGINT received" in out
 
 
+@pytest.mark.slow
 def test_second_sigint_cuts_the_motors(work):
     log_path = work["dir"] / "sigint2.mcap"
     proc = start_fly("--arena", work["open"], "--goal=3.0,0.0", "--model", work["model"], "--log", str(log_path))
@@ -324,6 +333,7 @@ def test_second_sigint_cuts_the_motors(work):
     assert twin["phase"] in ("falling", "crashed", "landed"), twin
 
 
+@pytest.mark.slow
 def test_sigterm_lands(work):
     log_path = work["dir"] / "sigterm.mcap"
     proc = start_fly("--arena", work["open"], "--goal=3.0,0.0", "--model", work["model"], "--log", str(log_path))
@@ -334,6 +344,7 @@ def test_sigterm_lands(work):
     assert code == 1 and reasons(data, "LANDING") == ["SIGTERM received"] and twin["phase"] == "landed"
 
 
+@pytest.mark.slow
 def test_sigkill_leaves_a_readable_log(work):
     log_path = work["dir"] / "sigkill.mcap"
     proc = start_fly("--arena", work["open"], "--goal=3.0,0.0", "--model", work["model"], "--log", str(log_path))
@@ -391,6 +402,7 @@ def test_refuses_without_a_pose_or_video(work):
     assert "no fresh pose of the drone (last never)" in out and "no video" in out
 
 
+@pytest.mark.slow
 def test_dry_run_runs_everything_but_takeoff(work):
     log_path = work["dir"] / "dry.mcap"
     proc = start_fly("--arena", "lab", "--goal", "box", "--model", work["model"], "--dry-run", "--log", str(log_path))
