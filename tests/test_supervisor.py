@@ -299,6 +299,15 @@ def test_vertical_clamp_against_floor_and_ceiling():
     assert d.command.velocity[2] == pytest.approx((FENCE.lo[2] - 0.5) / CFG.prediction_horizon, abs=1e-6)
 
 
+def test_commands_as_tello_rc():
+    s = airborne()
+    d = s.step(ok(1.0, position=(0.0, 0.0, 1.0), velocity=(0.5, 0.25, 0.1, 0.2)))
+    a, b, c, dd = d.command.rc()
+    assert (a, b) == (-6, 12) and c == 10 and dd < 0  # left is a negative a, CCW yaw a negative d
+    assert s.step(ok(1.1, pose_age=0.5)).command.rc() == (0, 0, 0, 0)
+    assert s.step(ok(1.2, signals=("SIGINT",))).command.rc() is None
+
+
 def test_speed_caps():
     s = airborne()
     d = s.step(ok(1.0, position=(0.0, 0.0, 1.5), velocity=(3.0, 4.0, 2.0, 5.0)))

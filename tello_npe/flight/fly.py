@@ -437,8 +437,6 @@ class Flight:
 
     def _execute(self, d: Decision, state_age) -> tuple[str, tuple] | None:
         """Send what the supervisor decided; returns what was sent (for the log)."""
-        from tello_npe.actions import velocity_to_rc
-
         a = d.command.action
         if a is Action.NONE:
             return None
@@ -449,13 +447,10 @@ class Flight:
             return ("emergency", ())
         if self.dry_run:
             return None  # everything but moving the drone
-        if a is Action.RC:
-            values = velocity_to_rc(*d.command.velocity, self.rc_scale)
+        if a in (Action.RC, Action.HOVER):
+            values = d.command.rc(self.rc_scale)
             self.link.send_rc(*values)
-            return ("rc", values)
-        if a is Action.HOVER:
-            self.link.send_rc(0, 0, 0, 0)
-            return ("hover", (0, 0, 0, 0))
+            return (a.value, values)
         if a is Action.TAKEOFF:
             self.link.request_takeoff()
             return ("takeoff", ())

@@ -283,6 +283,17 @@ class Command:
     fenced: bool = False
     """True when the geofence clamp changed it."""
 
+    def rc(self, scale=None) -> tuple[int, int, int, int] | None:
+        """The Tello rc values to send (a right, b forward, c up, d yaw clockwise), or None for actions that
+        are not rc (takeoff, land, emergency, nothing)."""
+        if self.action is Action.HOVER:
+            return (0, 0, 0, 0)
+        if self.action is not Action.RC:
+            return None
+        from tello_npe.actions import RcScale, velocity_to_rc
+
+        return velocity_to_rc(*self.velocity, scale or RcScale())
+
 
 @dataclass(frozen=True)
 class Outcome:
