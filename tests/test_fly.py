@@ -249,7 +249,7 @@ def test_pose_lost_hovers_then_lands(work):
 
 @pytest.mark.slow
 def test_video_freeze_hovers_and_the_flight_goes_on(work):
-    prof = _profile(work, "freeze", "[tello]\nvideo_freeze = { after_s = 6.0, duration_s = 2.0, mode = 'stall' }\n")
+    prof = _profile(work, "freeze", "[tello]\nvideo_freeze = { after_s = 5.0, duration_s = 2.0, mode = 'stall' }\n")
     log_path = work["dir"] / "freeze.mcap"
     code, out, err, twin = fly("--arena", work["open"], "--goal=3.0,0.0", "--model", work["model"], "--faults", prof,
                                "--log", str(log_path))
