@@ -87,7 +87,7 @@ class StandInMotive:
         return Pose(name, 1, self.frame, 0, tuple(self.drone.position), (0.0, 0.0, 0.0, 1.0)), 0.005
 
 
-def _flight(tmp_path, motive_kw: dict, settings: FlightSettings = FlightSettings()):
+def _flight(tmp_path, motive_kw: dict, settings: FlightSettings = FlightSettings(), stream=None):
     from tello_npe.flight.reference_policy import build
     from tello_npe.policy.runtime import Policy
 
@@ -100,7 +100,8 @@ def _flight(tmp_path, motive_kw: dict, settings: FlightSettings = FlightSettings
                     poses=StandInMotive(drone, **motive_kw), policy=policy, model_error=None,
                     supervisor_config=SupervisorConfig(), settings=settings, drone="tello1", dry_run=False,
                     log_path=tmp_path / "loop.mcap", metadata={"twin": False, "drone": "tello1"}, obstacles=(),
-                    body_radius=0.1, wake=wake, frames=frames, quiet=True)
+                    body_radius=0.1, wake=wake, frames=frames, quiet=stream is None,
+                    **({} if stream is None else {"stream": stream}))
     stop = threading.Event()
 
     def camera():  # 30 Hz frames
@@ -161,3 +162,19 @@ def test_a_configured_rate_decides_at_that_rate(tmp_path):
     pol = read_flight_log(tmp_path / "loop.mcap").topic(flog.POLICY)
     rate = (len(pol) - 1) / ((pol[-1].log_time - pol[0].log_time) / 1e9)
     assert 8.0 <= rate <= 10.5, rate
+
+
+def test_the_status_line_shows_state_goal_action_rate_latency_battery_and_pose_age(tmp_path):
+    import io
+    import re
+
+    out = io.StringIO()
+    flight, drone, stop = _flight(tmp_path, {}, stream=out)
+    try:
+        flight.run()
+    finally:
+        stop.set()
+    lines = [line for line in out.getvalue().splitlines() if line.startswith("FLYING")]
+    assert lines
+    line = lines[len(lines) // 2]
+    assert re.search(r"dist +\d+\.\d+m act \d,\d loop +\d+Hz lat +\d+\.\dms bat  80% pose +\d+ms", line), line
