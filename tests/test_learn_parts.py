@@ -156,3 +156,16 @@ def test_paper_preset_and_flags():
     assert QNetwork(s.network_config()).concat_features == 20_800
     d = train_mod.settings_from_args(parser.parse_args(["--out", "x", "--method", "d3qn", "--no-augment"]))
     assert d.method == "d3qn" and d.augment is False and d.alpha_schedule()(0) == 1.0
+
+
+def test_d3qn_never_lets_the_teacher_act_unless_told():
+    import argparse
+
+    from tello_npe.learn import train as train_mod
+
+    parser = argparse.ArgumentParser()
+    train_mod.add_arguments(parser)
+    d = train_mod.settings_from_args(parser.parse_args(["--out", "x", "--method", "d3qn"]))
+    assert d.teacher_act_start == 0.0 and d.teacher_act_end == 0.0 and d.eps_start == 1.0
+    n = train_mod.settings_from_args(parser.parse_args(["--out", "x"]))
+    assert n.method == "npe" and n.teacher_act_start > 0.0

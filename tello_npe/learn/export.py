@@ -10,8 +10,10 @@ says everything the flight needs to feed it and to trust it; see
 from __future__ import annotations
 
 import argparse
+import csv
 import io
 import json
+import shutil
 import warnings
 from pathlib import Path
 
@@ -58,7 +60,22 @@ def onnx_bytes(net: QNetwork) -> bytes:
     return buf.getvalue()
 
 
-def make_card(record: dict, net: QNetwork, onnx_path: Path, sha256: str) -> dict:
+def best_validation_episode(run_dir: Path) -> int | None:
+    """The episode after which best.pt was saved: the last maximum of the validation column of curves.csv."""
+    path = Path(run_dir) / "curves.csv"
+    if not path.exists():
+        return None
+    best, episode = -1.0, None
+    for row in csv.DictReader(open(path)):
+        if row.get("validation_success"):
+            v = float(row["validation_success"])
+            if v >= best:
+                best, episode = v, int(row["episode"])
+    return episode
+
+
+def make_card(record: dict, net: QNetwork, onnx_path: Path, sha256: str, weights: str = "policy.pt",
+              weights_episode: int | None = None) -> dict:
     cfg = net.config
     env = record["env"]
     return {
@@ -97,6 +114,8 @@ def make_card(record: dict, net: QNetwork, onnx_path: Path, sha256: str) -> dict
             "env_steps": record.get("progress", {}).get("env_steps"),
             "grad_steps": record.get("progress", {}).get("grad_steps"),
             "wall_seconds": record.get("progress", {}).get("wall_seconds"),
+            "weights": weights,
+            "weights_after_episode": weights_episode,
             "settings": record["settings"],
         },
         "evaluation": {},
@@ -117,9 +136,17 @@ def export(run_dir: str | Path, out: str | Path, weights: str = "policy.pt") -> 
             old = json.loads(card_path.read_text())
         except json.JSONDecodeError:
             old = {}
-    card = make_card(record, net, out, sha256_file(out))
+    episodes = record.get("progress", {}).get("episodes")
+    weights_episode = best_validation_episode(Path(run_dir)) if weights == "best.pt" else episodes
+    card = make_card(record, net, out, sha256_file(out), weights, weights_episode)
     if old.get("sha256") == card["sha256"]:
         card["evaluation"] = old.get("evaluation", {})  # same graph: its evaluations still hold
+    # the learning curves travel with the model (models/NAME.curves.png / .csv)
+    for ext in ("png", "csv"):
+        src = Path(run_dir) / f"curves.{ext}"
+        if src.exists():
+            shutil.copyfile(src, out.with_suffix(f".curves.{ext}"))
+            card.setdefault("learning_curves", {})[ext] = out.with_suffix(f".curves.{ext}").name
     card_path.write_text(json.dumps(card, indent=2) + "\n")
     # The exported graph must reproduce torch's Q-values.
     policy = Policy(out)

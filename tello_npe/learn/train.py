@@ -211,10 +211,17 @@ def add_settings_arguments(parser: argparse.ArgumentParser, cls=Settings) -> Non
             parser.add_argument(flag, dest=f.name, type=typ, default=None, help=help_text, **kw)
 
 
+D3QN_DEFAULTS = dict(teacher_act_start=0.0, teacher_act_end=0.0, eps_start=1.0, eps_steps=20_000)
+"""`--method d3qn` is D3QN without the teacher: it never acts, and exploration starts from epsilon 1."""
+
+
 def settings_from_args(args: argparse.Namespace, base: Settings | None = None) -> Settings:
-    base = base or Settings(**PRESETS[getattr(args, "preset", None) or "cpu"])
     given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Settings)
              if getattr(args, f.name, None) is not None}
+    if base is None:
+        base = Settings(**PRESETS[getattr(args, "preset", None) or "cpu"])
+        if given.get("method", base.method) == "d3qn":
+            base = dataclasses.replace(base, **D3QN_DEFAULTS)
     return dataclasses.replace(base, **given)
 
 
