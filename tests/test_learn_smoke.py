@@ -91,3 +91,16 @@ def test_layout_seeds_are_disjoint():
     assert train_layout_seed(49, 99_999) < VALIDATION_SEED_BASE
     assert VALIDATION_SEED_BASE + 10_000 < min(eval_seeds(0, 100)) == EVAL_SEED_BASE
     assert train_layout_seed(1, 5) != train_layout_seed(0, 5) and len(set(eval_seeds(3, 100))) == 100
+
+
+def test_evaluate_takes_an_arena_file(trained, tmp_path):
+    from tello_npe.arena import load_arena
+
+    source = load_arena("simple").source
+    arena_file = tmp_path / "my_arena.toml"
+    arena_file.write_text(open(source).read())  # a copy outside the package: eval takes any arena file
+    onnx_path, _ = export_mod.export(trained, tmp_path / "f.onnx")
+    summary, _ = evaluate_mod.evaluate(str(onnx_path), str(arena_file), episodes=1, seed=0, max_steps=20)
+    assert summary["episodes"] == 1
+    apf, _ = evaluate_mod.evaluate(None, str(arena_file), episodes=1, seed=0, method="apf", max_steps=400)
+    assert apf["success_rate"] == 1.0  # the teacher solves simple layouts
