@@ -26,6 +26,8 @@ from __future__ import annotations
 
 from typing import Any
 
+import math
+
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
@@ -48,6 +50,7 @@ class TelloNPEEnv(gym.Env):
                  altitude: float = DEFAULT_ALTITUDE, distance_scale: float = DEFAULT_DISTANCE_SCALE,
                  randomize_appearance: bool = True, physics_hz: float = 50.0,
                  motion: MotionParams | None = None, apf: APFParams | None = None,
+                 teacher_view_deg: float | None = None,
                  render_mode: str | None = None, seed: int | None = None):
         self.arena = arena if isinstance(arena, Arena) else load_arena(arena)
         self.image_size, self.frame_stack = image_size, frame_stack
@@ -56,7 +59,11 @@ class TelloNPEEnv(gym.Env):
         # The teacher repels from the obstacles inflated by the collision clearance and
         # slides round them (measured: 95-100% teacher success on simple and complex
         # against 48% for the authors' field; see docs/twin.md). apf=APFParams() restores theirs.
-        self.apf_params = apf or APFParams(safety_margin=self.arena.collision_clearance, tangential_gain=1.0)
+        # teacher_view_deg limits the teacher's repulsion to obstacles within ± that angle of
+        # the heading, so that what it reacts to is (mostly) what the camera shows.
+        view = None if not teacher_view_deg else math.radians(teacher_view_deg)
+        self.apf_params = apf or APFParams(safety_margin=self.arena.collision_clearance, tangential_gain=1.0,
+                                           view_half_angle=view)
         self.render_mode = render_mode
         self.twin = Twin(self.arena, seed=0 if seed is None else seed, motion=motion, physics_hz=physics_hz,
                          randomize_appearance=randomize_appearance)

@@ -11,7 +11,7 @@ import math
 from dataclasses import dataclass
 
 from tello_npe.fuzzy import discretise_forward, discretise_lateral
-from tello_npe.geometry import nearest_obstacle, world_to_body
+from tello_npe.geometry import horizontal_nearest_point, nearest_obstacle, world_to_body
 
 
 @dataclass(frozen=True)
@@ -27,10 +27,27 @@ class APFParams:
     min_distance: float = 0.05  # m: floor for the repulsion's 1/d terms
     safety_margin: float = 0.0  # m: repel from the obstacle inflated by this much (0 = the authors' APF)
     tangential_gain: float = 0.0  # swirl around the obstacle, as a fraction of the repulsion (0 = authors')
+    view_half_angle: float | None = None  # rad: repel only from obstacles seen within ± this of the heading
 
 
-def apf_force(drone_xy, goal_xy, obstacles, params: APFParams = APFParams()) -> tuple[float, float]:
-    """World-frame horizontal force on the drone."""
+def _in_view(drone_xy, yaw: float, obstacles, half_angle: float):
+    """The obstacles whose nearest point lies within ± half_angle of the heading."""
+    kept = []
+    for o in obstacles:
+        x, y, _ = horizontal_nearest_point(drone_xy[0], drone_xy[1], o)
+        bx, by = world_to_body(x - drone_xy[0], y - drone_xy[1], yaw)
+        if abs(math.atan2(by, bx)) <= half_angle:
+            kept.append(o)
+    return kept
+
+
+def apf_force(drone_xy, goal_xy, obstacles, params: APFParams = APFParams(),
+              yaw: float | None = None) -> tuple[float, float]:
+    """World-frame horizontal force on the drone (`yaw` is needed only with a view limit)."""
+    if params.view_half_angle is not None:
+        if yaw is None:
+            raise ValueError("APFParams.view_half_angle needs the drone's yaw")
+        obstacles = _in_view(drone_xy, yaw, obstacles, params.view_half_angle)
     dx, dy = goal_xy[0] - drone_xy[0], goal_xy[1] - drone_xy[1]
     dist = math.hypot(dx, dy)
     if dist <= params.attraction_radius:
@@ -66,7 +83,7 @@ def apf_force(drone_xy, goal_xy, obstacles, params: APFParams = APFParams()) -> 
 def apf_velocity(drone_xy, yaw: float, goal_xy, obstacles,
                  params: APFParams = APFParams()) -> tuple[float, float]:
     """The teacher's continuous body-frame velocity (vx forward, vy left), m/s."""
-    fx, fy = apf_force(drone_xy, goal_xy, obstacles, params)
+    fx, fy = apf_force(drone_xy, goal_xy, obstacles, params, yaw)
     bx, by = world_to_body(fx, fy, yaw)
     k = params.output_gain / params.mass
     return k * bx, k * by

@@ -86,3 +86,13 @@ def test_swirl_breaks_the_head_on_minimum():
     swirl = apf_velocity((0, 0), 0.0, (6, 0), [obstacle], APFParams(tangential_gain=1.0, safety_margin=0.4))
     assert plain[1] == pytest.approx(0.0, abs=1e-9)  # the authors' field: no way round
     assert abs(swirl[1]) > 0.3
+
+
+def test_view_limited_teacher_ignores_what_is_behind():
+    behind = Cylinder(-1.0, 0.2, 0.5, 2.0)  # close, but behind the drone facing +x
+    params = APFParams(view_half_angle=math.radians(60))
+    assert apf_velocity((0, 0), 0.0, (10, 0), [behind], params) == pytest.approx(apf_velocity((0, 0), 0.0, (10, 0), []))
+    ahead = Cylinder(1.0, 0.2, 0.5, 2.0)
+    assert apf_velocity((0, 0), 0.0, (10, 0), [ahead], params)[1] < 0  # still dodges what is in front
+    with pytest.raises(ValueError, match="yaw"):
+        apf_force((0, 0), (10, 0), [ahead], params)

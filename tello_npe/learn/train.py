@@ -129,6 +129,9 @@ class Settings:
     """final epsilon"""
     eps_steps: int = 5_000
     """environment steps over which epsilon falls linearly"""
+    teacher_view_deg: float = 0.0
+    """0: the teacher repels from the nearest obstacle all around (the authors'); else only from obstacles
+    within ± this many degrees of the heading, i.e. roughly what the camera sees"""
     teacher_act_start: float = 0.5
     """probability that the teacher's action is executed instead of the agent's, at step 0 (the paper: 0)"""
     teacher_act_end: float = 0.0
@@ -232,7 +235,8 @@ def make_env(arena: str, s: Settings, max_steps: int | None = None):
     from sim.envs import TelloNPEEnv  # PyBullet and the twin load only for training and evaluation
 
     return TelloNPEEnv(arena=arena, image_size=s.image_size, frame_stack=s.frame_stack,
-                       max_steps=max_steps or s.max_steps, step_seconds=s.step_seconds, max_speed=s.max_speed)
+                       max_steps=max_steps or s.max_steps, step_seconds=s.step_seconds, max_speed=s.max_speed,
+                       teacher_view_deg=s.teacher_view_deg or None)
 
 
 def env_description(env, s: Settings) -> dict:
