@@ -86,28 +86,15 @@ def _cpu_seconds(pid: int) -> float:
 
 def _wait_for_ports(timeout: float = 120.0) -> None:
     """djitellopy binds UDP 8889/8890/11111 host-wide: wait while another process holds them."""
-    import socket
-
     import djitellopy.tello as dt
 
     if dt.threads_initialized:  # this process already holds them
         return
-    deadline = time.monotonic() + timeout
-    while True:
-        busy = []
-        for port in (8889, 8890, 11111):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            try:
-                s.bind(("", port))
-            except OSError:
-                busy.append(port)
-            finally:
-                s.close()
-        if not busy:
-            return
-        if time.monotonic() > deadline:
-            raise RuntimeError(f"UDP port(s) {busy} held by another process (djitellopy needs them)")
-        time.sleep(0.5)
+    from sim.ports import wait_for_djitellopy_ports
+
+    busy = wait_for_djitellopy_ports(timeout)
+    if busy:
+        raise RuntimeError(f"UDP port(s) {busy} held by another process (djitellopy needs them)")
 
 
 def bench(args: argparse.Namespace) -> dict:

@@ -52,21 +52,9 @@ def _wait_for_djitellopy_ports(timeout: float = 30.0) -> None:
     if _ports_checked or dt.threads_initialized:
         _ports_checked = True
         return
-    deadline = time.monotonic() + timeout
-    busy: list[int] = []
-    while True:
-        busy = []
-        for port in (8889, 8890, 11111):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            try:
-                s.bind(("", port))
-            except OSError:
-                busy.append(port)
-            finally:
-                s.close()
-        if not busy or time.monotonic() > deadline:
-            break
-        time.sleep(0.5)
+    from sim.ports import wait_for_djitellopy_ports
+
+    busy = wait_for_djitellopy_ports(timeout)
     if busy:
         pytest.fail(f"UDP port(s) {busy} are held by another process; djitellopy needs them "
                     "(one djitellopy user per host at a time)")

@@ -18,7 +18,6 @@ import json
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -26,6 +25,7 @@ from pathlib import Path
 
 import pytest
 
+from sim.ports import wait_for_djitellopy_ports
 from tello_npe.flight import log as flog
 from tello_npe.flight.log import read_flight_log
 
@@ -62,22 +62,9 @@ NETNS = _netns_ok()
 
 
 def _wait_for_ports(timeout: float = 60.0) -> None:
-    deadline = time.monotonic() + timeout
-    while True:
-        busy = []
-        for port in (8889, 8890, 11111):
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            try:
-                s.bind(("", port))
-            except OSError:
-                busy.append(port)
-            finally:
-                s.close()
-        if not busy:
-            return
-        if time.monotonic() > deadline:
-            pytest.fail(f"UDP ports {busy} held by another process (djitellopy needs them)")
-        time.sleep(0.5)
+    busy = wait_for_djitellopy_ports(timeout)
+    if busy:
+        pytest.fail(f"UDP ports {busy} held by another process (djitellopy needs them)")
 
 
 def start_fly(*args: str, sim: bool = True) -> subprocess.Popen:
