@@ -30,7 +30,7 @@ runs everything except takeoff (and sends no rc), to check a setup with the
 drone on the ground.
 
 `--sim` starts the twin, the mock Tello, the simulated Motive and the mocap
-bridge in a child process (`tello_npe.flight.simstack`), then flies exactly
+bridge in a child process (`sim.stack`, imported only for --sim), then flies exactly
 this code: djitellopy over UDP, NatNet over UDP, poses over Zenoh. Nothing
 here imports torch, PyBullet or `sim`.
 """
@@ -39,7 +39,6 @@ from __future__ import annotations
 
 import argparse
 import gc
-import json
 import math
 import os
 import platform
@@ -658,7 +657,7 @@ def run(args: argparse.Namespace) -> int:
     zenoh_spec, zenoh_connect = args.zenoh, None
     obstacles, body_radius, twin_meta = arena.obstacles, 0.1, {}
     if args.sim:
-        from tello_npe.flight.simstack import SimStack  # imports nothing of sim until the child starts
+        from sim.stack import SimStack  # imports nothing heavy of sim until the child starts
 
         try:
             sim = SimStack(arena=args.arena, seed=args.seed, faults=args.faults, host=args.sim_host,

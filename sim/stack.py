@@ -14,7 +14,7 @@ ground truth (phase, crash, position, minimum clearance and bounds
 distance over the flight, what the mock saw); closing stdin or SIGTERM
 stops it.
 
-Only the child imports `sim` (and with it PyBullet).
+The parent side (`SimStack`) imports nothing heavy; only the child imports the twin (and PyBullet).
 """
 
 from __future__ import annotations
@@ -50,13 +50,13 @@ class SimStack:
         self.final: dict | None = None
 
     def start(self) -> "SimStack":
-        cmd = [sys.executable, "-m", "tello_npe.flight.simstack", "--arena", self.arena, "--seed", str(self.seed),
+        cmd = [sys.executable, "-m", "sim.stack", "--arena", self.arena, "--seed", str(self.seed),
                "--host", self.host, "--tello-port", str(self.tello_port)]
         if self.faults:
             cmd += ["--faults", self.faults]
         if self.goal:
             cmd += ["--goal", self.goal]
-        root = str(Path(__file__).resolve().parents[2])
+        root = str(Path(__file__).resolve().parents[1])
         env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env,
                                      start_new_session=True)  # a Ctrl-C in the terminal is the flight's, not the drone's
@@ -157,7 +157,7 @@ def _child(argv: list[str]) -> int:
 
     import numpy as np
 
-    parser = argparse.ArgumentParser(prog="python -m tello_npe.flight.simstack")
+    parser = argparse.ArgumentParser(prog="python -m sim.stack")
     parser.add_argument("--arena", default="lab")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--faults", default=None)
