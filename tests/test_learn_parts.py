@@ -137,6 +137,28 @@ def test_double_dqn_target_by_hand():
     assert out["td"] == pytest.approx(expected, rel=1e-4)
 
 
+@pytest.mark.parametrize("temperature", [1.0, 0.2])
+def test_imitation_loss_by_hand(temperature):
+    """Imitation = sum over heads of CE(Q / temperature, teacher level); the paper's is temperature 1."""
+    torch.manual_seed(0)
+    s = Settings(image_size=32, frame_stack=2, batch_size=4, augment=False, learning_rate=0.0,
+                 alpha_start=0.0, alpha_increment=0.0, alpha_cap=0.0, imitation_temperature=temperature)
+    learner = Learner(s)
+    replay, rng = _batch()
+    b = replay.sample(4, rng)
+    with torch.no_grad():
+        q = learner.online(torch.from_numpy(b.obs_image), torch.from_numpy(b.obs_goal))
+    expected = 0.0
+    for h in range(2):
+        logits = q[h].numpy().astype(np.float64) / temperature
+        logp = logits - logits.max(axis=1, keepdims=True)
+        logp -= np.log(np.exp(logp).sum(axis=1, keepdims=True))
+        expected += -np.mean(logp[np.arange(4), b.teacher[:, h]])
+    out = learner.update(b, rng)
+    assert out["alpha"] == 0.0 and out["loss"] == pytest.approx(out["imitation"])
+    assert out["imitation"] == pytest.approx(expected, rel=1e-4)
+
+
 def test_every_setting_has_a_docstring():
     docs = _field_docs(Settings)
     missing = [f for f in Settings.__dataclass_fields__ if not docs.get(f)]

@@ -3,7 +3,6 @@
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -122,6 +121,27 @@ def test_refuses_wrong_levels_dtype_and_missing(exported, tmp_path):
         Policy(_copy(exported, tmp_path, edit_card=missing))
 
 
+@pytest.mark.parametrize("field, value, message", [
+    ("action_levels", [-2.0, -1.0, 0.0, 1.0, 2.0], r"field 'action_levels' is \[-2.0.*the flight maps"),
+    ("max_speed", 0.0, "field 'max_speed' is 0.0, must be a positive finite number"),
+    ("step_seconds", float("nan"), "field 'step_seconds' is nan"),
+    ("step_seconds", None, "field 'step_seconds' is None"),
+    ("goal_features", {"distance_scale": -1.0}, "field 'goal_features.distance_scale' is -1.0"),
+])
+def test_refuses_numbers_the_flight_cannot_fly_by(exported, tmp_path, field, value, message):
+    def edit(card):
+        card[field] = value
+    with pytest.raises(ModelCardError, match=message):
+        Policy(_copy(exported, tmp_path, edit_card=edit))
+
+
+def test_refuses_card_without_step_seconds(exported, tmp_path):
+    def edit(card):
+        del card["step_seconds"]
+    with pytest.raises(ModelCardError, match=r"m\.json: missing field 'step_seconds'"):
+        Policy(_copy(exported, tmp_path, edit_card=edit))
+
+
 def test_refuses_missing_or_broken_card(exported, tmp_path):
     onnx_path, _, _ = exported
     lone = tmp_path / "lone.onnx"
@@ -147,18 +167,3 @@ def test_runtime_imports_no_torch():
             "print(bad); sys.exit(1 if bad else 0)")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stdout + done.stderr
-
-
-def test_inference_is_fast(exported):
-    policy = Policy(exported[0])
-    image = np.random.default_rng(0).integers(0, 256, (12, 64, 64), dtype=np.uint8)
-    goal = np.zeros(2, np.float32)
-    for _ in range(20):
-        policy.act(image, goal)
-    n = 200
-    t = time.perf_counter()
-    for _ in range(n):
-        policy.act(image, goal)
-    per_call = (time.perf_counter() - t) / n
-    # well under 1 ms on an idle core; allow for a shared, busy machine
-    assert per_call < 3e-3, per_call

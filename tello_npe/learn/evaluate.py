@@ -63,7 +63,7 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
 
         policy = Policy(model)
         env = TelloNPEEnv(arena=arena, image_size=policy.image_size, frame_stack=policy.frame_stack,
-                          max_steps=max_steps, step_seconds=float(policy.card.get("step_seconds", 0.3)),
+                          max_steps=max_steps, step_seconds=policy.step_seconds,
                           max_speed=policy.max_speed)
 
         def act(image, goal):

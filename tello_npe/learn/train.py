@@ -122,6 +122,10 @@ class Settings:
     """gradient steps between alpha increments (the paper: 500)"""
     alpha_cap: float = 0.5
     """largest alpha (the paper: 0.9)"""
+    imitation_temperature: float = 1.0
+    """the imitation cross-entropy takes Q / this as logits (the paper: 1). Below 1, a smaller Q margin for the
+    teacher's level satisfies it, so TD (which wants the levels' Q close together) and imitation stop pulling
+    the same numbers apart"""
 
     eps_start: float = 0.3
     """epsilon of the epsilon-greedy agent at step 0"""
@@ -322,7 +326,7 @@ class Learner:
             else:
                 td = td + F.mse_loss(q_taken, y)
             if alpha < 1.0:
-                imitation = imitation + F.cross_entropy(q, teacher[:, h])
+                imitation = imitation + F.cross_entropy(q / s.imitation_temperature, teacher[:, h])
         loss = alpha * td + (1.0 - alpha) * imitation if alpha < 1.0 else td
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()

@@ -9,7 +9,11 @@ Before a model is used, the card must describe exactly the file beside it:
 - the graph's inputs and outputs have the names, element types and shapes
   the card lists (batch dimension free);
 - the card's `image_size`, `frame_stack` and `action_levels` agree with
-  those shapes.
+  those shapes;
+- the numbers the flight flies by are usable: `action_levels` are the
+  levels `tello_npe.actions` maps to velocities (a model trained on other
+  levels would fly at speeds it never learned), `max_speed`, `step_seconds`
+  and `goal_features.distance_scale` are positive and finite.
 
 Anything else raises `ModelCardError`, whose message names the file and
 the field. A policy then maps one observation (the frame stack and the goal
@@ -24,8 +28,12 @@ import json
 from dataclasses import dataclass
 from pathlib import Path
 
+import math
+
 import numpy as np
 import onnxruntime as ort
+
+from tello_npe.actions import LEVELS
 
 CARD_FORMAT = "tello-npe/model-card/1"
 """Value of the card's `format` field that this runtime reads."""
@@ -38,7 +46,7 @@ DEFAULT_MODEL = Path(__file__).resolve().parents[2] / "models" / "npe.onnx"
 
 _ORT_TYPES = {"uint8": "tensor(uint8)", "float32": "tensor(float)"}
 _REQUIRED = ("format", "sha256", "inputs", "outputs", "image_size", "frame_stack", "action_levels", "max_speed",
-             "goal_features")
+             "step_seconds", "goal_features")
 
 
 class ModelCardError(ValueError):
@@ -123,6 +131,7 @@ class Policy:
         except Exception as e:  # onnxruntime raises its own exception types
             raise ModelCardError(f"{self.model_path}: onnxruntime cannot load the model: {e}") from None
         self._check_graph()
+        self._check_flight_numbers()
         self._output_names = [self.card["outputs"][h]["name"] for h in HEAD_NAMES]
         self._image_name = self.card["inputs"]["image"]["name"]
         self._goal_name = self.card["inputs"]["goal"]["name"]
@@ -170,6 +179,20 @@ class Policy:
         if [int(d) for d in image_shape[1:]] != expected:
             self._fail("inputs.image.shape", f"is {image_shape}, image_size/frame_stack say [batch, {expected}]")
 
+    def _check_flight_numbers(self) -> None:
+        card = self.card
+        levels = card["action_levels"]
+        if not isinstance(levels, list) or [float(v) for v in levels if isinstance(v, (int, float))] != list(LEVELS):
+            self._fail("action_levels", f"is {levels}, the flight maps actions to the levels {list(LEVELS)}")
+        for key in ("max_speed", "step_seconds"):
+            value = card[key]
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
+                self._fail(key, f"is {value!r}, must be a positive finite number")
+        features = card["goal_features"]
+        scale = features.get("distance_scale") if isinstance(features, dict) else None
+        if not isinstance(scale, (int, float)) or isinstance(scale, bool) or not math.isfinite(scale) or scale <= 0:
+            self._fail("goal_features.distance_scale", f"is {scale!r}, must be a positive finite number")
+
     # -- inference ---------------------------------------------------------------------------------
 
     def q_values(self, image: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -213,6 +236,11 @@ class Policy:
     @property
     def max_speed(self) -> float:
         return float(self.card["max_speed"])
+
+    @property
+    def step_seconds(self) -> float:
+        """Seconds between the frames of the stack and between decisions in training."""
+        return float(self.card["step_seconds"])
 
     @property
     def goal_features(self) -> dict:
