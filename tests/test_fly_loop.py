@@ -148,6 +148,11 @@ def test_a_loop_that_keeps_failing_lands_by_hand_and_still_closes_its_log(tmp_pa
         stop.set()
     assert code == 1
     assert drone.sent.count(("land-now",)) >= 3
+    # every failed tick stopped the drone at once; the hand landing came after the configured 5 failures
+    first_land = drone.sent.index(("land-now",))
+    hovers = [i for i, c in enumerate(drone.sent) if c == ("rc", 0, 0, 0, 0)]
+    assert drone.sent[first_land - 1] == ("rc", 0, 0, 0, 0)
+    assert len([i for i in hovers if i < first_land]) >= FlightSettings().failures_before_hand_landing
     data = read_flight_log(tmp_path / "loop.mcap")
     assert data.complete and data.summary is not None
 

@@ -89,6 +89,9 @@ class FlightSettings:
     """JPEG quality of logged camera frames."""
     log_flush_interval: float = 0.5
     """The log closes a chunk at least this often (s): a killed flight loses at most this much."""
+    failures_before_hand_landing: int = 5
+    """Consecutive loop failures (each already answered by a hover command) after which the loop stops trying and
+    lands by hand: about 5 x (watchdog + 10 ms) = 0.3 s with the defaults."""
     gil_switch_interval: float = 0.0001
     """Python's thread switch interval during the flight (s; default 5 ms): short, so that the loop gets the
     GIL back quickly after onnxruntime and OpenCV release it, instead of waiting on the decoder, Zenoh and
@@ -495,12 +498,13 @@ class Flight:
                 try:
                     self.tick()
                     errors_in_a_row = 0
-                except Exception as e:  # any exception: the supervisor lands
+                except Exception as e:  # any exception: stop moving now; the supervisor lands on the next tick
                     errors_in_a_row += 1
+                    self._hover_now()
                     if self.fault is None:
                         self.fault = f"{type(e).__name__}: {e}"
                         self.log.event(self.ns(time.perf_counter()), f"exception: {self.fault}", "ERROR")
-                    if errors_in_a_row > 20:
+                    if errors_in_a_row >= self.settings.failures_before_hand_landing:
                         self._last_resort()
                         break
                     time.sleep(0.01)  # do not spin on a persistent error
@@ -533,8 +537,18 @@ class Flight:
             return EXIT_SUCCESS  # a dry run that passed preflight and ran until stopped
         return EXIT_ABORTED
 
+    def _hover_now(self) -> None:
+        """rc 0 0 0 0: a Tello keeps flying its last rc command, so a failed tick must not leave one standing."""
+        if self.dry_run:
+            return
+        try:
+            self.link.send_rc(0, 0, 0, 0)
+        except Exception:
+            pass
+
     def _last_resort(self) -> None:
-        """The loop itself failed: land by hand."""
+        """The loop itself failed: stop, then land by hand."""
+        self._hover_now()
         for _ in range(3):
             try:
                 self.link.land_now()
