@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from tello_npe.learn.replay import FrameReplay, augment
+from tello_npe.learn.replay import FrameReplay, augment_torch
 
 S = 4  # frame side
 STACK = 3
@@ -132,16 +132,22 @@ def test_errors():
 
 
 def test_augment_brightness_and_noise():
-    rng = np.random.default_rng(0)
-    images = np.full((64, 12, 8, 8), 100, dtype=np.uint8)
-    out = augment(images, rng, stack=4, brightness=(0.7, 1.3), noise_std=0.0)
+    import torch
+
+    torch.manual_seed(0)
+    images = torch.full((64, 12, 8, 8), 100, dtype=torch.uint8)
+    out = augment_torch(images, stack=4, brightness=(0.7, 1.3), noise_std=0.0).numpy()
     per_frame = out.reshape(64, 4, 3, 8, 8)
     # one factor per frame: constant within a frame, different between frames
     assert np.allclose(per_frame.std(axis=(2, 3, 4)), 0.0, atol=1e-3)
     factors = per_frame[:, :, 0, 0, 0] / 100.0
     assert factors.min() >= 0.7 - 1e-6 and factors.max() <= 1.3 + 1e-6
     assert factors.std() > 0.1
-    noisy = augment(images, rng, stack=4, brightness=(1.0, 1.0), noise_std=5.0)
-    assert abs(float((noisy - 100).std()) - 5.0) < 0.3
+    noisy = augment_torch(images, stack=4, brightness=(1.0, 1.0), noise_std=5.0).numpy()
+    again = augment_torch(images, stack=4, brightness=(1.0, 1.0), noise_std=5.0).numpy()
+    assert abs(float((noisy - 100).std()) - 5.0) < 0.3 and abs(float((noisy - 100).mean())) < 0.3
+    assert not np.allclose(noisy, again)  # fresh noise for every batch
     assert noisy.dtype == np.float32 and noisy.min() >= 0 and noisy.max() <= 255
-    assert images.max() == 100  # the stored batch is untouched
+    assert int(images.max()) == 100  # the stored batch is untouched
+    dark = augment_torch(torch.zeros((4, 3, 8, 8), dtype=torch.uint8), stack=1, noise_std=50.0).numpy()
+    assert dark.min() == 0.0 and dark.max() > 0  # clamped to [0, 255]

@@ -162,33 +162,37 @@ class FrameReplay:
         )
 
 
+_NOISE_BANK_SIZE = 1 << 22
+"""Standard-normal samples kept for augmentation noise (16 MB): a batch takes a random window of them."""
+_noise_bank = None
+
+
+def _noise_window(n: int, generator=None):
+    """n standard-normal values: a random window of a bank drawn once from torch's (seeded) generator.
+
+    Drawing 2 x 660k fresh normals per update cost 10 of its 28 ms on this CPU; a window at a random offset
+    is as good for augmentation and costs nothing.
+    """
+    import torch
+
+    global _noise_bank
+    if _noise_bank is None or _noise_bank.numel() < 2 * n:
+        _noise_bank = torch.randn(max(_NOISE_BANK_SIZE, 2 * n), generator=generator)
+    start = int(torch.randint(0, _noise_bank.numel() - n + 1, (1,), generator=generator))
+    return _noise_bank[start:start + n]
+
+
 def augment_torch(images, stack: int, brightness: tuple[float, float] = (0.7, 1.3), noise_std: float = 5.0,
                   generator=None):
-    """`augment` in torch (about 2.5x faster on this CPU): uint8 tensor in, float32 tensor in [0, 255] out."""
+    """Per-frame brightness x U(lo, hi) and Gaussian noise (std in 0..255 units): uint8 tensor in, float32 in
+    [0, 255] out. `images` is (B, stack*3, S, S); each of the `stack` frames of each sample gets its own factor."""
     import torch
 
     b, c, h, w = images.shape
     x = images.to(torch.float32).view(b, stack, c // stack, h, w)
     lo, hi = brightness
     if hi > lo or lo != 1.0:
-        x = x * torch.empty(b, stack, 1, 1, 1).uniform_(lo, hi, generator=generator)
+        x.mul_(torch.empty(b, stack, 1, 1, 1).uniform_(lo, hi, generator=generator))
     if noise_std > 0:
-        x = x + torch.randn(x.shape, generator=generator) * noise_std
+        x.add_(_noise_window(x.numel(), generator).view(x.shape), alpha=noise_std)
     return x.clamp_(0.0, 255.0).view(b, c, h, w)
-
-
-def augment(images: np.ndarray, rng: np.random.Generator, stack: int, brightness: tuple[float, float] = (0.7, 1.3),
-            noise_std: float = 5.0) -> np.ndarray:
-    """Per-frame brightness x U(lo, hi) and Gaussian noise (std in 0..255 units); float32 in [0, 255].
-
-    `images` is uint8 (B, stack*3, S, S); each of the `stack` frames of each sample gets its own factor.
-    """
-    b, c, h, w = images.shape
-    x = images.astype(np.float32).reshape(b, stack, c // stack, h, w)
-    lo, hi = brightness
-    if hi > lo or lo != 1.0:
-        x *= rng.uniform(lo, hi, size=(b, stack, 1, 1, 1)).astype(np.float32)
-    if noise_std > 0:
-        x += rng.standard_normal(size=x.shape, dtype=np.float32) * np.float32(noise_std)
-    np.clip(x, 0.0, 255.0, out=x)
-    return x.reshape(b, c, h, w)
