@@ -50,7 +50,7 @@ class TelloNPEEnv(gym.Env):
                  altitude: float = DEFAULT_ALTITUDE, distance_scale: float = DEFAULT_DISTANCE_SCALE,
                  randomize_appearance: bool = True, physics_hz: float = 50.0,
                  motion: MotionParams | None = None, apf: APFParams | None = None,
-                 teacher_view_deg: float | None = None,
+                 teacher_view_deg: float | None = None, frame_spacing: int = 1,
                  render_mode: str | None = None, seed: int | None = None):
         self.arena = arena if isinstance(arena, Arena) else load_arena(arena)
         self.image_size, self.frame_stack = image_size, frame_stack
@@ -67,7 +67,8 @@ class TelloNPEEnv(gym.Env):
         self.render_mode = render_mode
         self.twin = Twin(self.arena, seed=0 if seed is None else seed, motion=motion, physics_hz=physics_hz,
                          randomize_appearance=randomize_appearance)
-        self.frames = FrameStack(frame_stack, image_size)
+        self.frame_spacing = frame_spacing  # steps between stacked frames (see observation.FrameStack)
+        self.frames = FrameStack(frame_stack, image_size, frame_spacing)
         self.observation_space = spaces.Dict({
             "image": spaces.Box(0, 255, (frame_stack * 3, image_size, image_size), np.uint8),
             "goal": spaces.Box(np.array([0.0, -1.0], np.float32), np.array([100.0, 1.0], np.float32),

@@ -30,17 +30,23 @@ def preprocess_frame(rgb: np.ndarray, size: int) -> np.ndarray:
 
 
 class FrameStack:
-    """The `depth` newest frames, one per policy step (training: one per env step)."""
+    """`depth` frames, `spacing` steps apart, ending with the newest (training: one frame per env step).
 
-    def __init__(self, depth: int, size: int):
-        self.depth, self.size = depth, size
-        self._frames: collections.deque[np.ndarray] = collections.deque(maxlen=depth)
+    spacing 1 stacks the `depth` newest frames; spacing 3 stacks t, t-3, t-6, ...: the same input size
+    remembers three times as far back (what the drone saw beside it before it left the camera's view).
+    """
+
+    def __init__(self, depth: int, size: int, spacing: int = 1):
+        if depth < 1 or spacing < 1:
+            raise ValueError(f"FrameStack: depth {depth} and spacing {spacing} must be >= 1")
+        self.depth, self.size, self.spacing = depth, size, spacing
+        self._frames: collections.deque[np.ndarray] = collections.deque(maxlen=(depth - 1) * spacing + 1)
 
     def reset(self, rgb: np.ndarray) -> np.ndarray:
         """Start a new episode: the first frame fills every slot."""
         frame = preprocess_frame(rgb, self.size)
         self._frames.clear()
-        self._frames.extend([frame] * self.depth)
+        self._frames.extend([frame] * self._frames.maxlen)
         return self.stacked()
 
     def push(self, rgb: np.ndarray) -> np.ndarray:
@@ -50,7 +56,8 @@ class FrameStack:
         return self.stacked()
 
     def stacked(self) -> np.ndarray:
-        return np.concatenate(list(self._frames), axis=0)
+        frames = list(self._frames)
+        return np.concatenate(frames[::-1][::self.spacing][::-1], axis=0)  # every spacing-th, oldest first
 
 
 class TimedFrameStack:

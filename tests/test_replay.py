@@ -151,3 +151,50 @@ def test_augment_brightness_and_noise():
     assert int(images.max()) == 100  # the stored batch is untouched
     dark = augment_torch(torch.zeros((4, 3, 8, 8), dtype=torch.uint8), stack=1, noise_std=50.0).numpy()
     assert dark.min() == 0.0 and dark.max() > 0  # clamped to [0, 255]
+
+
+def _rgb(tag: int) -> np.ndarray:
+    return np.full((S, S, 3), tag % 256, dtype=np.uint8)
+
+
+@pytest.mark.parametrize("depth, spacing", [(4, 3), (3, 2), (2, 1)])
+def test_spaced_stacks_match_the_environments_frame_stack(depth, spacing):
+    """With spacing k the stack is t, t-k, t-2k, ...; the memory rebuilds exactly what FrameStack built,
+    at episode starts too, and after the ring has wrapped."""
+    from tello_npe.observation import FrameStack
+
+    replay = FrameReplay(capacity=40, frame_shape=(3, S, S), stack=depth, spacing=spacing)
+    env_stack = FrameStack(depth, S, spacing)
+    seen = {}
+    tag = 0
+    for length in (1, 4, 11, 2, 17, 9):
+        seen[replay.next_pos] = env_stack.reset(_rgb(tag))
+        replay.start_episode(frame(tag), np.zeros(2, np.float32))
+        for k in range(length):
+            tag += 1
+            obs = env_stack.push(_rgb(tag))
+            replay.add_step([0, 0], [0, 0], 0.0, frame(tag), np.zeros(2, np.float32), k == length - 1)
+            seen[replay.next_pos - 1] = obs
+        tag += 1
+    held = [p for p in seen if replay.valid(np.array([p]))[0]]
+    assert len(held) > 20
+    for pos in held:
+        assert tags(replay.stacks(np.array([pos]))[0]) == tags(seen[pos]), pos
+        assert tags(replay.stacks(np.array([pos + 1]))[0]) == tags(seen[pos + 1]), pos
+    # a transition whose oldest spaced frame has been overwritten is not sampled
+    oldest_held = replay.next_pos - replay.capacity
+    for pos in range(oldest_held, oldest_held + replay.span - 1):
+        if replay.episode_start[pos % replay.capacity] < oldest_held:
+            assert not replay.valid(np.array([pos]))[0]
+
+
+def test_frame_stack_spacing_by_hand():
+    from tello_npe.observation import FrameStack
+
+    fs = FrameStack(depth=3, size=S, spacing=2)
+    assert tags(fs.reset(_rgb(0))) == [0, 0, 0]
+    for t in range(1, 6):
+        out = fs.push(_rgb(t))
+    assert tags(out) == [1, 3, 5]
+    with pytest.raises(ValueError, match="spacing"):
+        FrameStack(depth=3, size=S, spacing=0)

@@ -127,6 +127,7 @@ def test_refuses_wrong_levels_dtype_and_missing(exported, tmp_path):
     ("step_seconds", float("nan"), "field 'step_seconds' is nan"),
     ("step_seconds", None, "field 'step_seconds' is None"),
     ("goal_features", {"distance_scale": -1.0}, "field 'goal_features.distance_scale' is -1.0"),
+    ("frame_interval", 0, "field 'frame_interval' is 0, must be a positive finite number"),
 ])
 def test_refuses_numbers_the_flight_cannot_fly_by(exported, tmp_path, field, value, message):
     def edit(card):
@@ -167,3 +168,20 @@ def test_runtime_imports_no_torch():
             "print(bad); sys.exit(1 if bad else 0)")
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert done.returncode == 0, done.stdout + done.stderr
+
+
+def test_frame_interval_goes_from_the_run_to_the_card_and_the_runtime(tmp_path):
+    run, _ = fake_run(tmp_path, NetworkConfig(image_size=32, frame_stack=4))
+    record = json.loads((run / "run.json").read_text())
+    record["env"].update(frame_spacing=3, frame_interval=0.9)
+    (run / "run.json").write_text(json.dumps(record))
+    onnx_path, card_path = export_mod.export(run, tmp_path / "spaced.onnx")
+    assert json.loads(card_path.read_text())["frame_interval"] == pytest.approx(0.9)
+    policy = Policy(onnx_path)
+    assert policy.frame_interval == pytest.approx(0.9) and policy.frame_spacing == 3
+    # a card from before frame spacing existed: frames one step apart
+    card = json.loads(card_path.read_text())
+    del card["frame_interval"]
+    card_path.write_text(json.dumps(card))
+    old = Policy(onnx_path)
+    assert old.frame_interval == pytest.approx(0.3) and old.frame_spacing == 1

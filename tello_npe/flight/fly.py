@@ -252,7 +252,7 @@ class Flight:
         if policy is not None:
             from tello_npe.observation import TimedFrameStack
 
-            self._interval = policy.step_seconds
+            self._interval = policy.frame_interval
             self._stack = TimedFrameStack(policy.frame_stack, policy.image_size, self._interval)
             self._scale = float(policy.goal_features.get("distance_scale", 10.0))
         self._last_decision_t = -math.inf
@@ -699,7 +699,7 @@ def run(args: argparse.Namespace) -> int:
         "obstacles": obstacles_to_json(obstacles), "body_radius": body_radius, "dry_run": bool(args.dry_run),
         "observation": {} if policy is None else {
             "image_size": policy.image_size, "frame_stack": policy.frame_stack,
-            "interval": policy.step_seconds,
+            "interval": policy.frame_interval,
             "distance_scale": float(policy.goal_features.get("distance_scale", 10.0))},
         "sim": twin_meta, "seed": args.seed if args.sim else None, "faults": args.faults or "",
         "tello": f"{host}:{port}",

@@ -130,12 +130,13 @@ def agreement(data: FlightLogData, policy) -> dict:
 
     records = [m for m in data.topic(flog.POLICY) if m.data.get("action") and m.data.get("stack_ns")]
     obs_meta = data.meta("flight", "observation", {}) or {}
+    interval_ns = int(policy.frame_interval * 1e9)  # the other policy's own frame spacing
     exact = (int(obs_meta.get("image_size", -1)) == policy.image_size
-             and int(obs_meta.get("frame_stack", -1)) == policy.frame_stack)
+             and int(obs_meta.get("frame_stack", -1)) == policy.frame_stack
+             and abs(float(obs_meta.get("interval", -1.0)) - policy.frame_interval) < 1e-6)
     raw = {flog.stamp_ns(m.data): m.data for m in data.topic(flog.OBSERVATION)} if exact else {}
     cams = {m.log_time: m.data for m in data.topic(flog.CAMERA)} if not exact else {}
     cam_times = np.array(sorted(cams), dtype=np.int64)
-    interval_ns = int(float(obs_meta.get("interval", policy.card.get("step_seconds", 0.3))) * 1e9)
     scale = float(policy.goal_features.get("distance_scale", DEFAULT_DISTANCE_SCALE))
     cache: dict[int, np.ndarray] = {}
 

@@ -63,7 +63,7 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
 
         policy = Policy(model)
         env = TelloNPEEnv(arena=arena, image_size=policy.image_size, frame_stack=policy.frame_stack,
-                          max_steps=max_steps, step_seconds=policy.step_seconds,
+                          max_steps=max_steps, step_seconds=policy.step_seconds, frame_spacing=policy.frame_spacing,
                           max_speed=policy.max_speed)
 
         def act(image, goal):

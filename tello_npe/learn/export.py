@@ -94,8 +94,8 @@ def make_card(record: dict, net: QNetwork, onnx_path: Path, sha256: str, weights
         "frame_stack": cfg.frame_stack,
         "preprocessing": {
             "frames": "RGB camera frames through tello_npe.observation.preprocess_frame(rgb, image_size), "
-                      "channels-first, stacked oldest first (tello_npe.observation.FrameStack); the first frame "
-                      "of an episode fills the stack",
+                      "channels-first, stacked oldest first, frame_interval seconds apart (tello_npe.observation.FrameStack, "
+                      "TimedFrameStack); the first frame of an episode fills the stack",
             "dtype": "uint8 0..255; the graph scales to [0, 1] itself",
             "channels": f"{cfg.frame_stack} frames x RGB = {cfg.in_channels}",
         },
@@ -103,6 +103,7 @@ def make_card(record: dict, net: QNetwork, onnx_path: Path, sha256: str, weights
         "heads": list(HEAD_NAMES),
         "max_speed": env["max_speed"],
         "step_seconds": env["step_seconds"],
+        "frame_interval": env.get("frame_interval", env["step_seconds"]),
         "goal_features": env["goal_features"],
         "method": record["method"],
         "arena": record["arena"],

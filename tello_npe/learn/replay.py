@@ -7,8 +7,9 @@ the actions and the reward of the step that *left* that frame:
 
     slot t:  frame_t, goal_t, a_t, teacher_t, r_t, terminated_t, has_next_t, episode_start_t
 
-The stack of an observation is rebuilt from the `stack` frames ending at its
-slot. Frames before the episode's first frame are not part of the episode:
+The stack of an observation is rebuilt from `stack` frames ending at its
+slot, `spacing` slots apart (positions p, p - spacing, p - 2 spacing, ...,
+as `FrameStack` with the same spacing stacks them). Frames before the episode's first frame are not part of the episode:
 they are replaced by that first frame, which is what `FrameStack.reset`
 does (it fills the stack with the first frame). s' is the stack ending one
 slot later. Positions are absolute step counters (slot = position % capacity),
@@ -45,11 +46,15 @@ class FrameReplay:
     """Ring of single uint8 frames with episode boundaries; see the module docstring."""
 
     def __init__(self, capacity: int, frame_shape: tuple[int, int, int], stack: int, goal_dim: int = 2,
-                 n_heads: int = 2):
-        if capacity < stack + 2:
-            raise ValueError(f"FrameReplay: capacity {capacity} must exceed the stack {stack} + 1")
+                 n_heads: int = 2, spacing: int = 1):
+        if spacing < 1:
+            raise ValueError(f"FrameReplay: spacing {spacing} must be >= 1")
+        self.span = (int(stack) - 1) * int(spacing) + 1  # frames from the oldest stacked one to the newest
+        if capacity < self.span + 2:
+            raise ValueError(f"FrameReplay: capacity {capacity} must exceed the stack's span {self.span} + 1")
         self.capacity = int(capacity)
         self.stack = int(stack)
+        self.spacing = int(spacing)
         self.frame_shape = tuple(frame_shape)
         self.frames = np.zeros((capacity, *frame_shape), dtype=np.uint8)
         self.goals = np.zeros((capacity, goal_dim), dtype=np.float32)
@@ -107,7 +112,7 @@ class FrameReplay:
     def stack_indices(self, positions: np.ndarray) -> np.ndarray:
         """Absolute positions (B, stack) of the frames of the observations at `positions`, oldest first."""
         positions = np.asarray(positions, dtype=np.int64)
-        offsets = np.arange(-self.stack + 1, 1, dtype=np.int64)
+        offsets = np.arange(-self.stack + 1, 1, dtype=np.int64) * self.spacing
         idx = positions[:, None] + offsets[None, :]
         first = self.episode_start[positions % self.capacity]
         return np.maximum(idx, first[:, None])
@@ -126,7 +131,7 @@ class FrameReplay:
         slots = positions % self.capacity
         in_ring = (positions >= max(oldest_held, 0)) & (positions + 1 < self.next_pos)
         first = self.episode_start[slots]
-        oldest_needed = np.maximum(positions - self.stack + 1, first)
+        oldest_needed = np.maximum(positions - self.span + 1, first)
         return in_ring & self.has_next[slots] & (oldest_needed >= oldest_held)
 
     def num_transitions(self) -> int:

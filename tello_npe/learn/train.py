@@ -75,6 +75,9 @@ class Settings:
     """side of the square camera frames fed to the network, pixels (the paper: 224)"""
     frame_stack: int = 3
     """frames stacked per observation (the paper: 4)"""
+    frame_spacing: int = 1
+    """environment steps between stacked frames (the paper: 1, the latest frames): 3 with 4 frames sees
+    t, t-0.9 s, t-1.8 s, t-2.7 s, and remembers what passed out of the camera's view beside the drone"""
     conv_channels: str = "32,64"
     """conv encoder output channels per layer"""
     conv_kernels: str = "8,4"
@@ -240,7 +243,7 @@ def make_env(arena: str, s: Settings, max_steps: int | None = None):
 
     return TelloNPEEnv(arena=arena, image_size=s.image_size, frame_stack=s.frame_stack,
                        max_steps=max_steps or s.max_steps, step_seconds=s.step_seconds, max_speed=s.max_speed,
-                       teacher_view_deg=s.teacher_view_deg or None)
+                       teacher_view_deg=s.teacher_view_deg or None, frame_spacing=s.frame_spacing)
 
 
 def env_description(env, s: Settings) -> dict:
@@ -258,6 +261,8 @@ def env_description(env, s: Settings) -> dict:
         "action_levels": list(actions.LEVELS),
         "max_speed": s.max_speed,
         "step_seconds": s.step_seconds,
+        "frame_spacing": s.frame_spacing,
+        "frame_interval": s.frame_spacing * s.step_seconds,
         "max_steps": s.max_steps,
         "goal_features": {
             "function": "tello_npe.observation.goal_features(distance, bearing, distance_scale)",
@@ -419,7 +424,8 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
     envs = {a: make_env(a, s) for a in arenas}
     learner = Learner(s)
     cfg = learner.online.config
-    replay = FrameReplay(s.buffer_size, (3, cfg.image_size, cfg.image_size), cfg.frame_stack)
+    replay = FrameReplay(s.buffer_size, (3, cfg.image_size, cfg.image_size), cfg.frame_stack,
+                         spacing=s.frame_spacing)
 
     state = {"episodes": 0, "env_steps": 0, "wall_seconds": 0.0, "best_validation": -1.0}
     curves_path = out / "curves.csv"

@@ -13,7 +13,8 @@ Before a model is used, the card must describe exactly the file beside it:
 - the numbers the flight flies by are usable: `action_levels` are the
   levels `tello_npe.actions` maps to velocities (a model trained on other
   levels would fly at speeds it never learned), `max_speed`, `step_seconds`
-  and `goal_features.distance_scale` are positive and finite.
+  and `goal_features.distance_scale` (and `frame_interval`, the seconds
+  between stacked frames, where the card has it) are positive and finite.
 
 Anything else raises `ModelCardError`, whose message names the file and
 the field. A policy then maps one observation (the frame stack and the goal
@@ -184,7 +185,9 @@ class Policy:
         levels = card["action_levels"]
         if not isinstance(levels, list) or [float(v) for v in levels if isinstance(v, (int, float))] != list(LEVELS):
             self._fail("action_levels", f"is {levels}, the flight maps actions to the levels {list(LEVELS)}")
-        for key in ("max_speed", "step_seconds"):
+        for key in ("max_speed", "step_seconds", "frame_interval"):
+            if key not in card and key == "frame_interval":
+                continue  # cards before frame spacing: frames one step apart
             value = card[key]
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
                 self._fail(key, f"is {value!r}, must be a positive finite number")
@@ -239,8 +242,18 @@ class Policy:
 
     @property
     def step_seconds(self) -> float:
-        """Seconds between the frames of the stack and between decisions in training."""
+        """Seconds between decisions in training."""
         return float(self.card["step_seconds"])
+
+    @property
+    def frame_interval(self) -> float:
+        """Seconds between the stacked frames (a multiple of step_seconds; cards without it: one step)."""
+        return float(self.card.get("frame_interval", self.card["step_seconds"]))
+
+    @property
+    def frame_spacing(self) -> int:
+        """Training steps between the stacked frames."""
+        return max(1, int(round(self.frame_interval / self.step_seconds)))
 
     @property
     def goal_features(self) -> dict:
