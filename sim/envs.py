@@ -26,6 +26,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import dataclasses
 import math
 
 import gymnasium as gym
@@ -33,7 +34,7 @@ import numpy as np
 from gymnasium import spaces
 
 from tello_npe.actions import N_LEVELS, action_to_velocity, hold_altitude_and_heading
-from tello_npe.apf import APFParams, apf_action
+from tello_npe.apf import APFParams, apf_action, in_view, remembered
 from tello_npe.arena import DEFAULT_ALTITUDE, Arena, load_arena
 from tello_npe.geometry import goal_vector
 from tello_npe.observation import DEFAULT_DISTANCE_SCALE, FrameStack, goal_features
@@ -50,7 +51,7 @@ class TelloNPEEnv(gym.Env):
                  altitude: float = DEFAULT_ALTITUDE, distance_scale: float = DEFAULT_DISTANCE_SCALE,
                  randomize_appearance: bool = True, physics_hz: float = 50.0,
                  motion: MotionParams | None = None, apf: APFParams | None = None,
-                 teacher_view_deg: float | None = None, frame_spacing: int = 1,
+                 teacher_view_deg: float | None = None, teacher_memory: bool = False, frame_spacing: int = 1,
                  render_mode: str | None = None, seed: int | None = None):
         self.arena = arena if isinstance(arena, Arena) else load_arena(arena)
         self.image_size, self.frame_stack = image_size, frame_stack
@@ -61,7 +62,13 @@ class TelloNPEEnv(gym.Env):
         # against 48% for the authors' field; see docs/twin.md). apf=APFParams() restores theirs.
         # teacher_view_deg limits the teacher's repulsion to obstacles within ± that angle of
         # the heading, so that what it reacts to is (mostly) what the camera shows.
+        # teacher_memory (with a view limit) makes the teacher repel from the obstacles that were in view
+        # at the times of the stacked frames: it knows what the student's observation can know.
         view = None if not teacher_view_deg else math.radians(teacher_view_deg)
+        if teacher_memory and view is None:
+            raise ValueError("TelloNPEEnv: teacher_memory needs teacher_view_deg")
+        self.teacher_memory = bool(teacher_memory)
+        self._seen: list[frozenset[int]] = []  # per step: indices of the obstacles in the teacher's view
         self.apf_params = apf or APFParams(safety_margin=self.arena.collision_clearance, tangential_gain=1.0,
                                            view_half_angle=view)
         self.render_mode = render_mode
@@ -90,8 +97,22 @@ class TelloNPEEnv(gym.Env):
     def teacher_action(self) -> np.ndarray:
         """The APF teacher's action for the current state (reads the true layout)."""
         g = self.twin.layout.goal.position
-        return np.array(apf_action(self.twin.position[:2], self.twin.yaw, g[:2], self.twin.layout.obstacles,
-                                   self.max_speed, self.apf_params), dtype=np.int64)
+        obstacles, params = self.twin.layout.obstacles, self.apf_params
+        if self.teacher_memory:
+            known = remembered(self._seen, self.frame_stack, self.frame_spacing)
+            obstacles = [o for i, o in enumerate(obstacles) if i in known]
+            params = dataclasses.replace(params, view_half_angle=None)
+        return np.array(apf_action(self.twin.position[:2], self.twin.yaw, g[:2], obstacles,
+                                   self.max_speed, params), dtype=np.int64)
+
+    def _look(self) -> None:
+        """Record which obstacles the teacher's view holds now (for teacher_memory)."""
+        if not self.teacher_memory:
+            return
+        if self._steps == 0:
+            self._seen.clear()
+        obstacles = self.twin.layout.obstacles
+        self._seen.append(in_view(self.twin.position[:2], self.twin.yaw, obstacles, self.apf_params.view_half_angle))
 
     def _info(self, outcome: str | None) -> dict[str, Any]:
         return {"outcome": outcome, "clearance": self._clearance, "distance": self._distance,
@@ -111,6 +132,7 @@ class TelloNPEEnv(gym.Env):
         self._min_clearance = self._clearance
         self._last_frame = self.twin.render(self.image_size, self.image_size)
         self.frames.reset(self._last_frame)
+        self._look()
         return self._observation(), self._info(None)
 
     def step(self, action):
@@ -147,6 +169,7 @@ class TelloNPEEnv(gym.Env):
             outcome = "timeout"
         self._last_frame = self.twin.render(self.image_size, self.image_size)
         self.frames.push(self._last_frame)
+        self._look()
         return self._observation(), reward, terminated, truncated, self._info(outcome)
 
     def render(self):

@@ -30,15 +30,36 @@ class APFParams:
     view_half_angle: float | None = None  # rad: repel only from obstacles seen within ± this of the heading
 
 
-def _in_view(drone_xy, yaw: float, obstacles, half_angle: float):
-    """The obstacles whose nearest point lies within ± half_angle of the heading."""
-    kept = []
-    for o in obstacles:
+def in_view(drone_xy, yaw: float, obstacles, half_angle: float) -> frozenset[int]:
+    """Indices of the obstacles whose nearest point lies within ± half_angle of the heading."""
+    kept = set()
+    for i, o in enumerate(obstacles):
         x, y, _ = horizontal_nearest_point(drone_xy[0], drone_xy[1], o)
         bx, by = world_to_body(x - drone_xy[0], y - drone_xy[1], yaw)
         if abs(math.atan2(by, bx)) <= half_angle:
-            kept.append(o)
-    return kept
+            kept.add(i)
+    return frozenset(kept)
+
+
+def remembered(seen_per_step, depth: int, spacing: int) -> frozenset[int]:
+    """The obstacles in view at the times of a frame stack: steps t, t - spacing, ... (depth of them).
+
+    `seen_per_step` holds one `in_view` set per step of the episode, the newest last; steps before the
+    first count as the first (the stack repeats its first frame).
+    """
+    if not seen_per_step:
+        return frozenset()
+    newest = len(seen_per_step) - 1
+    known: set[int] = set()
+    for j in range(depth):
+        known |= seen_per_step[max(newest - j * spacing, 0)]
+    return frozenset(known)
+
+
+def _in_view(drone_xy, yaw: float, obstacles, half_angle: float):
+    """The obstacles (themselves) within ± half_angle of the heading."""
+    obstacles = list(obstacles)
+    return [obstacles[i] for i in sorted(in_view(drone_xy, yaw, obstacles, half_angle))]
 
 
 def apf_force(drone_xy, goal_xy, obstacles, params: APFParams = APFParams(),

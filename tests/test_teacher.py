@@ -96,3 +96,45 @@ def test_view_limited_teacher_ignores_what_is_behind():
     assert apf_velocity((0, 0), 0.0, (10, 0), [ahead], params)[1] < 0  # still dodges what is in front
     with pytest.raises(ValueError, match="yaw"):
         apf_force((0, 0), (10, 0), [ahead], params)
+
+
+def test_in_view_and_what_a_frame_stack_remembers():
+    from tello_npe.apf import in_view, remembered
+
+    obstacles = [Cylinder(2.0, 0.0, 0.3, 1.0), Cylinder(0.0, 2.0, 0.3, 1.0), Cylinder(-2.0, 0.0, 0.3, 1.0)]
+    assert in_view((0, 0), 0.0, obstacles, math.radians(35)) == {0}  # ahead only
+    assert in_view((0, 0), math.pi / 2, obstacles, math.radians(35)) == {1}  # turned left: the one on the left
+    seen = [frozenset({0}), frozenset(), frozenset({1}), frozenset(), frozenset(), frozenset({2})]
+    assert remembered(seen, depth=1, spacing=1) == {2}
+    assert remembered(seen, depth=2, spacing=3) == {2, 1}  # steps 5 and 2
+    assert remembered(seen, depth=3, spacing=2) == {2}  # steps 5, 3, 1
+    assert remembered(seen, depth=4, spacing=2) == {2, 0}  # before the first step counts as the first
+    assert remembered([], depth=4, spacing=3) == frozenset()
+
+
+def test_memory_teacher_reacts_only_to_what_the_stack_could_show():
+    """In the environment: an obstacle beside the drone that was never in view is ignored by the memory
+    teacher, while the all-seeing teacher reacts to it."""
+    import numpy as np
+
+    from tello_npe.arena import load_arena
+    from sim.envs import TelloNPEEnv
+
+    arena = load_arena("lab")
+    kw = dict(arena=arena, image_size=16, frame_stack=4, frame_spacing=3)
+    with pytest.raises(ValueError, match="teacher_view_deg"):
+        TelloNPEEnv(teacher_memory=True, **kw)
+    blind = TelloNPEEnv(teacher_view_deg=35, teacher_memory=True, **kw)
+    seeing = TelloNPEEnv(**kw)
+    for env in (blind, seeing):
+        env.reset(seed=0)
+    start = blind.twin.position[:2]
+    side = Cylinder(float(start[0]), float(start[1]) + 0.9, 0.3, 2.0)  # just left of the drone: never in view
+    layout = blind.twin.layout
+    for env in (blind, seeing):
+        env.reset(seed=0, options={"layout": type(layout)(**{**layout.__dict__, "obstacles": (side,)})})
+    assert blind._seen and all(not s for s in blind._seen)
+    empty = TelloNPEEnv(**kw)
+    empty.reset(seed=0, options={"layout": type(layout)(**{**layout.__dict__, "obstacles": ()})})
+    assert np.array_equal(blind.teacher_action(), empty.teacher_action())
+    assert not np.array_equal(seeing.teacher_action(), empty.teacher_action())

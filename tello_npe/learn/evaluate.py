@@ -51,12 +51,19 @@ def summarise(results: list[dict]) -> dict:
 
 
 def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: str = "policy",
-             max_steps: int = EVAL_MAX_STEPS, image_size: int = 64, frame_stack: int = 1) -> tuple[dict, list[dict]]:
-    """Run the episodes; returns (summary, per-episode results)."""
+             max_steps: int = EVAL_MAX_STEPS, image_size: int = 64, frame_stack: int = 1, frame_spacing: int = 1,
+             teacher_view_deg: float | None = None, teacher_memory: bool = False) -> tuple[dict, list[dict]]:
+    """Run the episodes; returns (summary, per-episode results).
+
+    With method "apf" the teacher flies; `teacher_view_deg` limits it to obstacles within that angle of the
+    heading, and `teacher_memory` to those in view at the times of a `frame_stack` x `frame_spacing` stack.
+    """
     from sim.envs import TelloNPEEnv
 
     if method == "apf":
-        env = TelloNPEEnv(arena=arena, image_size=image_size, frame_stack=frame_stack, max_steps=max_steps)
+        env = TelloNPEEnv(arena=arena, image_size=image_size, frame_stack=frame_stack, max_steps=max_steps,
+                          frame_spacing=frame_spacing, teacher_view_deg=teacher_view_deg,
+                          teacher_memory=teacher_memory)
         act = None
     else:
         from tello_npe.policy.runtime import Policy
@@ -101,6 +108,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--method", choices=["policy", "apf"], default="policy",
                         help="policy: the ONNX model; apf: the non-expert teacher alone, through the same code")
     parser.add_argument("--max-steps", type=int, default=EVAL_MAX_STEPS, help="episode time limit in steps")
+    apf = parser.add_argument_group("the teacher alone (--method apf)")
+    apf.add_argument("--teacher-view-deg", type=float, default=None,
+                     help="repel only from obstacles within this angle of the heading (the camera: about 35)")
+    apf.add_argument("--teacher-memory", action="store_true",
+                     help="with --teacher-view-deg: also from those in view at the times of the frame stack below")
+    apf.add_argument("--frame-stack", type=int, default=1, help="frames of that stack")
+    apf.add_argument("--frame-spacing", type=int, default=1, help="steps between its frames")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.add_argument("--update-card", action="store_true",
                         help="record the results in the model card (models/NAME.json) under evaluation.ARENA")
@@ -113,7 +127,9 @@ def run(args: argparse.Namespace) -> int:
     arenas = [a.strip() for a in args.arena.split(",") if a.strip()]
     rows = []
     for arena in arenas:
-        summary, _ = evaluate(args.model, arena, args.episodes, args.seed, args.method, args.max_steps)
+        summary, _ = evaluate(args.model, arena, args.episodes, args.seed, args.method, args.max_steps,
+                              frame_stack=args.frame_stack, frame_spacing=args.frame_spacing,
+                              teacher_view_deg=args.teacher_view_deg, teacher_memory=args.teacher_memory)
         summary.update({"arena": arena, "seed": args.seed, "max_steps": args.max_steps, "method": args.method})
         rows.append((Path(arena).stem if arena.endswith(".toml") else arena, summary))
     if args.update_card and args.method == "policy":
@@ -130,6 +146,9 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({name: s for name, s in rows}, indent=2))
     else:
         title = "APF teacher" if args.method == "apf" else args.model
+        if args.method == "apf" and args.teacher_view_deg:
+            title += f" (view ±{args.teacher_view_deg:g} deg" + (
+                f", memory {args.frame_stack} frames {args.frame_spacing} steps apart)" if args.teacher_memory else ")")
         print(f"{title}: {args.episodes} episodes per arena, seed {args.seed}, limit {args.max_steps} steps")
         print(format_table(rows))
     return 0

@@ -139,6 +139,9 @@ class Settings:
     teacher_view_deg: float = 0.0
     """0: the teacher repels from the nearest obstacle all around (the authors'); else only from obstacles
     within ± this many degrees of the heading, i.e. roughly what the camera sees"""
+    teacher_memory: bool = False
+    """with teacher_view_deg: the teacher repels from the obstacles in view at the times of the stacked frames,
+    i.e. from what the observation can know (camera-limited teacher with the student's memory)"""
     teacher_act_start: float = 0.5
     """probability that the teacher's action is executed instead of the agent's, at step 0 (the paper: 0)"""
     teacher_act_end: float = 0.0
@@ -243,7 +246,8 @@ def make_env(arena: str, s: Settings, max_steps: int | None = None):
 
     return TelloNPEEnv(arena=arena, image_size=s.image_size, frame_stack=s.frame_stack,
                        max_steps=max_steps or s.max_steps, step_seconds=s.step_seconds, max_speed=s.max_speed,
-                       teacher_view_deg=s.teacher_view_deg or None, frame_spacing=s.frame_spacing)
+                       teacher_view_deg=s.teacher_view_deg or None, teacher_memory=s.teacher_memory,
+                       frame_spacing=s.frame_spacing)
 
 
 def env_description(env, s: Settings) -> dict:
