@@ -191,3 +191,20 @@ def test_d3qn_never_lets_the_teacher_act_unless_told():
     assert d.teacher_act_start == 0.0 and d.teacher_act_end == 0.0 and d.eps_start == 1.0
     n = train_mod.settings_from_args(parser.parse_args(["--out", "x"]))
     assert n.method == "npe" and n.teacher_act_start > 0.0
+
+
+def test_imitation_balance_weighs_rare_teacher_levels_up():
+    s = Settings(image_size=32, frame_stack=2, imitation_balance=0.5)
+    learner = Learner(s)
+    assert learner.level_weights(0) is None  # nothing counted yet
+    for _ in range(88):
+        learner.count_teacher([4, 2])
+    for level in range(4):
+        for _ in range(3):
+            learner.count_teacher([level, 2])
+    w = learner.level_weights(0).numpy()
+    freq = (learner.teacher_counts[0] + 1) / (learner.teacher_counts[0] + 1).sum()
+    assert (freq * w).sum() == pytest.approx(1.0)  # the data's average weight stays 1
+    assert w[0] / w[4] == pytest.approx((freq[4] / freq[0]) ** 0.5)
+    assert w[:4].min() > 4 * w[4]
+    assert Learner(Settings(image_size=32, frame_stack=2)).level_weights(0) is None  # the paper: unweighted

@@ -125,6 +125,10 @@ class Settings:
     """gradient steps between alpha increments (the paper: 500)"""
     alpha_cap: float = 0.5
     """largest alpha (the paper: 0.9)"""
+    imitation_balance: float = 0.0
+    """the imitation cross-entropy weighs each teacher level by (its frequency) ** -this, per head (0: the
+    paper, unweighted). The teacher says full speed ahead in about 9 of 10 steps; braking and dodging are
+    the rare levels that decide a collision"""
     imitation_temperature: float = 1.0
     """the imitation cross-entropy takes Q / this as logits (the paper: 1). Below 1, a smaller Q margin for the
     teacher's level satisfies it, so TD (which wants the levels' Q close together) and imitation stop pulling
@@ -297,6 +301,20 @@ class Learner:
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=s.learning_rate)
         self.alpha = s.alpha_schedule()
         self.grad_steps = 0
+        self.teacher_counts = np.zeros((self.online.config.n_heads, self.online.config.n_levels))
+        """teacher levels seen so far, per head (for imitation_balance)"""
+
+    def count_teacher(self, teacher) -> None:
+        self.teacher_counts[np.arange(len(teacher)), np.asarray(teacher)] += 1
+
+    def level_weights(self, head: int):
+        """Per-level weights of the imitation loss, (frequency) ** -balance, averaging 1 over the data seen."""
+        if self.s.imitation_balance <= 0 or self.teacher_counts[head].sum() == 0:
+            return None
+        counts = self.teacher_counts[head] + 1.0  # a level never seen yet still gets a finite weight
+        freq = counts / counts.sum()
+        w = freq ** -self.s.imitation_balance
+        return torch.as_tensor(w / float((freq * w).sum()), dtype=torch.float32)
 
     @torch.no_grad()
     def greedy(self, image: np.ndarray, goal: np.ndarray) -> np.ndarray:
@@ -335,7 +353,8 @@ class Learner:
             else:
                 td = td + F.mse_loss(q_taken, y)
             if alpha < 1.0:
-                imitation = imitation + F.cross_entropy(q / s.imitation_temperature, teacher[:, h])
+                imitation = imitation + F.cross_entropy(q / s.imitation_temperature, teacher[:, h],
+                                                        weight=self.level_weights(h))
         loss = alpha * td + (1.0 - alpha) * imitation if alpha < 1.0 else td
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -407,7 +426,8 @@ def seed_everything(seed: int) -> None:
 def _save_checkpoint(out: Path, learner: Learner, state: dict, rng: np.random.Generator) -> None:
     tmp = out / "checkpoint.pt.tmp"
     torch.save({"online": learner.online.state_dict(), "target": learner.target.state_dict(),
-                "optimizer": learner.optimizer.state_dict(), "torch_rng": torch.get_rng_state()}, tmp)
+                "optimizer": learner.optimizer.state_dict(), "torch_rng": torch.get_rng_state(),
+                "teacher_counts": torch.from_numpy(learner.teacher_counts)}, tmp)
     os.replace(tmp, out / "checkpoint.pt")
     state = dict(state, grad_steps=learner.grad_steps, numpy_rng=rng.bit_generator.state)
     (out / "state.json.tmp").write_text(json.dumps(state))
@@ -441,6 +461,8 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
         learner.target.load_state_dict(ck["target"])
         learner.optimizer.load_state_dict(ck["optimizer"])
         torch.set_rng_state(ck["torch_rng"])
+        if "teacher_counts" in ck:
+            learner.teacher_counts = ck["teacher_counts"].numpy().copy()
         saved = json.loads((out / "state.json").read_text())
         rng.bit_generator.state = saved.pop("numpy_rng")
         learner.grad_steps = saved.pop("grad_steps")
@@ -510,6 +532,7 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
                     action = learner.greedy(obs["image"], obs["goal"])
                 obs, reward, terminated, truncated, info = env.step(action)
                 replay.add_step(action, teacher, reward, newest_frame(obs["image"]), obs["goal"], terminated)
+                learner.count_teacher(teacher)
                 teacher = np.asarray(info["teacher_action"], dtype=np.int64)
                 ep_return += float(reward)
                 ep_steps += 1
