@@ -104,3 +104,25 @@ def test_evaluate_takes_an_arena_file(trained, tmp_path):
     assert summary["episodes"] == 1
     apf, _ = evaluate_mod.evaluate(None, str(arena_file), episodes=1, seed=0, method="apf", max_steps=400)
     assert apf["success_rate"] == 1.0  # the teacher solves simple layouts
+
+
+def test_ctrl_c_keeps_the_weights_and_says_so(tmp_path, monkeypatch):
+    """A run stopped with Ctrl-C saves its checkpoint and final weights and records why it stopped."""
+    calls = {"n": 0}
+    update = train_mod.Learner.update
+
+    def interrupted_update(self, batch, rng=None):
+        calls["n"] += 1
+        if calls["n"] == 30:
+            raise KeyboardInterrupt
+        return update(self, batch, rng)
+
+    monkeypatch.setattr(train_mod.Learner, "update", interrupted_update)
+    out = tmp_path / "stopped"
+    args = parse(["--method", "npe", "--arena", "simple", "--episodes", "50", "--seed", "4", "--out", str(out),
+                  "--quiet", "--frame-spacing", "2"] + TINY)
+    assert train_mod.run(args) == 0
+    record = json.loads((out / "run.json").read_text())
+    assert record["status"] == "stopped (interrupted)" and record["progress"]["grad_steps"] == 29
+    assert record["env"]["frame_interval"] == pytest.approx(0.6)
+    assert (out / "policy.pt").exists() and (out / "checkpoint.pt").exists()

@@ -578,6 +578,8 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
                 _save_checkpoint(out, learner, state, rng)
                 write_record("training")
                 plot_curves(curves_path, out / "curves.png", s.success_window)
+    except KeyboardInterrupt:  # Ctrl-C: keep what was learned, marked as stopped
+        stop_reason = "interrupted"
     finally:
         curve_file.close()
     state["wall_seconds"] = time.monotonic() - t_start
