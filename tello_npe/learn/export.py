@@ -103,7 +103,7 @@ def make_card(record: dict, net: QNetwork, onnx_path: Path, sha256: str, weights
         "heads": list(HEAD_NAMES),
         "max_speed": env["max_speed"],
         "step_seconds": env["step_seconds"],
-        "frame_interval": env.get("frame_interval", env["step_seconds"]),
+        "frame_interval": round(float(env.get("frame_interval", env["step_seconds"])), 6),
         "goal_features": env["goal_features"],
         "method": record["method"],
         "arena": record["arena"],

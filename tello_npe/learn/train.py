@@ -270,7 +270,7 @@ def env_description(env, s: Settings) -> dict:
         "max_speed": s.max_speed,
         "step_seconds": s.step_seconds,
         "frame_spacing": s.frame_spacing,
-        "frame_interval": s.frame_spacing * s.step_seconds,
+        "frame_interval": round(s.frame_spacing * s.step_seconds, 6),
         "max_steps": s.max_steps,
         "goal_features": {
             "function": "tello_npe.observation.goal_features(distance, bearing, distance_scale)",
