@@ -34,3 +34,17 @@ def test_shipped_policy_succeeds_in_simple(shipped):
 
     summary, results = evaluate(str(DEFAULT_MODEL), "simple", episodes=10, seed=7)
     assert summary["success_rate"] >= 0.8, results
+
+
+def test_the_defaults_reproduce_the_shipped_policy():
+    """`tello-npe train --method npe` without learning flags trains what ships: the card's learning settings are
+    the defaults (only the run's length, arenas, seed and bookkeeping were given on its command line)."""
+    import dataclasses
+
+    from tello_npe.learn.train import Settings
+
+    trained = json.loads(card_path_for(DEFAULT_MODEL).read_text())["training"]["settings"]
+    bookkeeping = {"arena", "episodes", "seed", "max_minutes", "eval_every", "eval_episodes", "log_every"}
+    defaults = dataclasses.asdict(Settings())
+    differ = {k: (trained[k], v) for k, v in defaults.items() if k not in bookkeeping and trained.get(k) != v}
+    assert not differ, differ

@@ -73,9 +73,9 @@ class Settings:
 
     image_size: int = 48
     """side of the square camera frames fed to the network, pixels (the paper: 224)"""
-    frame_stack: int = 3
+    frame_stack: int = 4
     """frames stacked per observation (the paper: 4)"""
-    frame_spacing: int = 1
+    frame_spacing: int = 3
     """environment steps between stacked frames (the paper: 1, the latest frames): 3 with 4 frames sees
     t, t-0.9 s, t-1.8 s, t-2.7 s, and remembers what passed out of the camera's view beside the drone"""
     conv_channels: str = "32,64"
@@ -129,7 +129,7 @@ class Settings:
     """the imitation cross-entropy weighs each teacher level by (its frequency) ** -this, per head (0: the
     paper, unweighted). The teacher says full speed ahead in about 9 of 10 steps; braking and dodging are
     the rare levels that decide a collision"""
-    imitation_temperature: float = 1.0
+    imitation_temperature: float = 0.2
     """the imitation cross-entropy takes Q / this as logits (the paper: 1). Below 1, a smaller Q margin for the
     teacher's level satisfies it, so TD (which wants the levels' Q close together) and imitation stop pulling
     the same numbers apart"""
@@ -140,10 +140,10 @@ class Settings:
     """final epsilon"""
     eps_steps: int = 5_000
     """environment steps over which epsilon falls linearly"""
-    teacher_view_deg: float = 0.0
+    teacher_view_deg: float = 35.0
     """0: the teacher repels from the nearest obstacle all around (the authors'); else only from obstacles
     within ± this many degrees of the heading, i.e. roughly what the camera sees"""
-    teacher_memory: bool = False
+    teacher_memory: bool = True
     """with teacher_view_deg: the teacher repels from the obstacles in view at the times of the stacked frames,
     i.e. from what the observation can know (camera-limited teacher with the student's memory)"""
     teacher_act_start: float = 0.5
@@ -197,7 +197,8 @@ PRESETS: dict[str, dict] = {
     # updates, alpha 0.1 +0.05 / 500 updates up to 0.9, replay 10,000, the teacher never acts. For a GPU.
     "paper": dict(image_size=224, frame_stack=4, batch_size=64, train_frequency=1, target_update_interval=4,
                   buffer_size=10_000, alpha_interval=500, alpha_cap=0.9, eps_start=1.0, eps_steps=20_000,
-                  teacher_act_start=0.0, teacher_act_end=0.0),
+                  teacher_act_start=0.0, teacher_act_end=0.0, frame_spacing=1, imitation_temperature=1.0,
+                  teacher_view_deg=0.0, teacher_memory=False),
 }
 """Named starting points; flags given on the command line override them."""
 
@@ -250,7 +251,8 @@ def make_env(arena: str, s: Settings, max_steps: int | None = None):
 
     return TelloNPEEnv(arena=arena, image_size=s.image_size, frame_stack=s.frame_stack,
                        max_steps=max_steps or s.max_steps, step_seconds=s.step_seconds, max_speed=s.max_speed,
-                       teacher_view_deg=s.teacher_view_deg or None, teacher_memory=s.teacher_memory,
+                       teacher_view_deg=s.teacher_view_deg or None,
+                       teacher_memory=s.teacher_memory and bool(s.teacher_view_deg),  # view 0: the authors' teacher
                        frame_spacing=s.frame_spacing)
 
 
