@@ -178,9 +178,9 @@ def test_paper_preset_and_flags():
     assert QNetwork(s.network_config()).concat_features == 20_800
     # the paper: the latest frames, plain Q-logit imitation, the all-seeing teacher
     assert (s.frame_spacing, s.imitation_temperature, s.teacher_view_deg, s.teacher_memory) == (1, 1.0, 0.0, False)
-    cpu = train_mod.settings_from_args(parser.parse_args(["--out", "x"]))
-    assert (cpu.frame_stack, cpu.frame_spacing, cpu.imitation_temperature, cpu.teacher_view_deg,
-            cpu.teacher_memory) == (4, 3, 0.2, 35.0, True)  # what models/npe.onnx was trained with
+    memory = train_mod.settings_from_args(parser.parse_args(["--out", "x", "--preset", "memory"]))
+    assert (memory.frame_stack, memory.frame_spacing, memory.imitation_temperature, memory.teacher_view_deg,
+            memory.teacher_memory) == (4, 3, 0.2, 35.0, True)  # what models/npe4x3.onnx was trained with
     authors_teacher = train_mod.settings_from_args(parser.parse_args(["--out", "x", "--teacher-view-deg", "0"]))
     assert train_mod.make_env("lab", authors_teacher).teacher_memory is False
     d = train_mod.settings_from_args(parser.parse_args(["--out", "x", "--method", "d3qn", "--no-augment"]))

@@ -36,15 +36,26 @@ def test_shipped_policy_succeeds_in_simple(shipped):
     assert summary["success_rate"] >= 0.8, results
 
 
-def test_the_defaults_reproduce_the_shipped_policy():
-    """`tello-npe train --method npe` without learning flags trains what ships: the card's learning settings are
-    the defaults (only the run's length, arenas, seed and bookkeeping were given on its command line)."""
+BOOKKEEPING = {"arena", "episodes", "seed", "max_minutes", "eval_every", "eval_episodes", "log_every"}
+"""Settings that say how long and where a run trained and how it reported, not how it learned."""
+
+BEFORE_THEY_EXISTED = {"frame_spacing": 1, "imitation_temperature": 1.0, "imitation_balance": 0.0, "teacher_view_deg": 0.0,
+                       "teacher_memory": False}
+"""What the code did before these settings were added (a card written then does not list them)."""
+
+
+@pytest.mark.parametrize("model, preset", [("npe.onnx", "cpu"), ("npe4x3.onnx", "memory")])
+def test_each_shipped_policy_is_reproduced_by_a_preset(model, preset):
+    """`tello-npe train --method npe --preset P` with the card's run length, arenas and seed trains what ships:
+    the card's learning settings are the preset's."""
     import dataclasses
 
-    from tello_npe.learn.train import Settings
+    from tello_npe.learn.train import PRESETS, Settings
 
-    trained = json.loads(card_path_for(DEFAULT_MODEL).read_text())["training"]["settings"]
-    bookkeeping = {"arena", "episodes", "seed", "max_minutes", "eval_every", "eval_episodes", "log_every"}
-    defaults = dataclasses.asdict(Settings())
-    differ = {k: (trained[k], v) for k, v in defaults.items() if k not in bookkeeping and trained.get(k) != v}
+    path = DEFAULT_MODEL.parent / model
+    card = json.loads(card_path_for(path).read_text())
+    assert card["sha256"] == sha256_file(path) and card["method"] == "npe"
+    trained = {**BEFORE_THEY_EXISTED, **card["training"]["settings"]}
+    wanted = dataclasses.asdict(Settings(**PRESETS[preset]))
+    differ = {k: (trained.get(k), v) for k, v in wanted.items() if k not in BOOKKEEPING and trained.get(k) != v}
     assert not differ, differ

@@ -73,9 +73,9 @@ class Settings:
 
     image_size: int = 48
     """side of the square camera frames fed to the network, pixels (the paper: 224)"""
-    frame_stack: int = 4
+    frame_stack: int = 3
     """frames stacked per observation (the paper: 4)"""
-    frame_spacing: int = 3
+    frame_spacing: int = 1
     """environment steps between stacked frames (the paper: 1, the latest frames): 3 with 4 frames sees
     t, t-0.9 s, t-1.8 s, t-2.7 s, and remembers what passed out of the camera's view beside the drone"""
     conv_channels: str = "32,64"
@@ -129,7 +129,7 @@ class Settings:
     """the imitation cross-entropy weighs each teacher level by (its frequency) ** -this, per head (0: the
     paper, unweighted). The teacher says full speed ahead in about 9 of 10 steps; braking and dodging are
     the rare levels that decide a collision"""
-    imitation_temperature: float = 0.2
+    imitation_temperature: float = 1.0
     """the imitation cross-entropy takes Q / this as logits (the paper: 1). Below 1, a smaller Q margin for the
     teacher's level satisfies it, so TD (which wants the levels' Q close together) and imitation stop pulling
     the same numbers apart"""
@@ -140,10 +140,10 @@ class Settings:
     """final epsilon"""
     eps_steps: int = 5_000
     """environment steps over which epsilon falls linearly"""
-    teacher_view_deg: float = 35.0
+    teacher_view_deg: float = 0.0
     """0: the teacher repels from the nearest obstacle all around (the authors'); else only from obstacles
     within ± this many degrees of the heading, i.e. roughly what the camera sees"""
-    teacher_memory: bool = True
+    teacher_memory: bool = False
     """with teacher_view_deg: the teacher repels from the obstacles in view at the times of the stacked frames,
     i.e. from what the observation can know (camera-limited teacher with the student's memory)"""
     teacher_act_start: float = 0.5
@@ -192,7 +192,13 @@ class Settings:
 
 
 PRESETS: dict[str, dict] = {
+    # The defaults: what trained models/npe.onnx, the policy `fly` flies by default (20/20 in the lab twin).
     "cpu": {},
+    # What trained models/npe4x3.onnx: 4 frames 3 steps apart (2.7 s of memory), imitation temperature 0.2,
+    # the teacher limited to what those frames could show. Twice the default's success in `complex`; it
+    # stalls in front of the lab's boxes more often (docs/training.md).
+    "memory": dict(frame_stack=4, frame_spacing=3, imitation_temperature=0.2, teacher_view_deg=35.0,
+                   teacher_memory=True),
     # The authors' code (REFERENCE.md §1): 224x224x4, batch 64, one update per step, target copy every 4
     # updates, alpha 0.1 +0.05 / 500 updates up to 0.9, replay 10,000, the teacher never acts. For a GPU.
     "paper": dict(image_size=224, frame_stack=4, batch_size=64, train_frequency=1, target_update_interval=4,
@@ -615,7 +621,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the replay memory refills)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     parser.add_argument("--preset", choices=sorted(PRESETS), default=None,
-                        help="cpu: the measured CPU defaults; paper: the authors' configuration (224x224, for a GPU)")
+                        help="cpu: the defaults (trained models/npe.onnx); memory: 4 frames 3 steps apart with the "
+                             "memory teacher (trained models/npe4x3.onnx); paper: the authors' configuration "
+                             "(224x224, for a GPU)")
     add_settings_arguments(parser)
 
 
