@@ -29,7 +29,8 @@ def _model(tmp_path, name: str, image_size: int, seed: int):
     torch.save(net.state_dict(), run / "policy.pt")
     record = {
         "method": "npe", "arena": "lab", "seed": seed, "command": "test", "settings": {}, "network": cfg.to_dict(),
-        "env": {"action_levels": [-1.0, -0.5, 0.0, 0.5, 1.0], "max_speed": 1.0, "step_seconds": 0.3,
+        # frames 0.1 s apart, as the log below is written (the flight logs the model's frame_interval)
+        "env": {"action_levels": [-1.0, -0.5, 0.0, 0.5, 1.0], "max_speed": 1.0, "step_seconds": 0.1,
                 "max_steps": 200, "goal_features": {"distance_scale": 10.0}},
         "progress": {},
     }
@@ -122,6 +123,18 @@ def test_same_model_agrees_fully_on_exact_inputs(flown, capsys):
     a = _replay(capsys, path, "--model", model_a)["agreement"]
     assert a["observations"] == "exact logged inputs" and a["decisions"] == 40
     assert a["forward"] == 1.0 and a["lateral"] == 1.0 and a["both"] == 1.0
+
+
+def test_a_model_with_another_frame_interval_gets_its_own_stacks(flown, capsys, tmp_path):
+    """Same size and depth but frames 0.3 s apart: the logged 0.1 s stacks are not what it would have seen."""
+    path, model_a, _, _ = flown
+    other = tmp_path / "spaced.onnx"
+    other.write_bytes(model_a.read_bytes())
+    card = json.loads(model_a.with_suffix(".json").read_text())
+    card["frame_interval"] = 0.3
+    other.with_suffix(".json").write_text(json.dumps(card))
+    a = _replay(capsys, path, "--model", str(other))["agreement"]
+    assert a["observations"].startswith("rebuilt from camera JPEGs")
 
 
 def test_other_model_is_compared_per_head(flown, capsys):
