@@ -135,6 +135,11 @@ def run(args: argparse.Namespace) -> int:
             motive.start()
             stoppers.append(motive.stop)
 
+        done = threading.Event()
+        # Ctrl-C and SIGTERM stop the same way, from before the "Ctrl-C stops" line on. SIGINT gets its own
+        # handler because a process started in the background by a non-interactive shell inherits SIGINT
+        # ignored, and Python then raises no KeyboardInterrupt: the launcher would never stop on Ctrl-C.
+        previous = {sig: signal.signal(sig, lambda *_: done.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
         print(f"Twin of {arena.name!r} (seed {args.seed}); mock Tello on {host}:{port}; "
               f"video {config.video_size[0]}x{config.video_size[1]} at {config.fps} fps, rendered at "
               f"{config.render_size[0]}x{config.render_size[1]}; faults: {profile.name}"
@@ -146,18 +151,15 @@ def run(args: argparse.Namespace) -> int:
         print(usage_text(host, port))
         print("Ctrl-C stops." if not args.duration else f"Stopping after {args.duration:g} s.", flush=True)
 
-        done = threading.Event()
-        previous = signal.signal(signal.SIGTERM, lambda *_: done.set())
         try:
             deadline = time.monotonic() + args.duration if args.duration > 0 else None
             while not done.is_set():
                 if deadline is not None and time.monotonic() >= deadline:
                     break
                 done.wait(0.2)
-        except KeyboardInterrupt:
-            pass
         finally:
-            signal.signal(signal.SIGTERM, previous)
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
         s = mock.stats
         print(f"Stopped: {s.commands} commands ({s.rc} rc), {s.state_sent} state packets, "
               f"{s.video_frames} video frames.")

@@ -71,6 +71,27 @@ def test_plain_djitellopy_script_flies_the_twin_through_the_launcher():
     assert "Stopped:" in out and "(2 rc)" in out, out
 
 
+def test_ctrl_c_stops_the_launcher_even_when_started_with_sigint_ignored():
+    """A background job of a non-interactive shell (nohup, `&` in CI scripts) inherits SIGINT ignored."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    proc = subprocess.Popen([sys.executable, "-m", "sim.launcher", "--arena", "lab", "--tello", "127.0.0.5:9889",
+                             "--duration", "60"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=env, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    try:
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 30:
+            line = proc.stdout.readline()
+            if not line or line.startswith("Stopping after"):
+                break
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=15)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0 and "Stopped:" in out, out
+
+
 def test_bench_runs_and_reports_its_figures():
     """A smoke run of the benchmark (its numbers are measured by `python -m sim.bench_tello`, not asserted)."""
     from sim.bench_tello import main as bench_main
