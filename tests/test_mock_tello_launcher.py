@@ -20,25 +20,45 @@ pytestmark = pytest.mark.tello
 HOST = "127.0.0.4"
 
 
+def _start_launcher(host: str, **popen_kw) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "sim.launcher", "--arena", "lab", "--tello", f"{host}:9889",
+                             "--duration", "60"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            env=dict(os.environ, PYTHONUNBUFFERED="1"), **popen_kw)
+
+
+def _read_until_ready(proc: subprocess.Popen, timeout: float = 30.0) -> str:
+    """The launcher's output up to its "Stopping after" line (it handles Ctrl-C from then on)."""
+    lines = []
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout:
+        line = proc.stdout.readline()
+        if not line:
+            break
+        lines.append(line)
+        if line.startswith("Stopping after"):
+            break
+    return "".join(lines)
+
+
+def _interrupt(proc: subprocess.Popen) -> str:
+    """Ctrl-C, then the rest of its output; killed if it has not stopped 15 s later."""
+    try:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=15)
+        return out
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+
+
 def test_plain_djitellopy_script_flies_the_twin_through_the_launcher():
     from djitellopy import Tello
 
     tello_fixtures._wait_for_djitellopy_ports()
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([sys.executable, "-m", "sim.launcher", "--arena", "lab", "--tello", f"{HOST}:9889",
-                             "--duration", "60"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env=env)
-    lines = []
+    proc = _start_launcher(HOST)
     try:
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < 20:
-            line = proc.stdout.readline()
-            if not line:
-                break
-            lines.append(line)
-            if line.startswith("Stopping after"):
-                break
-        text = "".join(lines)
+        text = _read_until_ready(proc)
         assert f'tello.address = ("{HOST}", 9889)' in text, text
 
         # --- the plain script: nothing in it knows about the twin -----------------------
@@ -61,34 +81,19 @@ def test_plain_djitellopy_script_flies_the_twin_through_the_launcher():
         tello_fixtures.release_frame_readers()
         assert frame.shape == (720, 960, 3)
         assert 85 <= height <= 125 and speed >= 3
-        proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=15)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+        out = _interrupt(proc)
     assert proc.returncode == 0, out
     assert "Stopped:" in out and "(2 rc)" in out, out
 
 
 def test_ctrl_c_stops_the_launcher_even_when_started_with_sigint_ignored():
     """A background job of a non-interactive shell (nohup, `&` in CI scripts) inherits SIGINT ignored."""
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen([sys.executable, "-m", "sim.launcher", "--arena", "lab", "--tello", "127.0.0.5:9889",
-                             "--duration", "60"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                            env=env, preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+    proc = _start_launcher("127.0.0.5", preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
     try:
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < 30:
-            line = proc.stdout.readline()
-            if not line or line.startswith("Stopping after"):
-                break
-        proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=15)
+        _read_until_ready(proc)
     finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+        out = _interrupt(proc)
     assert proc.returncode == 0 and "Stopped:" in out, out
 
 
