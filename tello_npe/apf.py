@@ -56,19 +56,14 @@ def remembered(seen_per_step, depth: int, spacing: int) -> frozenset[int]:
     return frozenset(known)
 
 
-def _in_view(drone_xy, yaw: float, obstacles, half_angle: float):
-    """The obstacles (themselves) within ± half_angle of the heading."""
-    obstacles = list(obstacles)
-    return [obstacles[i] for i in sorted(in_view(drone_xy, yaw, obstacles, half_angle))]
-
-
 def apf_force(drone_xy, goal_xy, obstacles, params: APFParams = APFParams(),
               yaw: float | None = None) -> tuple[float, float]:
     """World-frame horizontal force on the drone (`yaw` is needed only with a view limit)."""
     if params.view_half_angle is not None:
         if yaw is None:
             raise ValueError("APFParams.view_half_angle needs the drone's yaw")
-        obstacles = _in_view(drone_xy, yaw, obstacles, params.view_half_angle)
+        seen = in_view(drone_xy, yaw, obstacles, params.view_half_angle)
+        obstacles = [o for i, o in enumerate(obstacles) if i in seen]
     dx, dy = goal_xy[0] - drone_xy[0], goal_xy[1] - drone_xy[1]
     dist = math.hypot(dx, dy)
     if dist <= params.attraction_radius:

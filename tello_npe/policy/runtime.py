@@ -185,16 +185,15 @@ class Policy:
         levels = card["action_levels"]
         if not isinstance(levels, list) or [float(v) for v in levels if isinstance(v, (int, float))] != list(LEVELS):
             self._fail("action_levels", f"is {levels}, the flight maps actions to the levels {list(LEVELS)}")
-        for key in ("max_speed", "step_seconds", "frame_interval"):
-            if key not in card and key == "frame_interval":
-                continue  # cards before frame spacing: frames one step apart
-            value = card[key]
-            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
-                self._fail(key, f"is {value!r}, must be a positive finite number")
         features = card["goal_features"]
-        scale = features.get("distance_scale") if isinstance(features, dict) else None
-        if not isinstance(scale, (int, float)) or isinstance(scale, bool) or not math.isfinite(scale) or scale <= 0:
-            self._fail("goal_features.distance_scale", f"is {scale!r}, must be a positive finite number")
+        numbers = {"max_speed": card["max_speed"], "step_seconds": card["step_seconds"],
+                   "goal_features.distance_scale": features.get("distance_scale") if isinstance(features, dict)
+                   else None}
+        if "frame_interval" in card:  # cards before frame spacing lack it: frames one step apart
+            numbers["frame_interval"] = card["frame_interval"]
+        for field, value in numbers.items():
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
+                self._fail(field, f"is {value!r}, must be a positive finite number")
 
     # -- inference ---------------------------------------------------------------------------------
 
