@@ -52,6 +52,7 @@ class TelloNPEEnv(gym.Env):
                  randomize_appearance: bool = True, physics_hz: float = 50.0,
                  motion: MotionParams | None = None, apf: APFParams | None = None,
                  teacher_view_deg: float | None = None, teacher_memory: bool = False, frame_spacing: int = 1,
+                 teacher_escape: str = "goal",
                  render_mode: str | None = None, seed: int | None = None):
         self.arena = arena if isinstance(arena, Arena) else load_arena(arena)
         self.image_size, self.frame_stack = image_size, frame_stack
@@ -69,8 +70,10 @@ class TelloNPEEnv(gym.Env):
             raise ValueError("TelloNPEEnv: teacher_memory needs teacher_view_deg")
         self.teacher_memory = bool(teacher_memory)
         self._seen: list[frozenset[int]] = []  # per step: indices of the obstacles in the teacher's view
+        # teacher_escape picks which way the teacher slides round an obstacle (apf.escape_sign): "drone"
+        # ends its stall in front of a flat face (the lab's first box).
         self.apf_params = apf or APFParams(safety_margin=self.arena.collision_clearance, tangential_gain=1.0,
-                                           view_half_angle=view)
+                                           view_half_angle=view, escape_side=teacher_escape)
         self.render_mode = render_mode
         self.twin = Twin(self.arena, seed=0 if seed is None else seed, motion=motion, physics_hz=physics_hz,
                          randomize_appearance=randomize_appearance)

@@ -28,6 +28,7 @@ class APFParams:
     safety_margin: float = 0.0  # m: repel from the obstacle inflated by this much (0 = the authors' APF)
     tangential_gain: float = 0.0  # swirl around the obstacle, as a fraction of the repulsion (0 = authors')
     view_half_angle: float | None = None  # rad: repel only from obstacles seen within ± this of the heading
+    escape_side: str = "goal"  # which way the tangential term slides: see `escape_sign`
 
 
 def in_view(drone_xy, yaw: float, obstacles, half_angle: float) -> frozenset[int]:
@@ -56,6 +57,31 @@ def remembered(seen_per_step, depth: int, spacing: int) -> frozenset[int]:
     return frozenset(known)
 
 
+ESCAPE_SIDES = ("goal", "drone")
+
+
+def escape_sign(rule: str, drone_xy, goal_xy, obstacle, ux: float, uy: float) -> float:
+    """+1: slide counter-clockwise round the obstacle, -1: clockwise; (ux, uy) points from it to the drone.
+
+    "goal" (the first teacher): towards the side the goal lies, seen from the drone. In front of a flat
+    face the repulsion points straight back, so that side flips as the drone crosses the line to the
+    goal, and the drone hovers there: the teacher's stall in front of the lab's first box.
+    "drone": round the side of the line from the obstacle's centre to the goal that the drone is
+    already on, which keeps its sign while the drone slides (left on a tie).
+    """
+    if rule == "goal":
+        dx, dy = goal_xy[0] - drone_xy[0], goal_xy[1] - drone_xy[1]
+        return 1.0 if (-uy * dx + ux * dy) >= 0.0 else -1.0
+    if rule == "drone":
+        gx, gy = goal_xy[0] - obstacle.x, goal_xy[1] - obstacle.y
+        px, py = drone_xy[0] - obstacle.x, drone_xy[1] - obstacle.y
+        # Seen from the centre, the goal lies clockwise of a drone left of the centre-to-goal line, so it
+        # goes clockwise (-1): round the obstacle's left flank as the drone faces the goal (also on a tie).
+        left = gx * py - gy * px >= 0.0
+        return -1.0 if left else 1.0
+    raise ValueError(f"APFParams.escape_side must be one of {ESCAPE_SIDES}, got {rule!r}")
+
+
 def apf_force(drone_xy, goal_xy, obstacles, params: APFParams = APFParams(),
               yaw: float | None = None) -> tuple[float, float]:
     """World-frame horizontal force on the drone (`yaw` is needed only with a view limit)."""
@@ -73,7 +99,7 @@ def apf_force(drone_xy, goal_xy, obstacles, params: APFParams = APFParams(),
         fx, fy = k * dx, k * dy
 
     # Repulsion from the nearest obstacle only; distance to its surface.
-    _, point, d = nearest_obstacle(drone_xy, obstacles)
+    nearest, point, d = nearest_obstacle(drone_xy, obstacles)
     if point is not None and d < params.influence_radius:
         d = max(d - params.safety_margin, params.min_distance)
         rx, ry = drone_xy[0] - point[0], drone_xy[1] - point[1]
@@ -84,9 +110,7 @@ def apf_force(drone_xy, goal_xy, obstacles, params: APFParams = APFParams(),
             fx += magnitude * ux
             fy += magnitude * uy
             if params.tangential_gain:
-                # Slide round the obstacle on the side the goal lies (left on a tie):
-                # the classic escape from the head-on local minimum.
-                side = 1.0 if (-uy * dx + ux * dy) >= 0.0 else -1.0
+                side = escape_sign(params.escape_side, drone_xy, goal_xy, nearest, ux, uy)
                 fx += params.tangential_gain * magnitude * side * -uy
                 fy += params.tangential_gain * magnitude * side * ux
 

@@ -51,6 +51,18 @@ def test_teacher_reaches_the_goal_in_an_empty_arena():
     env.close()
 
 
+def test_drone_side_escape_gets_the_teacher_past_the_lab_box():
+    """Seeds 0 and 4 of `lab`: the first teacher hovers in front of the first box until the time limit."""
+    from tello_npe.learn.episodes import run_episodes
+
+    outcomes = {}
+    for escape in ("goal", "drone"):
+        env = TelloNPEEnv("lab", image_size=16, frame_stack=1, max_steps=300, teacher_escape=escape)
+        outcomes[escape] = [r["outcome"] for r in run_episodes(None, env, [0, 4], use_teacher=True)]
+        env.close()
+    assert outcomes == {"goal": ["timeout", "timeout"], "drone": ["success", "success"]}
+
+
 def test_reward_shaping_and_timeout():
     env = TelloNPEEnv(OPEN, image_size=16, max_steps=5)
     obs, info = env.reset(seed=0)

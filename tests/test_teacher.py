@@ -6,8 +6,8 @@ import pytest
 from hypothesis import given, strategies as st
 
 from tello_npe.actions import LEVELS, RcScale, action_to_velocity, rc_to_velocity, velocity_to_rc
-from tello_npe.apf import APFParams, apf_action, apf_force, apf_velocity
-from tello_npe.arena import Cylinder
+from tello_npe.apf import APFParams, apf_action, apf_force, apf_velocity, escape_sign
+from tello_npe.arena import Box, Cylinder
 from tello_npe.fuzzy import discretise_forward, discretise_lateral, membership
 
 speeds = st.floats(-5, 5, allow_nan=False)
@@ -86,6 +86,30 @@ def test_swirl_breaks_the_head_on_minimum():
     swirl = apf_velocity((0, 0), 0.0, (6, 0), [obstacle], APFParams(tangential_gain=1.0, safety_margin=0.4))
     assert plain[1] == pytest.approx(0.0, abs=1e-9)  # the authors' field: no way round
     assert abs(swirl[1]) > 0.3
+
+
+def test_drone_side_escape_keeps_sliding_past_a_flat_face():
+    # The lab's first box dead ahead, the goal straight behind it, the drone 0.1 m left of the line.
+    box = Box(0.0, 0.0, (0.6, 0.6, 1.8))
+    goal = (4.0, 0.0)
+    params = dict(tangential_gain=1.0, safety_margin=0.4)
+    for y in (0.1, -0.1):
+        drone = (-1.2, y)  # the nearest point is on the face: the repulsion points straight back
+        by_goal = apf_velocity(drone, 0.0, goal, [box], APFParams(**params, escape_side="goal"))
+        by_drone = apf_velocity(drone, 0.0, goal, [box], APFParams(**params, escape_side="drone"))
+        assert math.copysign(1, by_goal[1]) == -math.copysign(1, y)  # back towards the line: the stall
+        assert math.copysign(1, by_drone[1]) == math.copysign(1, y)  # on round the flank it is nearer
+    # exactly on the line: the drone's left (counter-clockwise is +1, so the left flank is clockwise)
+    assert escape_sign("drone", (-1.2, 0.0), goal, box, -1.0, 0.0) == -1.0
+    assert apf_velocity((-1.2, 0.0), 0.0, goal, [box], APFParams(**params, escape_side="drone"))[1] > 0
+    # a round obstacle: both rules agree off the line
+    post = Cylinder(0.0, 0.0, 0.3, 2.0)
+    for y in (0.2, -0.2):
+        a = apf_velocity((-1.2, y), 0.0, goal, [post], APFParams(**params, escape_side="goal"))
+        b = apf_velocity((-1.2, y), 0.0, goal, [post], APFParams(**params, escape_side="drone"))
+        assert math.copysign(1, a[1]) == math.copysign(1, b[1]) == math.copysign(1, y)
+    with pytest.raises(ValueError, match="escape_side"):
+        apf_force((-1.2, 0.1), goal, [box], APFParams(**params, escape_side="left"))
 
 
 def test_view_limited_teacher_ignores_what_is_behind():

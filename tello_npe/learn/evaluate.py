@@ -52,7 +52,8 @@ def summarise(results: list[dict]) -> dict:
 
 def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: str = "policy",
              max_steps: int = EVAL_MAX_STEPS, image_size: int = 64, frame_stack: int = 1, frame_spacing: int = 1,
-             teacher_view_deg: float | None = None, teacher_memory: bool = False) -> tuple[dict, list[dict]]:
+             teacher_view_deg: float | None = None, teacher_memory: bool = False,
+             teacher_escape: str = "goal") -> tuple[dict, list[dict]]:
     """Run the episodes; returns (summary, per-episode results).
 
     With method "apf" the teacher flies; `teacher_view_deg` limits it to obstacles within that angle of the
@@ -63,7 +64,7 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
     if method == "apf":
         env = TelloNPEEnv(arena=arena, image_size=image_size, frame_stack=frame_stack, max_steps=max_steps,
                           frame_spacing=frame_spacing, teacher_view_deg=teacher_view_deg,
-                          teacher_memory=teacher_memory)
+                          teacher_memory=teacher_memory, teacher_escape=teacher_escape)
         act = None
     else:
         from tello_npe.policy.runtime import Policy
@@ -115,6 +116,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="with --teacher-view-deg: also from those in view at the times of the frame stack below")
     apf.add_argument("--frame-stack", type=int, default=1, help="frames of that stack")
     apf.add_argument("--frame-spacing", type=int, default=1, help="steps between its frames")
+    apf.add_argument("--teacher-escape", choices=["goal", "drone"], default="goal",
+                     help="which way it slides round an obstacle (tello_npe.apf.escape_sign; goal: the first teacher)")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.add_argument("--update-card", action="store_true",
                         help="record the results in the model card (models/NAME.json) under evaluation.ARENA")
@@ -129,7 +132,8 @@ def run(args: argparse.Namespace) -> int:
     for arena in arenas:
         summary, _ = evaluate(args.model, arena, args.episodes, args.seed, args.method, args.max_steps,
                               frame_stack=args.frame_stack, frame_spacing=args.frame_spacing,
-                              teacher_view_deg=args.teacher_view_deg, teacher_memory=args.teacher_memory)
+                              teacher_view_deg=args.teacher_view_deg, teacher_memory=args.teacher_memory,
+                              teacher_escape=args.teacher_escape)
         summary.update({"arena": arena, "seed": args.seed, "max_steps": args.max_steps, "method": args.method})
         rows.append((Path(arena).stem if arena.endswith(".toml") else arena, summary))
     if args.update_card and args.method == "policy":

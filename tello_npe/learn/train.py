@@ -146,6 +146,10 @@ class Settings:
     teacher_memory: bool = False
     """with teacher_view_deg: the teacher repels from the obstacles in view at the times of the stacked frames,
     i.e. from what the observation can know (camera-limited teacher with the student's memory)"""
+    teacher_escape: str = "goal"
+    """which way the teacher slides round the nearest obstacle: goal (the side the goal lies, seen from the
+    drone; stalls in front of a flat face) or drone (the side of the obstacle the drone is on; tangent sign
+    in tello_npe.apf.escape_sign)"""
     teacher_act_start: float = 0.5
     """probability that the teacher's action is executed instead of the agent's, at step 0 (the paper: 0)"""
     teacher_act_end: float = 0.0
@@ -232,6 +236,8 @@ def add_settings_arguments(parser: argparse.ArgumentParser, cls=Settings) -> Non
             kw = {"choices": ["npe", "d3qn"]} if f.name == "method" else {}
             if f.name == "td_loss":
                 kw = {"choices": ["mse", "huber"]}
+            if f.name == "teacher_escape":
+                kw = {"choices": ["goal", "drone"]}
             parser.add_argument(flag, dest=f.name, type=typ, default=None, help=help_text, **kw)
 
 
@@ -259,7 +265,7 @@ def make_env(arena: str, s: Settings, max_steps: int | None = None):
                        max_steps=max_steps or s.max_steps, step_seconds=s.step_seconds, max_speed=s.max_speed,
                        teacher_view_deg=s.teacher_view_deg or None,
                        teacher_memory=s.teacher_memory and bool(s.teacher_view_deg),  # view 0: the authors' teacher
-                       frame_spacing=s.frame_spacing)
+                       frame_spacing=s.frame_spacing, teacher_escape=s.teacher_escape)
 
 
 def env_description(env, s: Settings) -> dict:
