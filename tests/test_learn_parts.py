@@ -1,5 +1,7 @@
 """The network, the alpha schedule and the loss, without the environment."""
 
+import math
+
 import numpy as np
 import pytest
 import torch
@@ -157,6 +159,7 @@ def test_imitation_loss_by_hand(temperature):
     out = learner.update(b, rng)
     assert out["alpha"] == 0.0 and out["loss"] == pytest.approx(out["imitation"])
     assert out["imitation"] == pytest.approx(expected, rel=1e-4)
+    assert math.isnan(out["td"])  # alpha 0: the passes over s' are skipped, TD reported as not computed
 
 
 def test_every_setting_has_a_docstring():

@@ -338,11 +338,14 @@ class Learner:
     def update(self, batch, rng: np.random.Generator | None = None) -> dict:
         """One gradient step on a sampled batch; augmentation draws from torch's (seeded) generator."""
         s = self.s
+        alpha = self.alpha(self.grad_steps)
+        need_td = alpha > 0.0
         x, x2 = torch.from_numpy(batch.obs_image), torch.from_numpy(batch.next_image)
         if s.augment:
             lohi = (s.brightness_low, s.brightness_high)
             x = augment_torch(x, s.frame_stack, lohi, s.noise_std)
-            x2 = augment_torch(x2, s.frame_stack, lohi, s.noise_std)
+            if need_td:
+                x2 = augment_torch(x2, s.frame_stack, lohi, s.noise_std)
         g, g2 = torch.from_numpy(batch.obs_goal), torch.from_numpy(batch.next_goal)
         a = torch.from_numpy(batch.action)
         teacher = torch.from_numpy(batch.teacher)
@@ -350,22 +353,24 @@ class Learner:
         not_done = 1.0 - torch.from_numpy(batch.terminated)
 
         # s' through the online network (which only picks the argmax: double DQN) and the target, no graph;
-        # then s with a graph (a single batched pass over s and s' is slower on this CPU)
-        with torch.no_grad():
-            q_online_next = self.online(x2, g2)
-            q_target_next = self.target(x2, g2)
+        # then s with a graph (a single batched pass over s and s' is slower on this CPU). While alpha is 0
+        # the loss is imitation alone and the two passes over s' are skipped (a third of the update).
+        if need_td:
+            with torch.no_grad():
+                q_online_next = self.online(x2, g2)
+                q_target_next = self.target(x2, g2)
         q_all = self.online(x, g)
-        alpha = self.alpha(self.grad_steps)
         td = torch.zeros(())
         imitation = torch.zeros(())
-        for h, (q, qn, qt) in enumerate(zip(q_all, q_online_next, q_target_next)):
-            best = qn.argmax(dim=1, keepdim=True)
-            y = r + s.gamma * not_done * qt.gather(1, best).squeeze(1)
-            q_taken = q.gather(1, a[:, h:h + 1]).squeeze(1)
-            if s.td_loss == "huber":
-                td = td + F.smooth_l1_loss(q_taken, y)
-            else:
-                td = td + F.mse_loss(q_taken, y)
+        for h, q in enumerate(q_all):
+            if need_td:
+                best = q_online_next[h].argmax(dim=1, keepdim=True)
+                y = r + s.gamma * not_done * q_target_next[h].gather(1, best).squeeze(1)
+                q_taken = q.gather(1, a[:, h:h + 1]).squeeze(1)
+                if s.td_loss == "huber":
+                    td = td + F.smooth_l1_loss(q_taken, y)
+                else:
+                    td = td + F.mse_loss(q_taken, y)
             if alpha < 1.0:
                 imitation = imitation + F.cross_entropy(q / s.imitation_temperature, teacher[:, h],
                                                         weight=self.level_weights(h))
@@ -378,7 +383,8 @@ class Learner:
         self.grad_steps += 1
         if self.grad_steps % s.target_update_interval == 0:
             self.target.load_state_dict(self.online.state_dict())
-        return {"loss": loss.item(), "td": td.item(), "imitation": imitation.item(), "alpha": alpha}
+        return {"loss": loss.item(), "td": td.item() if need_td else math.nan, "imitation": imitation.item(),
+                "alpha": alpha}
 
 
 # -- curves -------------------------------------------------------------------------------------
