@@ -183,7 +183,12 @@ def test_paper_preset_and_flags():
     assert (s.frame_spacing, s.imitation_temperature, s.teacher_view_deg, s.teacher_memory) == (1, 1.0, 0.0, False)
     memory = train_mod.settings_from_args(parser.parse_args(["--out", "x", "--preset", "memory"]))
     assert (memory.frame_stack, memory.frame_spacing, memory.imitation_temperature, memory.teacher_view_deg,
-            memory.teacher_memory) == (4, 3, 0.2, 35.0, True)  # what models/npe4x3.onnx was trained with
+            memory.teacher_memory) == (4, 3, 0.2, 35.0, True)
+    guided = train_mod.settings_from_args(parser.parse_args(["--out", "x", "--preset", "guided"]))
+    assert (guided.frame_stack, guided.frame_spacing, guided.teacher_escape, guided.teacher_view_deg) == (4, 3, "drone", 0.0)
+    # the teacher flies first; imitation alone for 3,000 updates, then alpha up to 0.3
+    assert [guided.alpha_schedule()(k) for k in (0, 2_999, 3_000, 20_000)] == pytest.approx([0.0, 0.0, 0.05, 0.3])
+    assert (guided.teacher_act_start, guided.teacher_act_end, guided.teacher_act_steps) == (1.0, 0.0, 30_000)
     authors_teacher = train_mod.settings_from_args(parser.parse_args(["--out", "x", "--teacher-view-deg", "0"]))
     assert train_mod.make_env("lab", authors_teacher).teacher_memory is False
     d = train_mod.settings_from_args(parser.parse_args(["--out", "x", "--method", "d3qn", "--no-augment"]))

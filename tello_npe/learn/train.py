@@ -196,11 +196,18 @@ class Settings:
 
 
 PRESETS: dict[str, dict] = {
-    # The defaults: what trained models/npe.onnx, the policy `fly` flies by default (20/20 in the lab twin).
+    # What trains models/npe.onnx, the policy `fly` flies by default: 4 frames 3 steps apart (2.7 s of
+    # memory); the teacher flies first (probability 1 falling to 0 over 30k steps) and is imitated alone
+    # (alpha 0) for the first 3,000 updates, then alpha rises by 0.05 every 3,000 updates to 0.3; imitation
+    # temperature 0.2; the all-seeing teacher sliding round the flank it is on (teacher_escape "drone");
+    # a 100k-frame replay. docs/training.md: 97% / 54% / 88% (simple / complex / lab), 44 minutes.
+    "guided": dict(frame_stack=4, frame_spacing=3, imitation_temperature=0.2, teacher_escape="drone",
+                   teacher_act_start=1.0, teacher_act_end=0.0, teacher_act_steps=30_000, alpha_start=0.0,
+                   alpha_increment=0.05, alpha_interval=3_000, alpha_cap=0.3, buffer_size=100_000),
+    # The defaults: what trained models/npe_v1.onnx, the first policy (3 frames one step apart).
     "cpu": {},
-    # What trained models/npe4x3.onnx: 4 frames 3 steps apart (2.7 s of memory), imitation temperature 0.2,
-    # the teacher limited to what those frames could show. Twice the default's success in `complex`; it
-    # stalls in front of the lab's boxes more often (docs/training.md).
+    # 4 frames 3 steps apart, imitation temperature 0.2, the teacher limited to what those frames could show
+    # (the previous session's npe4x3, superseded by `guided` on all three arenas).
     "memory": dict(frame_stack=4, frame_spacing=3, imitation_temperature=0.2, teacher_view_deg=35.0,
                    teacher_memory=True),
     # The authors' code (REFERENCE.md §1): 224x224x4, batch 64, one update per step, target copy every 4
@@ -633,9 +640,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the replay memory refills)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     parser.add_argument("--preset", choices=sorted(PRESETS), default=None,
-                        help="cpu: the defaults (trained models/npe.onnx); memory: 4 frames 3 steps apart with the "
-                             "memory teacher (trained models/npe4x3.onnx); paper: the authors' configuration "
-                             "(224x224, for a GPU)")
+                        help="guided: what trained models/npe.onnx (the default of fly); cpu: the defaults "
+                             "(trained models/npe_v1.onnx, the first policy); memory: 4 frames 3 steps apart with the "
+                             "memory teacher; paper: the authors' configuration (224x224, for a GPU)")
     add_settings_arguments(parser)
 
 
