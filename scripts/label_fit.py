@@ -23,6 +23,8 @@ import time
 
 import numpy as np
 
+from tello_npe.apf import ESCAPE_SIDES
+
 STACK, SPACING = 4, 3  # the memory preset's observation: t, t-3, t-6, t-9 steps
 
 
@@ -145,7 +147,7 @@ def main() -> None:
     c.add_argument("--steps", type=int, default=20_000)
     c.add_argument("--seed", type=int, default=1)
     c.add_argument("--size", type=int, default=96, help="render size; fit shrinks to --image-size")
-    c.add_argument("--teacher-escape", choices=["goal", "drone"], default="goal")
+    c.add_argument("--teacher-escape", choices=list(ESCAPE_SIDES), default="goal")
     c.add_argument("--out", required=True)
     f = sub.add_parser("fit", help="supervised fit for a wall time, then held-out recall per level")
     f.add_argument("data", nargs="+")

@@ -25,6 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
+from tello_npe.apf import ESCAPE_SIDES
 from tello_npe.learn.episodes import eval_seeds, run_episodes
 
 EVAL_MAX_STEPS = 400  # the paper evaluates with a 400-step limit (200 in training)
@@ -116,7 +117,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="with --teacher-view-deg: also from those in view at the times of the frame stack below")
     apf.add_argument("--frame-stack", type=int, default=1, help="frames of that stack")
     apf.add_argument("--frame-spacing", type=int, default=1, help="steps between its frames")
-    apf.add_argument("--teacher-escape", choices=["goal", "drone"], default="goal",
+    apf.add_argument("--teacher-escape", choices=list(ESCAPE_SIDES), default="goal",
                      help="which way it slides round an obstacle (tello_npe.apf.escape_sign; goal: the first teacher)")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.add_argument("--update-card", action="store_true",

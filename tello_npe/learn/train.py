@@ -49,6 +49,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from tello_npe.apf import ESCAPE_SIDES
 from tello_npe.learn.episodes import VALIDATION_SEED_BASE, run_episodes, train_layout_seed
 from tello_npe.learn.network import NetworkConfig, QNetwork
 from tello_npe.learn.replay import FrameReplay, augment_torch
@@ -244,7 +245,7 @@ def add_settings_arguments(parser: argparse.ArgumentParser, cls=Settings) -> Non
             if f.name == "td_loss":
                 kw = {"choices": ["mse", "huber"]}
             if f.name == "teacher_escape":
-                kw = {"choices": ["goal", "drone"]}
+                kw = {"choices": list(ESCAPE_SIDES)}
             parser.add_argument(flag, dest=f.name, type=typ, default=None, help=help_text, **kw)
 
 
@@ -361,7 +362,8 @@ class Learner:
 
         # s' through the online network (which only picks the argmax: double DQN) and the target, no graph;
         # then s with a graph (a single batched pass over s and s' is slower on this CPU). While alpha is 0
-        # the loss is imitation alone and the two passes over s' are skipped (a third of the update).
+        # the loss is imitation alone and the passes over s' are skipped (the training loop ran at about 120
+        # steps/s instead of 60 while alpha was 0).
         if need_td:
             with torch.no_grad():
                 q_online_next = self.online(x2, g2)
