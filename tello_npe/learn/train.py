@@ -196,15 +196,20 @@ class Settings:
         return [a.strip() for a in self.arena.split(",") if a.strip()]
 
 
+_GUIDED = dict(frame_stack=4, frame_spacing=3, imitation_temperature=0.2, teacher_escape="drone",
+               teacher_act_start=1.0, teacher_act_end=0.0, teacher_act_steps=30_000, alpha_start=0.0,
+               alpha_increment=0.05, alpha_interval=3_000, alpha_cap=0.3, buffer_size=100_000)
+
 PRESETS: dict[str, dict] = {
     # What trains models/npe.onnx, the policy `fly` flies by default: 4 frames 3 steps apart (2.7 s of
     # memory); the teacher flies first (probability 1 falling to 0 over 30k steps) and is imitated alone
     # (alpha 0) for the first 3,000 updates, then alpha rises by 0.05 every 3,000 updates to 0.3; imitation
     # temperature 0.2; the all-seeing teacher sliding round the flank it is on (teacher_escape "drone");
     # a 100k-frame replay. docs/training.md: 97% / 54% / 88% (simple / complex / lab), 44 minutes.
-    "guided": dict(frame_stack=4, frame_spacing=3, imitation_temperature=0.2, teacher_escape="drone",
-                   teacher_act_start=1.0, teacher_act_end=0.0, teacher_act_steps=30_000, alpha_start=0.0,
-                   alpha_increment=0.05, alpha_interval=3_000, alpha_cap=0.3, buffer_size=100_000),
+    "guided": _GUIDED,
+    # `guided` with alpha held at 0: imitation of the teacher alone, no RL (the ablation behind
+    # models/npe_imitation.onnx: 97% / 70% / 86%, better in `complex` than with RL at this budget).
+    "imitation": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0),
     # The defaults: what trained models/npe_v1.onnx, the first policy (3 frames one step apart).
     "cpu": {},
     # 4 frames 3 steps apart, imitation temperature 0.2, the teacher limited to what those frames could show
@@ -642,7 +647,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the replay memory refills)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     parser.add_argument("--preset", choices=sorted(PRESETS), default=None,
-                        help="guided: what trained models/npe.onnx (the default of fly); cpu: the defaults "
+                        help="guided: what trained models/npe.onnx (the default of fly); imitation: guided with "
+                             "alpha 0 (models/npe_imitation.onnx); cpu: the defaults "
                              "(trained models/npe_v1.onnx, the first policy); memory: 4 frames 3 steps apart with the "
                              "memory teacher; paper: the authors' configuration (224x224, for a GPU)")
     add_settings_arguments(parser)
