@@ -52,7 +52,8 @@ class TelloNPEEnv(gym.Env):
                  randomize_appearance: bool = True, physics_hz: float = 50.0,
                  motion: MotionParams | None = None, apf: APFParams | None = None,
                  teacher_view_deg: float | None = None, teacher_memory: bool = False, frame_spacing: int = 1,
-                 teacher_escape: str = "goal",
+                 teacher_escape: str = "goal", teacher_repulsion_gain: float = 1.0,
+                 teacher_extra_margin: float = 0.0, teacher_swirl: float = 1.0,
                  render_mode: str | None = None, seed: int | None = None):
         self.arena = arena if isinstance(arena, Arena) else load_arena(arena)
         self.image_size, self.frame_stack = image_size, frame_stack
@@ -71,8 +72,11 @@ class TelloNPEEnv(gym.Env):
         self.teacher_memory = bool(teacher_memory)
         self._seen: list[frozenset[int]] = []  # per step: indices of the obstacles in the teacher's view
         # teacher_escape picks which way the teacher slides round an obstacle (apf.escape_sign): "drone"
-        # ends its stall in front of a flat face (the lab's first box).
-        self.apf_params = apf or APFParams(safety_margin=self.arena.collision_clearance, tangential_gain=1.0,
+        # ends its stall in front of a flat face (the lab's first box). The gain, extra margin and swirl shape
+        # how early and which way it reacts: a stronger, wider field that slides round things more than it
+        # brakes reacts while the obstacle is still ahead in the camera's view (docs/training.md).
+        self.apf_params = apf or APFParams(safety_margin=self.arena.collision_clearance + teacher_extra_margin,
+                                           tangential_gain=teacher_swirl, repulsion_gain=teacher_repulsion_gain,
                                            view_half_angle=view, escape_side=teacher_escape)
         self.render_mode = render_mode
         self.twin = Twin(self.arena, seed=0 if seed is None else seed, motion=motion, physics_hz=physics_hz,

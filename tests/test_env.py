@@ -130,3 +130,19 @@ def test_stable_baselines3_ppo_trains_on_it():
     action, _ = model.predict(env.reset(seed=0)[0], deterministic=True)
     assert env.action_space.contains(action)
     env.close()
+
+
+def test_wide_berth_teacher_passes_farther_from_the_furniture():
+    """Four `complex` layouts: both teachers reach the goal; the wide-berth one keeps more clearance."""
+    from tello_npe.learn.episodes import run_episodes
+
+    results = {}
+    for name, shape in (("shipped", {}), ("wide", dict(teacher_repulsion_gain=3.0, teacher_extra_margin=0.2,
+                                                        teacher_swirl=3.0))):
+        env = TelloNPEEnv("complex", image_size=16, frame_stack=1, max_steps=300, teacher_escape="drone", **shape)
+        results[name] = run_episodes(None, env, [0, 1, 2, 3], use_teacher=True)
+        env.close()
+    assert all(r["outcome"] == "success" for rs in results.values() for r in rs)
+    shipped = [r["min_clearance"] for r in results["shipped"]]
+    wide = [r["min_clearance"] for r in results["wide"]]
+    assert sum(wide) / 4 > sum(shipped) / 4 + 0.05, (shipped, wide)  # 100 layouts: 0.86 against 1.07 m

@@ -189,6 +189,12 @@ def test_paper_preset_and_flags():
     # the teacher flies first; imitation alone for 3,000 updates, then alpha up to 0.3
     assert [guided.alpha_schedule()(k) for k in (0, 2_999, 3_000, 20_000)] == pytest.approx([0.0, 0.0, 0.05, 0.3])
     assert (guided.teacher_act_start, guided.teacher_act_end, guided.teacher_act_steps) == (1.0, 0.0, 30_000)
+    wide = train_mod.settings_from_args(parser.parse_args(["--out", "x", "--preset", "imitation-wide"]))
+    assert (wide.alpha_cap, wide.teacher_repulsion_gain, wide.teacher_extra_margin, wide.teacher_swirl) == (0.0, 3.0, 0.2, 3.0)
+    wide_env = train_mod.make_env("lab", wide)
+    assert (wide_env.apf_params.repulsion_gain, wide_env.apf_params.tangential_gain) == (3.0, 3.0)
+    assert wide_env.apf_params.safety_margin == pytest.approx(wide_env.arena.collision_clearance + 0.2)
+    wide_env.close()
     authors_teacher = train_mod.settings_from_args(parser.parse_args(["--out", "x", "--teacher-view-deg", "0"]))
     assert train_mod.make_env("lab", authors_teacher).teacher_memory is False
     d = train_mod.settings_from_args(parser.parse_args(["--out", "x", "--method", "d3qn", "--no-augment"]))

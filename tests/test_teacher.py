@@ -112,6 +112,32 @@ def test_drone_side_escape_keeps_sliding_past_a_flat_face():
         apf_force((-1.2, 0.1), goal, [box], APFParams(**params, escape_side="left"))
 
 
+def _first_reaction(params, box, goal, lateral_offset=0.15):
+    """Surface distance (m) at which the teacher first leaves 'full speed, straight on' flying at a face."""
+    face = box.x - box.size[0] / 2
+    for i in range(400):
+        x = face - 4.0 + i * 0.01
+        if apf_action((x, lateral_offset), 0.0, goal, [box], 1.0, params) != (4, 2):
+            return face - x
+    return 0.0
+
+
+def test_wide_berth_teacher_reacts_earlier_by_sliding():
+    """The wide-berth settings (train._WIDE_BERTH) turn away about 1 m earlier, sideways rather than braking."""
+    from tello_npe.learn.train import _WIDE_BERTH
+
+    box, goal, clearance = Box(0.0, 0.0, (0.6, 1.0, 1.8)), (6.0, 0.0), 0.5
+    shipped = APFParams(tangential_gain=1.0, safety_margin=clearance, escape_side="drone")
+    wide = APFParams(tangential_gain=_WIDE_BERTH["teacher_swirl"], repulsion_gain=_WIDE_BERTH["teacher_repulsion_gain"],
+                     safety_margin=clearance + _WIDE_BERTH["teacher_extra_margin"], escape_side="drone")
+    assert _first_reaction(shipped, box, goal) == pytest.approx(1.5, abs=0.05)
+    assert _first_reaction(wide, box, goal) == pytest.approx(2.55, abs=0.05)
+    # at its first reaction it steps sideways at full speed ahead: a dodge, not a brake
+    d = _first_reaction(wide, box, goal)
+    forward, lateral = apf_action((-0.3 - d, 0.15), 0.0, goal, [box], 1.0, wide)
+    assert LEVELS[forward] == 1.0 and LEVELS[lateral] > 0  # left: the side of the line the drone is on
+
+
 def test_view_limited_teacher_ignores_what_is_behind():
     behind = Cylinder(-1.0, 0.2, 0.5, 2.0)  # close, but behind the drone facing +x
     params = APFParams(view_half_angle=math.radians(60))

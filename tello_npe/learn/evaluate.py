@@ -54,7 +54,8 @@ def summarise(results: list[dict]) -> dict:
 def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: str = "policy",
              max_steps: int = EVAL_MAX_STEPS, image_size: int = 64, frame_stack: int = 1, frame_spacing: int = 1,
              teacher_view_deg: float | None = None, teacher_memory: bool = False,
-             teacher_escape: str = "goal") -> tuple[dict, list[dict]]:
+             teacher_escape: str = "goal", teacher_repulsion_gain: float = 1.0, teacher_extra_margin: float = 0.0,
+             teacher_swirl: float = 1.0) -> tuple[dict, list[dict]]:
     """Run the episodes; returns (summary, per-episode results).
 
     With method "apf" the teacher flies; `teacher_view_deg` limits it to obstacles within that angle of the
@@ -65,7 +66,9 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
     if method == "apf":
         env = TelloNPEEnv(arena=arena, image_size=image_size, frame_stack=frame_stack, max_steps=max_steps,
                           frame_spacing=frame_spacing, teacher_view_deg=teacher_view_deg,
-                          teacher_memory=teacher_memory, teacher_escape=teacher_escape)
+                          teacher_memory=teacher_memory, teacher_escape=teacher_escape,
+                          teacher_repulsion_gain=teacher_repulsion_gain, teacher_extra_margin=teacher_extra_margin,
+                          teacher_swirl=teacher_swirl)
         act = None
     else:
         from tello_npe.policy.runtime import Policy
@@ -119,6 +122,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     apf.add_argument("--frame-spacing", type=int, default=1, help="steps between its frames")
     apf.add_argument("--teacher-escape", choices=list(ESCAPE_SIDES), default="goal",
                      help="which way it slides round an obstacle (tello_npe.apf.escape_sign; goal: the first teacher)")
+    apf.add_argument("--teacher-repulsion-gain", type=float, default=1.0, help="its repulsion gain (1: the authors')")
+    apf.add_argument("--teacher-extra-margin", type=float, default=0.0,
+                     help="m: it repels from obstacles inflated by the collision clearance plus this")
+    apf.add_argument("--teacher-swirl", type=float, default=1.0,
+                     help="its tangential term as a fraction of the repulsion (0: the authors')")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.add_argument("--update-card", action="store_true",
                         help="record the results in the model card (models/NAME.json) under evaluation.ARENA")
@@ -134,7 +142,8 @@ def run(args: argparse.Namespace) -> int:
         summary, _ = evaluate(args.model, arena, args.episodes, args.seed, args.method, args.max_steps,
                               frame_stack=args.frame_stack, frame_spacing=args.frame_spacing,
                               teacher_view_deg=args.teacher_view_deg, teacher_memory=args.teacher_memory,
-                              teacher_escape=args.teacher_escape)
+                              teacher_escape=args.teacher_escape, teacher_repulsion_gain=args.teacher_repulsion_gain,
+                              teacher_extra_margin=args.teacher_extra_margin, teacher_swirl=args.teacher_swirl)
         summary.update({"arena": arena, "seed": args.seed, "max_steps": args.max_steps, "method": args.method})
         rows.append((Path(arena).stem if arena.endswith(".toml") else arena, summary))
     if args.update_card and args.method == "policy":

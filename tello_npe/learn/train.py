@@ -151,6 +151,13 @@ class Settings:
     """which way the teacher slides round the nearest obstacle: goal (the side the goal lies, seen from the
     drone; stalls in front of a flat face) or drone (the side of the obstacle the drone is on; tangent sign
     in tello_npe.apf.escape_sign)"""
+    teacher_repulsion_gain: float = 1.0
+    """the teacher's repulsion gain (1: the authors'); larger reacts farther from an obstacle"""
+    teacher_extra_margin: float = 0.0
+    """m: the teacher repels from the obstacles inflated by the arena's collision clearance plus this"""
+    teacher_swirl: float = 1.0
+    """the teacher's tangential term as a fraction of its repulsion (0: the authors'); larger slides round an
+    obstacle instead of braking in front of it"""
     teacher_act_start: float = 0.5
     """probability that the teacher's action is executed instead of the agent's, at step 0 (the paper: 0)"""
     teacher_act_end: float = 0.0
@@ -200,6 +207,9 @@ _GUIDED = dict(frame_stack=4, frame_spacing=3, imitation_temperature=0.2, teache
                teacher_act_start=1.0, teacher_act_end=0.0, teacher_act_steps=30_000, alpha_start=0.0,
                alpha_increment=0.05, alpha_interval=3_000, alpha_cap=0.3, buffer_size=100_000)
 
+_WIDE_BERTH = dict(teacher_repulsion_gain=3.0, teacher_extra_margin=0.2, teacher_swirl=3.0)
+"""A teacher that reacts about 0.5 m earlier and slides round an obstacle more than it brakes in front of it."""
+
 PRESETS: dict[str, dict] = {
     # What trains models/npe.onnx, the policy `fly` flies by default: 4 frames 3 steps apart (2.7 s of
     # memory); the teacher flies first (probability 1 falling to 0 over 30k steps) and is imitated alone
@@ -210,6 +220,9 @@ PRESETS: dict[str, dict] = {
     # `guided` with alpha held at 0: imitation of the teacher alone, no RL (the ablation behind
     # models/npe_imitation.onnx: 97% / 70% / 86%, better in `complex` than with RL at this budget).
     "imitation": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0),
+    # `guided` and `imitation` with the wide-berth teacher (_WIDE_BERTH).
+    "guided-wide": dict(_GUIDED, **_WIDE_BERTH),
+    "imitation-wide": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0, **_WIDE_BERTH),
     # The defaults: what trained models/npe_v1.onnx, the first policy (3 frames one step apart).
     "cpu": {},
     # 4 frames 3 steps apart, imitation temperature 0.2, the teacher limited to what those frames could show
@@ -278,7 +291,9 @@ def make_env(arena: str, s: Settings, max_steps: int | None = None):
                        max_steps=max_steps or s.max_steps, step_seconds=s.step_seconds, max_speed=s.max_speed,
                        teacher_view_deg=s.teacher_view_deg or None,
                        teacher_memory=s.teacher_memory and bool(s.teacher_view_deg),  # view 0: the authors' teacher
-                       frame_spacing=s.frame_spacing, teacher_escape=s.teacher_escape)
+                       frame_spacing=s.frame_spacing, teacher_escape=s.teacher_escape,
+                       teacher_repulsion_gain=s.teacher_repulsion_gain, teacher_extra_margin=s.teacher_extra_margin,
+                       teacher_swirl=s.teacher_swirl)
 
 
 def env_description(env, s: Settings) -> dict:
