@@ -7,8 +7,11 @@ from dataclasses import replace
 
 import pytest
 
+from hypothesis import given, strategies as st
+
+from tello_npe.arena import Box, Cylinder
 from tello_npe.flight.supervisor import (Action, Geofence, Inputs, State, Supervisor, SupervisorConfig,
-                                         SupervisorConfigError, predicted_position)
+                                         SupervisorConfigError, keep_out_velocity, predicted_position)
 
 BOUNDS_MIN, BOUNDS_MAX = (-4.0, -3.5, 0.0), (4.0, 3.5, 4.0)
 CFG = SupervisorConfig()
@@ -275,6 +278,61 @@ def test_clamp_works_in_the_world_frame_whatever_the_heading():
     d = s.step(ok(1.0, position=(0.0, -3.0, 1.0), yaw=-math.pi / 2, velocity=(1.0, 0.0, 0.0, 0.0)))
     p = predicted_position((0.0, -3.0, 1.0), -math.pi / 2, d.command.velocity, CFG.prediction_horizon)
     assert d.command.clamped and p[1] >= FENCE.lo[1]
+
+
+# -- obstacle keep-out -----------------------------------------------------------------------------
+
+BOX = Box(0.0, 0.0, (0.6, 0.6, 1.8))  # faces at x, y = ±0.3
+
+
+def test_keep_out_limits_only_the_approach_to_a_face():
+    # body 0.1 m, keep-out 0.15 m, horizon 0.5 s; the face at x = -0.3, the drone's centre at x = -1.0
+    far, changed = keep_out_velocity((-1.5, 0.0, 1.0), (1.0, 0.0), [BOX], 0.15, 0.5, 0.1)
+    assert far == (1.0, 0.0) and not changed  # 1.1 m of body clearance: 0.5 m ahead is still outside
+    (vx, vy), changed = keep_out_velocity((-1.0, 0.1, 1.0), (1.0, 0.4), [BOX], 0.15, 0.5, 0.1)
+    assert changed and vx == pytest.approx((0.6 - 0.15) / 0.5) and vy == pytest.approx(0.4)
+    (vx, vy), changed = keep_out_velocity((-0.5, 0.0, 1.0), (0.8, 0.3), [BOX], 0.15, 0.5, 0.1)
+    assert changed and vx == pytest.approx(0.0, abs=1e-12) and vy == pytest.approx(0.3)  # inside: slide only
+    away, changed = keep_out_velocity((-0.5, 0.0, 1.0), (-0.8, 0.3), [BOX], 0.15, 0.5, 0.1)
+    assert away == (-0.8, 0.3) and not changed  # backing away is always allowed
+
+
+def test_keep_out_ignores_what_can_be_flown_over_and_handles_round_things():
+    chair = Box(0.0, 0.0, (0.5, 0.5, 0.45))
+    v, changed = keep_out_velocity((-0.4, 0.0, 1.0), (1.0, 0.0), [chair], 0.15, 0.5, 0.1)
+    assert v == (1.0, 0.0) and not changed  # its top is 0.45 m below the body
+    post = Cylinder(0.0, 0.0, 0.2, 2.0)
+    (vx, vy), changed = keep_out_velocity((-0.6, -0.6, 1.0), (1.0, 1.0), [post], 0.15, 0.5, 0.1)
+    gap = math.hypot(0.6, 0.6) - 0.2 - 0.1
+    assert changed and (vx + vy) / math.sqrt(2) == pytest.approx((gap - 0.15) / 0.5)
+
+
+@given(st.floats(-3, 3), st.floats(-3, 3), st.floats(-1.5, 1.5), st.floats(-1.5, 1.5))
+def test_keep_out_never_speeds_up_and_bounds_the_approach(x, y, vx, vy):
+    from tello_npe.geometry import horizontal_nearest_point
+
+    (ox, oy), _ = keep_out_velocity((x, y, 1.0), (vx, vy), [BOX], 0.15, 0.5, 0.1)
+    assert math.hypot(ox, oy) <= math.hypot(vx, vy) + 1e-9
+    qx, qy, signed = horizontal_nearest_point(x, y, BOX)
+    if signed > 1e-6:
+        nx, ny = (x - qx) / signed, (y - qy) / signed
+        assert -(ox * nx + oy * ny) <= max(0.0, (signed - 0.1 - 0.15) / 0.5) + 1e-9
+
+
+def test_supervisor_applies_the_keep_out_and_reports_it_once():
+    s = Supervisor(CFG, FENCE, obstacles=[BOX], body_radius=0.1)
+    s.step(ok(0.0, position=(-3.0, 0.0, 0.05)))
+    s.step(ok(0.2, takeoff_result="ok"))
+    d = s.step(ok(1.0, position=(-0.9, 0.0, 1.0), velocity=(1.0, 0.0, 0.0, 0.0)))
+    assert d.command.kept_out and d.command.clamped and not d.command.fenced
+    assert d.events == ("obstacle keep-out clamp",)
+    assert d.command.velocity[0] == pytest.approx((0.5 - CFG.obstacle_keep_out) / CFG.obstacle_horizon)
+    d = s.step(ok(1.1, position=(-0.85, 0.0, 1.0), velocity=(1.0, 0.0, 0.0, 0.0)))
+    assert d.command.kept_out and d.events == () and s.keep_out_count == 2
+    d = s.step(ok(1.2, position=(-0.85, 0.0, 1.0), velocity=(0.0, 1.0, 0.0, 0.0)))
+    assert not d.command.kept_out and d.command.velocity[1] == pytest.approx(1.0)
+    with pytest.raises(SupervisorConfigError, match="obstacle_horizon"):
+        SupervisorConfig.from_dict({"obstacle_horizon": 0.0})
 
 
 def test_breach_hovers_then_lands():

@@ -231,7 +231,8 @@ class Flight:
         self.quiet, self.stream = quiet, stream
         self.rc_scale = RcScale()
         fence = Geofence.from_bounds(arena.bounds_min, arena.bounds_max, supervisor_config.geofence_margin)
-        self.supervisor = Supervisor(supervisor_config, fence, dry_run=dry_run)
+        self.supervisor = Supervisor(supervisor_config, fence, dry_run=dry_run, obstacles=obstacles,
+                                     body_radius=body_radius)
         self.signals: list[str] = []
         self.fault: str | None = None
         self.latencies_ms: list[float] = []
@@ -565,6 +566,7 @@ class Flight:
                 "inference_ms_p50": percentile(self.inference_ms, 50) if self.inference_ms else None,
                 "camera_frames": self.frames.count, "dropped_log_frames": self.log.dropped_frames,
                 "nonfinite_outputs": self.supervisor.nonfinite_count, "clamped_commands": self.supervisor.clamp_count,
+                "keep_out_commands": self.supervisor.keep_out_count,
                 "transitions": [[round(t.time - self._mono0, 3), t.state.value, t.reason]
                                 for t in self.supervisor.transitions]}
 

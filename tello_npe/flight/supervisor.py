@@ -38,6 +38,8 @@ from typing import Sequence
 
 import numpy as np
 
+from tello_npe.geometry import horizontal_nearest_point
+
 try:  # Python 3.11+
     import tomllib
 except ModuleNotFoundError:  # pragma: no cover - 3.10
@@ -78,6 +80,12 @@ class SupervisorConfig:
     """Goal reached when the horizontal distance to it is below this (m), unless the goal has its own radius."""
     goal_hold: float = 0.5
     """After reaching the goal, hover this long (s), then land."""
+    obstacle_keep_out: float = 0.15
+    """Known obstacles (the arena file's, or the twin's): the velocity towards each is clamped so that the
+    drone's body stays this far (m) from its surface `obstacle_horizon` seconds ahead; it may still slide
+    along or back away. 0 keeps it only out of the obstacle itself."""
+    obstacle_horizon: float = 0.5
+    """Look-ahead (s) of the obstacle keep-out: at 1 m/s the clamp begins this many metres before it."""
     max_flight_time: float = 90.0
     """Land after this long in the air (s), counted from the takeoff command."""
     max_horizontal_speed: float = 1.0
@@ -107,7 +115,7 @@ class SupervisorConfig:
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise SupervisorConfigError(f"supervisor setting '{f.name}' must be a finite number, got {value!r}")
             if f.name in ("min_battery_takeoff", "min_battery_flight", "geofence_margin", "breach_tolerance",
-                          "breach_hold", "goal_hold", "landed_height"):
+                          "breach_hold", "goal_hold", "landed_height", "obstacle_keep_out"):
                 if value < 0:
                     raise SupervisorConfigError(f"supervisor setting '{f.name}' must be >= 0, got {value!r}")
             elif value <= 0:
@@ -239,6 +247,43 @@ class Geofence:
         return (out[0], out[1], out[2]), changed
 
 
+def keep_out_velocity(position: Sequence[float], velocity: Sequence[float], obstacles, keep_out: float,
+                      horizon: float, body_radius: float = 0.0) -> tuple[tuple[float, float], bool]:
+    """Clamp a world horizontal velocity so that no obstacle comes within `keep_out` of the body `horizon` ahead.
+
+    Per obstacle (nearest first), only the component towards its nearest point is limited, to
+    (clearance - keep_out) / horizon, or 0 once inside the keep-out: the drone slides along a face
+    or backs away, as along the geofence. Obstacles whose top is below the body by more than
+    `keep_out` can be flown over and are ignored. Returns the velocity and whether it changed.
+    """
+    px, py, pz = float(position[0]), float(position[1]), float(position[2])
+    vx, vy = float(velocity[0]), float(velocity[1])
+    near = []
+    for o in obstacles:
+        if pz - body_radius - o.height > keep_out:
+            continue
+        qx, qy, signed = horizontal_nearest_point(px, py, o)
+        near.append((signed - body_radius, qx, qy, signed, o))
+    changed = False
+    for gap, qx, qy, signed, o in sorted(near, key=lambda n: n[0]):
+        nx, ny = px - qx, py - qy  # outward normal at the nearest point (inward when inside)
+        norm = math.hypot(nx, ny)
+        if norm < 1e-9:
+            nx, ny = px - o.x, py - o.y
+            norm = math.hypot(nx, ny)
+            if norm < 1e-9:
+                continue
+        elif signed < 0.0:
+            nx, ny = -nx, -ny
+        nx, ny = nx / norm, ny / norm
+        approach = -(vx * nx + vy * ny)  # m/s towards the obstacle
+        allowed = max(0.0, (gap - keep_out) / horizon)
+        if approach > allowed:
+            vx, vy = vx + (approach - allowed) * nx, vy + (approach - allowed) * ny
+            changed = True
+    return (vx, vy), changed
+
+
 def body_to_world(vx: float, vy: float, yaw: float) -> tuple[float, float]:
     c, s = math.cos(yaw), math.sin(yaw)
     return c * vx - s * vy, s * vx + c * vy
@@ -282,6 +327,8 @@ class Command:
     """True when the geofence or a speed cap changed the requested velocity."""
     fenced: bool = False
     """True when the geofence clamp changed it."""
+    kept_out: bool = False
+    """True when the obstacle keep-out changed it."""
 
     def rc(self, scale=None) -> tuple[int, int, int, int] | None:
         """The Tello rc values to send (a right, b forward, c up, d yaw clockwise), or None for actions that
@@ -372,9 +419,11 @@ def _for(age: float | None) -> str:
 class Supervisor:
     """Decides every command of one flight. Call `step(inputs)` once per loop tick."""
 
-    def __init__(self, config: SupervisorConfig, geofence: Geofence, dry_run: bool = False):
+    def __init__(self, config: SupervisorConfig, geofence: Geofence, dry_run: bool = False,
+                 obstacles: Sequence = (), body_radius: float = 0.0):
         self.config = config
         self.geofence = geofence
+        self.obstacles, self.body_radius = tuple(obstacles), float(body_radius)  # for the keep-out
         self.dry_run = dry_run
         self.state = State.PREFLIGHT
         self.reason = "waiting for preflight checks"
@@ -382,7 +431,9 @@ class Supervisor:
         self.transitions: list[Transition] = []
         self.nonfinite_count = 0  # over the whole flight
         self.clamp_count = 0  # ticks whose command the geofence clamped
+        self.keep_out_count = 0  # ticks whose command the obstacle keep-out clamped
         self._fencing = False
+        self._keeping_out = False
         self._started: float | None = None
         self._takeoff_time: float | None = None
         self._landing_since: float | None = None
@@ -591,6 +642,11 @@ class Supervisor:
             if not self._fencing:  # one event when a clamp starts, not one per tick
                 events.append("geofence clamp")
         self._fencing = command.fenced
+        if command.kept_out:
+            self.keep_out_count += 1
+            if not self._keeping_out:
+                events.append("obstacle keep-out clamp")
+        self._keeping_out = command.kept_out
         self._go(State.FLYING, "dry run" if self.dry_run else "policy")
         return command, ()
 
@@ -655,13 +711,18 @@ class Supervisor:
             wz, clamped = math.copysign(c.max_yaw_rate, wz), True
         yaw = float(x.yaw)
         wx, wy = body_to_world(vx, vy, yaw)
+        kept_out = False
+        if self.obstacles and not self.dry_run:  # a dry run is carried by hand: nothing to steer
+            (wx, wy), kept_out = keep_out_velocity(x.position, (wx, wy), self.obstacles, c.obstacle_keep_out,
+                                                   c.obstacle_horizon, self.body_radius)
+        # the geofence last: it never lets a keep-out slide push the drone out
         (wx2, wy2, vz2), fenced = self.geofence.clamp_world_velocity(
             x.position, (wx, wy, vz), c.prediction_horizon, axes=2 if self.dry_run else 3)
-        if fenced:
+        if fenced or kept_out:
             clamped = True
             vx, vy = world_to_body(wx2, wy2, yaw)
             vz = vz2
-        return Command(Action.RC, (vx, vy, vz, wz), clamped, fenced)
+        return Command(Action.RC, (vx, vy, vz, wz), clamped, fenced, kept_out)
 
 
 def _box(fence: Geofence) -> str:
@@ -678,4 +739,4 @@ def predicted_position(position: Sequence[float], yaw: float, velocity: Sequence
 
 
 __all__ = ["Action", "Command", "Decision", "Geofence", "Inputs", "Outcome", "State", "Supervisor",
-           "SupervisorConfig", "SupervisorConfigError", "Transition", "predicted_position"]
+           "SupervisorConfig", "SupervisorConfigError", "Transition", "keep_out_velocity", "predicted_position"]
