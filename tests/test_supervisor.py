@@ -75,6 +75,7 @@ def test_preflight_refuses_at_once_with_a_reason(change, message):
     (dict(video_age=None), "no video"),
     (dict(video_age=1.5), "no video"),
     (dict(goal=None), "goal unknown"),
+    (dict(goal_age=1.5), "no fresh pose of the goal (last 1.50 s ago)"),
     (dict(battery=None, state_age=None), "no Tello state"),
 ])
 def test_preflight_waits_then_refuses_with_a_reason(change, message):
@@ -333,6 +334,15 @@ def test_supervisor_applies_the_keep_out_and_reports_it_once():
     assert not d.command.kept_out and d.command.velocity[1] == pytest.approx(1.0)
     with pytest.raises(SupervisorConfigError, match="obstacle_horizon"):
         SupervisorConfig.from_dict({"obstacle_horizon": 0.0})
+
+
+def test_a_stale_goal_pose_is_reported_once_and_flown_to():
+    s = airborne()
+    d = s.step(ok(1.0, goal_age=0.1))
+    assert d.events == () and d.command.action is Action.RC
+    d = s.step(ok(1.1, goal_age=2.5))
+    assert d.command.action is Action.RC and d.events == ("goal pose stale (2.50 s ago): flying to its last position",)
+    assert s.step(ok(1.2, goal_age=2.6)).events == ()
 
 
 def test_breach_hovers_then_lands():

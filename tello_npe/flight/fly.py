@@ -311,8 +311,9 @@ class Flight:
         if pose is not None:
             position = tuple(float(v) for v in pose.position)
             yaw = yaw_from_quaternion(*pose.orientation)
+        goal_age = None
         if self.goal_spec.body is not None:
-            gpose, _ = self._pose(self.goal_spec.body)
+            gpose, goal_age = self._pose(self.goal_spec.body)
             if gpose is not None:
                 self._goal_last = tuple(float(v) for v in gpose.position)
         goal = self._goal_last
@@ -346,7 +347,8 @@ class Flight:
 
         decision = self.supervisor.step(Inputs(
             now=now, position=position, yaw=yaw, pose_age=pose_age, video_age=video_age, state_age=state_age,
-            battery=self._battery, goal=goal, goal_radius=self.goal_spec.radius, velocity=velocity,
+            battery=self._battery, goal=goal, goal_radius=self.goal_spec.radius, goal_age=goal_age,
+            velocity=velocity,
             signals=tuple(self.signals), fault=self.fault, model_error=self.model_error,
             preflight_errors=self.preflight_errors, takeoff_result=self.link.takeoff_result,
             landed=self.link.land_confirmed))

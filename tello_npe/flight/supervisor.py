@@ -368,6 +368,7 @@ class Inputs:
     battery: float | None = None  # percent
     goal: Sequence[float] | None = None  # goal position, world; None: unknown
     goal_radius: float | None = None  # None: the config's goal_radius
+    goal_age: float | None = None  # of a tracked goal's pose; None: fixed coordinates (never stale)
     velocity: Sequence[float] | None = None
     """The policy's command this tick (vx, vy body m/s, vz m/s, yaw rate rad/s); None: no new decision
     (the last command is kept, re-clamped against the current pose)."""
@@ -434,6 +435,7 @@ class Supervisor:
         self.keep_out_count = 0  # ticks whose command the obstacle keep-out clamped
         self._fencing = False
         self._keeping_out = False
+        self._goal_stale = False
         self._started: float | None = None
         self._takeoff_time: float | None = None
         self._landing_since: float | None = None
@@ -531,6 +533,8 @@ class Supervisor:
             waiting.append(f"no video (last frame {_age(x.video_age)})")
         if x.goal is None or not _finite(x.goal):
             waiting.append("goal unknown")
+        elif x.goal_age is not None and x.goal_age > c.pose_hold_age:
+            waiting.append(f"no fresh pose of the goal (last {_age(x.goal_age)})")  # tracked now, not once
         else:
             g = x.goal
             if not self.geofence.contains((g[0], g[1], self.geofence.lo[2]), horizontal_only=True):
@@ -625,6 +629,10 @@ class Supervisor:
             return self._hold("goal reached")
         if x.video_age > c.video_hold_age:
             return self._hold(f"video stalled (no frame for {c.video_hold_age:g} s)")
+        goal_stale = x.goal_age is not None and x.goal_age > c.pose_land_age
+        if goal_stale and not self._goal_stale:  # a goal box stands still: fly on to its last pose
+            events.append(f"goal pose stale ({_age(x.goal_age)}): flying to its last position")
+        self._goal_stale = goal_stale
         velocity = self._last_velocity if x.velocity is None else tuple(x.velocity)
         if len(velocity) != 4 or not _finite(velocity):
             self.nonfinite_count += 1
