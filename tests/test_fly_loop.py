@@ -72,9 +72,11 @@ class StandInDrone:
 
 
 class StandInMotive:
-    def __init__(self, drone: StandInDrone, fail_after: int | None = None, fail_always_after: int | None = None):
+    def __init__(self, drone: StandInDrone, fail_after: int | None = None, fail_always_after: int | None = None,
+                 orientation=(0.0, 0.0, 0.0, 1.0)):
         self.drone, self.calls, self.frame = drone, 0, 0
         self.fail_after, self.fail_always_after = fail_after, fail_always_after
+        self.orientation = orientation  # of the rigid body; the stand-in drone's nose is always along +x
 
     def latest_with_age(self, name):
         self.calls += 1
@@ -84,7 +86,7 @@ class StandInMotive:
             raise RuntimeError("mocap keeps exploding")
         self.drone.step()
         self.frame += 1
-        return Pose(name, 1, self.frame, 0, tuple(self.drone.position), (0.0, 0.0, 0.0, 1.0)), 0.005
+        return Pose(name, 1, self.frame, 0, tuple(self.drone.position), self.orientation), 0.005
 
 
 def _flight(tmp_path, motive_kw: dict, settings: FlightSettings = FlightSettings(), stream=None):
@@ -123,6 +125,20 @@ def test_the_loop_flies_the_stand_in_to_the_goal(tmp_path):
     assert math.hypot(drone.position[0] + 1.5, drone.position[1] + 2.5) < 0.5
     kinds = [s[0] for s in drone.sent]
     assert kinds[0] == "takeoff" and kinds[-1] == "land" and kinds.count("rc") > 20
+
+
+def test_a_rigid_body_created_askew_flies_with_its_yaw_offset(tmp_path):
+    """The body's x axis points 90 degrees right of the nose (mocap yaw -90 deg): yaw_offset_deg = 90 puts it back."""
+    from tello_npe.geometry import quaternion_from_yaw
+
+    askew = quaternion_from_yaw(-math.pi / 2)
+    flight, drone, stop = _flight(tmp_path, {"orientation": askew}, FlightSettings(yaw_offset=math.pi / 2))
+    try:
+        code = flight.run()
+    finally:
+        stop.set()
+    assert code == 0 and str(flight.supervisor.outcome) == "success"
+    assert math.hypot(drone.position[0] + 1.5, drone.position[1] + 2.5) < 0.5
 
 
 def test_an_exception_in_the_loop_lands(tmp_path):

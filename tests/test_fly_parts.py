@@ -50,10 +50,12 @@ def test_tello_address():
 
 def test_config_file_has_both_tables(tmp_path):
     p = tmp_path / "flight.toml"
-    p.write_text("[supervisor]\nvideo_hold_age = 0.5\n[flight]\nrate_hz = 10\nheading_deg = 90\nkp_altitude = 2\n")
+    p.write_text("[supervisor]\nvideo_hold_age = 0.5\n[flight]\nrate_hz = 10\nheading_deg = 90\nkp_altitude = 2\n"
+                 "yaw_offset_deg = -4.5\n")
     sup, flight = load_config(str(p), LAB)
     assert sup.video_hold_age == 0.5 and sup.geofence_margin == LAB.geofence_margin
     assert flight.rate_hz == 10 and flight.heading == pytest.approx(math.pi / 2) and flight.kp_altitude == 2
+    assert flight.yaw_offset == pytest.approx(math.radians(-4.5))
     p.write_text("[supervisor]\ngeofence_margin = 0.8\n")
     assert load_config(str(p), LAB)[0].geofence_margin == 0.8  # the file wins over the arena
     assert load_config(None, LAB)[1] == FlightSettings()
@@ -62,6 +64,7 @@ def test_config_file_has_both_tables(tmp_path):
 @pytest.mark.parametrize("text, message", [
     ("[flight]\nrate = 3\n", "[flight] unknown key 'rate'"),
     ("[flight]\nheading = 1\n", "[flight] unknown key 'heading'"),
+    ("[flight]\nyaw_offset = 1\n", "[flight] unknown key 'yaw_offset'"),
     ("[flight]\nkp_heading = 'x'\n", "must be a number"),
     ("[fly]\nx = 1\n", "unknown table(s) ['fly']"),
     ("[supervisor]\nvideo_land_age = 0.1\n", "must not exceed 'video_land_age'"),

@@ -77,6 +77,9 @@ class FlightSettings:
     """Heading P gain (1/s): yaw_rate = kp * wrap(heading - yaw)."""
     heading: float | None = None
     """Heading held (rad; TOML `heading_deg`); default: the yaw when the takeoff completes."""
+    yaw_offset: float = 0.0
+    """Added to the drone's mocap yaw (rad; TOML `yaw_offset_deg`): the angle from its rigid body's x axis to the
+    Tello's camera, when the body was not created with the nose along Motive's +x (docs/mocap.md)."""
     watchdog: float = 0.05
     """The loop wakes at least this often (s) when no frame arrives, so that stalls are noticed."""
     status_interval: float = 0.25
@@ -103,7 +106,7 @@ class FlightSettings:
         values: dict[str, Any] = {}
         for key, value in data.items():
             name = key[:-4] if key.endswith("_deg") else key
-            if name not in known or (name == "heading" and not key.endswith("_deg")):
+            if name not in known or (name in ("heading", "yaw_offset") and not key.endswith("_deg")):
                 raise SupervisorConfigError(f"{source}: [flight] unknown key '{key}'")
             if name == "log_dir":
                 if not isinstance(value, str):
@@ -310,7 +313,7 @@ class Flight:
         position = yaw = None
         if pose is not None:
             position = tuple(float(v) for v in pose.position)
-            yaw = yaw_from_quaternion(*pose.orientation)
+            yaw = math.remainder(yaw_from_quaternion(*pose.orientation) + self.settings.yaw_offset, 2 * math.pi)
         goal_age = None
         if self.goal_spec.body is not None:
             gpose, goal_age = self._pose(self.goal_spec.body)
