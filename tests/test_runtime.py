@@ -185,3 +185,40 @@ def test_frame_interval_goes_from_the_run_to_the_card_and_the_runtime(tmp_path):
     card_path.write_text(json.dumps(card))
     old = Policy(onnx_path)
     assert old.frame_interval == pytest.approx(0.3) and old.frame_spacing == 1
+
+
+def test_cautious_forward_brakes_when_braking_is_likely_enough():
+    from tello_npe.policy.runtime import cautious_forward
+
+    # softmax(q / 0.2): full speed 0.7, half speed 0.2, stop 0.1
+    q = 0.2 * np.log(np.array([1e-9, 1e-9, 0.1, 0.2, 0.7]))
+    assert int(np.argmax(q)) == 4
+    assert cautious_forward(q, 0.2, 0.5) == 4  # the median is still full speed
+    assert cautious_forward(q, 0.2, 0.25) == 3  # 0.1 + 0.2 reach 0.25 at half speed
+    assert cautious_forward(q, 0.2, 0.05) == 2
+    assert cautious_forward(np.array([0.0, 0, 0, 0, 10.0]), 0.2, 0.3) == 4  # a sure full speed stays full speed
+    assert cautious_forward(np.array([0.0, 0, 0, 0, 0]), 1.0, 0.999999) == 4  # never beyond the last level
+
+
+def test_a_card_decision_rule_is_read_checked_and_exported(exported, tmp_path):
+    onnx_path, _, net = exported
+    run, _ = fake_run(tmp_path, NetworkConfig(image_size=64, frame_stack=4))
+    cautious_path, card_path = export_mod.export(run, tmp_path / "cautious.onnx", forward_quantile=0.2)
+    card = json.loads(card_path.read_text())
+    assert card["decision"] == {"forward": "cautious", "temperature": 1.0, "quantile": 0.2}
+    greedy, cautious = Policy(onnx_path), Policy(cautious_path)
+    assert greedy.decision.forward == "greedy" and cautious.decision.quantile == 0.2
+    from tello_npe.policy.runtime import cautious_forward
+
+    rng = np.random.default_rng(5)
+    for _ in range(5):
+        image = rng.integers(0, 256, (12, 64, 64), dtype=np.uint8)
+        goal = rng.normal(size=2).astype(np.float32)
+        a = cautious.act(image, goal)
+        assert a.forward == cautious_forward(a.q_forward, 1.0, 0.2) and a.lateral == int(np.argmax(a.q_lateral))
+    for bad, field in (({"forward": "bold"}, "decision.forward"),
+                       ({"forward": "cautious", "temperature": 0.2, "quantile": 1.0}, "decision.quantile"),
+                       ({"forward": "cautious", "temperature": -1, "quantile": 0.2}, "decision.temperature")):
+        edited = _copy(exported, tmp_path, edit_card=lambda c, bad=bad: c.update(decision=bad))
+        with pytest.raises(ModelCardError, match=field):
+            Policy(edited)

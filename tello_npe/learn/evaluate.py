@@ -55,7 +55,7 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
              max_steps: int = EVAL_MAX_STEPS, image_size: int = 64, frame_stack: int = 1, frame_spacing: int = 1,
              teacher_view_deg: float | None = None, teacher_memory: bool = False,
              teacher_escape: str = "goal", teacher_repulsion_gain: float = 1.0, teacher_extra_margin: float = 0.0,
-             teacher_swirl: float = 1.0) -> tuple[dict, list[dict]]:
+             teacher_swirl: float = 1.0, forward_quantile: float | None = None) -> tuple[dict, list[dict]]:
     """Run the episodes; returns (summary, per-episode results).
 
     With method "apf" the teacher flies; `teacher_view_deg` limits it to obstacles within that angle of the
@@ -74,6 +74,11 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
         from tello_npe.policy.runtime import Policy
 
         policy = Policy(model)
+        if forward_quantile is not None:  # try a cautious reading before it goes into the card (export)
+            from tello_npe.policy.runtime import DecisionRule
+
+            temperature = float(policy.card.get("training", {}).get("settings", {}).get("imitation_temperature", 1.0))
+            policy = policy.with_decision(DecisionRule("cautious", temperature, forward_quantile))
         env = TelloNPEEnv(arena=arena, image_size=policy.image_size, frame_stack=policy.frame_stack,
                           max_steps=max_steps, step_seconds=policy.step_seconds, frame_spacing=policy.frame_spacing,
                           max_speed=policy.max_speed)
@@ -112,6 +117,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0, help="evaluation seed (layouts disjoint from training's)")
     parser.add_argument("--method", choices=["policy", "apf"], default="policy",
                         help="policy: the ONNX model; apf: the non-expert teacher alone, through the same code")
+    parser.add_argument("--forward-quantile", type=float, default=None,
+                        help="read the policy's forward level cautiously at this quantile instead of its card's rule "
+                             "(tello_npe.policy.runtime.cautious_forward; export --forward-quantile writes it)")
     parser.add_argument("--max-steps", type=int, default=EVAL_MAX_STEPS, help="episode time limit in steps")
     apf = parser.add_argument_group("the teacher alone (--method apf)")
     apf.add_argument("--teacher-view-deg", type=float, default=None,
@@ -136,6 +144,10 @@ def run(args: argparse.Namespace) -> int:
     if args.method == "policy" and not args.model:
         print("error: --model is required (or --method apf)", file=sys.stderr)
         return 2
+    if args.update_card and args.method == "policy" and args.forward_quantile is not None:
+        print("error: --update-card records the card's own decision rule; drop --forward-quantile "
+              "(export --forward-quantile writes it)", file=sys.stderr)
+        return 2
     arenas = [a.strip() for a in args.arena.split(",") if a.strip()]
     rows = []
     for arena in arenas:
@@ -143,7 +155,8 @@ def run(args: argparse.Namespace) -> int:
                               frame_stack=args.frame_stack, frame_spacing=args.frame_spacing,
                               teacher_view_deg=args.teacher_view_deg, teacher_memory=args.teacher_memory,
                               teacher_escape=args.teacher_escape, teacher_repulsion_gain=args.teacher_repulsion_gain,
-                              teacher_extra_margin=args.teacher_extra_margin, teacher_swirl=args.teacher_swirl)
+                              teacher_extra_margin=args.teacher_extra_margin, teacher_swirl=args.teacher_swirl,
+                              forward_quantile=args.forward_quantile)
         summary.update({"arena": arena, "seed": args.seed, "max_steps": args.max_steps, "method": args.method})
         rows.append((Path(arena).stem if arena.endswith(".toml") else arena, summary))
     if args.update_card and args.method == "policy":

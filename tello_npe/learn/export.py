@@ -20,7 +20,7 @@ from pathlib import Path
 import torch
 
 from tello_npe.learn.network import NetworkConfig, QNetwork
-from tello_npe.policy.runtime import CARD_FORMAT, HEAD_NAMES, Policy, card_path_for, sha256_file
+from tello_npe.policy.runtime import CARD_FORMAT, HEAD_NAMES, DecisionRule, Policy, card_path_for, sha256_file
 
 INPUT_NAMES = ("image", "goal")
 OUTPUT_NAMES = tuple(f"q_{h}" for h in HEAD_NAMES)
@@ -123,8 +123,13 @@ def make_card(record: dict, net: QNetwork, onnx_path: Path, sha256: str, weights
     }
 
 
-def export(run_dir: str | Path, out: str | Path, weights: str = "policy.pt") -> tuple[Path, Path]:
-    """Write out (ONNX) and its card; check that the runtime loads it and agrees with torch."""
+def export(run_dir: str | Path, out: str | Path, weights: str = "policy.pt",
+           forward_quantile: float | None = None) -> tuple[Path, Path]:
+    """Write out (ONNX) and its card; check that the runtime loads it and agrees with torch.
+
+    `forward_quantile` writes the card's `decision`: the forward level read cautiously
+    (`runtime.cautious_forward`) at the run's imitation temperature; None: greedy.
+    """
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
     record, net = load_run(run_dir, weights)
@@ -140,7 +145,10 @@ def export(run_dir: str | Path, out: str | Path, weights: str = "policy.pt") -> 
     episodes = record.get("progress", {}).get("episodes")
     weights_episode = best_validation_episode(Path(run_dir)) if weights == "best.pt" else episodes
     card = make_card(record, net, out, sha256_file(out), weights, weights_episode)
-    if old.get("sha256") == card["sha256"]:
+    if forward_quantile is not None:
+        temperature = float(record["settings"].get("imitation_temperature", 1.0))
+        card["decision"] = DecisionRule("cautious", temperature, float(forward_quantile)).to_card()
+    if old.get("sha256") == card["sha256"] and old.get("decision") == card.get("decision"):
         card["evaluation"] = old.get("evaluation", {})  # same graph: its evaluations still hold
     # the learning curves travel with the model (models/NAME.curves.png / .csv)
     for ext in ("png", "csv"):
@@ -170,9 +178,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="ONNX file to write (models/NAME.onnx); the card goes beside it")
     parser.add_argument("--weights", default="policy.pt",
                         help="weights file in the run: policy.pt (final), best.pt, or checkpoint.pt (latest)")
+    parser.add_argument("--forward-quantile", type=float, default=None,
+                        help="read the forward level cautiously: the smallest level whose probability softmax(Q / the "
+                             "imitation temperature), summed from 'back off' up, reaches this (runtime.cautious_forward); "
+                             "default: greedy")
 
 
 def run(args: argparse.Namespace) -> int:
-    out, card = export(args.run_dir, args.out, args.weights)
+    out, card = export(args.run_dir, args.out, args.weights, args.forward_quantile)
     print(f"wrote {out} and {card}")
     return 0

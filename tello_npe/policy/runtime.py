@@ -19,7 +19,8 @@ Before a model is used, the card must describe exactly the file beside it:
 Anything else raises `ModelCardError`, whose message names the file and
 the field. A policy then maps one observation (the frame stack and the goal
 features, exactly as `tello_npe.observation` makes them) to the Q-values of
-each head and the greedy action.
+each head and the action: the greedy one, or, where the card's optional
+`decision` says so, a cautious forward level (`cautious_forward`).
 """
 
 from __future__ import annotations
@@ -94,6 +95,35 @@ def _dims_match(card_shape: list, graph_shape: list) -> bool:
     return all(int(c) == g for c, g in zip(card_shape[1:], graph_shape[1:]))
 
 
+def cautious_forward(q: np.ndarray, temperature: float, quantile: float) -> int:
+    """The forward level to fly by when braking is likely enough, not only when it is the likeliest.
+
+    The imitation loss trains softmax(Q / temperature) as the probability of each teacher level, and the
+    students' error is to fly on at full speed where the teacher brakes (docs/training.md). Levels are
+    ordered from back off (0) to full speed (4): this picks the smallest level whose cumulative probability
+    reaches `quantile` (0.5: the median; smaller: more cautious). Pure.
+    """
+    z = np.asarray(q, dtype=np.float64).reshape(-1) / temperature
+    p = np.exp(z - z.max())
+    cumulative = np.cumsum(p / p.sum())
+    return int(min(np.searchsorted(cumulative, quantile), len(cumulative) - 1))
+
+
+DECISION_RULES = ("greedy", "cautious")
+
+
+@dataclass(frozen=True)
+class DecisionRule:
+    """How the forward level is read from its Q-values (the card's optional `decision`; lateral is greedy)."""
+
+    forward: str = "greedy"
+    temperature: float = 1.0
+    quantile: float = 0.5
+
+    def to_card(self) -> dict:
+        return {"forward": self.forward, "temperature": self.temperature, "quantile": self.quantile}
+
+
 @dataclass(frozen=True)
 class Action:
     """The greedy action: a level index per head and the Q-values it came from."""
@@ -138,6 +168,7 @@ class Policy:
         self._goal_name = self.card["inputs"]["goal"]["name"]
         self.image_shape = tuple(int(d) for d in self.card["inputs"]["image"]["shape"][1:])
         self.goal_shape = tuple(int(d) for d in self.card["inputs"]["goal"]["shape"][1:])
+        self.decision = self._read_decision(self.card.get("decision"))
 
     @classmethod
     def load(cls, model_path: str | Path, **kwargs) -> "Policy":
@@ -195,6 +226,28 @@ class Policy:
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
                 self._fail(field, f"is {value!r}, must be a positive finite number")
 
+    def _read_decision(self, spec) -> DecisionRule:
+        if spec is None:
+            return DecisionRule()
+        if not isinstance(spec, dict) or spec.get("forward") not in DECISION_RULES:
+            self._fail("decision.forward", f"is {spec!r}, must be an object whose 'forward' is one of {DECISION_RULES}")
+        if spec["forward"] == "greedy":
+            return DecisionRule()
+        t, q = spec.get("temperature"), spec.get("quantile")
+        for name, value, ok in (("temperature", t, lambda v: v > 0), ("quantile", q, lambda v: 0 < v < 1)):
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) or not ok(value):
+                self._fail(f"decision.{name}", f"is {value!r}, must be a finite number "
+                           + ("> 0" if name == "temperature" else "strictly between 0 and 1"))
+        return DecisionRule("cautious", float(t), float(q))
+
+    def with_decision(self, decision: DecisionRule) -> "Policy":
+        """This policy read by another decision rule (evaluation of a rule before it goes into a card)."""
+        import copy
+
+        other = copy.copy(self)
+        other.decision = decision
+        return other
+
     # -- inference ---------------------------------------------------------------------------------
 
     def q_values(self, image: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -217,9 +270,11 @@ class Policy:
         return q_fwd, q_lat
 
     def act(self, image: np.ndarray, goal: np.ndarray) -> Action:
-        """The greedy action (forward level index, lateral level index) for one observation."""
+        """The action (forward level index, lateral level index) for one observation, by the card's decision."""
         q_fwd, q_lat = self.q_values(image, goal)
-        return Action(int(np.argmax(q_fwd)), int(np.argmax(q_lat)), q_fwd, q_lat)
+        d = self.decision
+        forward = cautious_forward(q_fwd, d.temperature, d.quantile) if d.forward == "cautious" else int(np.argmax(q_fwd))
+        return Action(forward, int(np.argmax(q_lat)), q_fwd, q_lat)
 
     # -- what the flight needs from the card -------------------------------------------------------
 
