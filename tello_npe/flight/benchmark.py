@@ -70,7 +70,7 @@ def latency(model: str, flights: int, arena: str, goal: str, out_dir: Path) -> d
     for k in range(flights):
         path = out_dir / f"latency-{k}.mcap"
         code, out, err, twin = fly_sim(["--arena", arena, f"--goal={goal}", "--model", model, "--seed", str(k),
-                                        "--log", str(path)])
+                                        "--log", str(path)] + (["--config", config] if config else []))
         data = read_flight_log(path)
         lat += [m.data["latency_ms"] for m in data.topic(flog.RC) if isinstance(m.data.get("latency_ms"), float)]
         pol = [m for m in data.topic(flog.POLICY)]
@@ -90,7 +90,8 @@ def latency(model: str, flights: int, arena: str, goal: str, out_dir: Path) -> d
             "video_rate_hz": round(sum(video) / len(video), 2) if video else None}
 
 
-def success(model: str, seeds: int, arena: str, goal: str, out_dir: Path, first_seed: int = 0) -> dict:
+def success(model: str, seeds: int, arena: str, goal: str, out_dir: Path, first_seed: int = 0,
+            config: str | None = None) -> dict:
     from tello_npe.flight import log as flog
     from tello_npe.flight.log import read_flight_log
     from tello_npe.flight.supervisor import SupervisorConfig
@@ -101,11 +102,12 @@ def success(model: str, seeds: int, arena: str, goal: str, out_dir: Path, first_
         path = out_dir / f"success-{seed}.mcap"
         t0 = time.monotonic()
         code, out, err, twin = fly_sim(["--arena", arena, f"--goal={goal}", "--model", model, "--seed", str(seed),
-                                        "--log", str(path)])
+                                        "--log", str(path)] + (["--config", config] if config else []))
         data = read_flight_log(path)
         margin = data.meta("flight", "config")["supervisor"]["geofence_margin"]
         events = [e for m in data.topic(flog.SUPERVISOR) for e in m.data.get("events", [])]
         breaches_log = sum(1 for e in events if "breach" in e)
+        keep_outs = sum(1 for e in events if e == "obstacle keep-out clamp")  # times the keep-out began
         wall = None if twin is None else twin.get("min_wall_distance")
         breach_twin = wall is not None and wall < margin - tolerance
         summary = data.summary or {}
@@ -117,16 +119,18 @@ def success(model: str, seeds: int, arena: str, goal: str, out_dir: Path, first_
                      "goal_distance": None if twin is None else twin.get("goal_distance"),
                      "duration_s": summary.get("duration_s"), "distance_m": summary.get("distance_m"),
                      "min_clearance_m": summary.get("min_clearance_m"), "breach_events": breaches_log,
-                     "twin_breach": breach_twin, "wall_s": round(time.monotonic() - t0, 1), "log": str(path)})
+                     "keep_out_events": keep_outs, "twin_breach": breach_twin, "wall_s": round(time.monotonic() - t0, 1), "log": str(path)})
         r = rows[-1]
         print(f"  seed {seed}: {'ok ' if ok else 'FAIL'} {r['outcome']} (crash: {r['crash_reason']}), "
-              f"{r['duration_s'] or 0:.1f} s, min clearance {r['min_clearance_m']}", file=sys.stderr)
+              f"{r['duration_s'] or 0:.1f} s, min clearance {r['min_clearance_m']}, keep-out clamps {keep_outs}",
+              file=sys.stderr)
     n = len(rows)
     ok = sum(r["success"] for r in rows)
     return {"flights": n, "successes": ok, "success_rate": round(ok / n, 4) if n else None,
             "collisions": sum(1 for r in rows if r["crashed"]),
             # a drone that hit an obstacle falls through the fence's floor: that is the collision, not a breach
             "geofence_breaches": sum(r["breach_events"] + r["twin_breach"] for r in rows if not r["crashed"]),
+            "keep_out_events": sum(r["keep_out_events"] for r in rows),
             "rows": rows}
 
 
@@ -140,6 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--flights", type=int, default=3)
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--first-seed", type=int, default=0)
+    parser.add_argument("--config", default=None, help="success: a flight.toml passed to every `fly --config`")
     parser.add_argument("--out", default=None, help="directory for the flight logs (default: a temporary one)")
     parser.add_argument("--json", default=None, help="also write the result here")
     args = parser.parse_args(argv)
@@ -155,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.what == "latency":
         result = latency(model, args.flights, args.arena, args.goal, out_dir)
     else:
-        result = success(model, args.seeds, args.arena, args.goal, out_dir, args.first_seed)
+        result = success(model, args.seeds, args.arena, args.goal, out_dir, args.first_seed, args.config)
     result.update({"model": model, "arena": args.arena, "goal": args.goal, "logs": str(out_dir)})
     text = json.dumps(result, indent=2)
     print(text)
