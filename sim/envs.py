@@ -36,7 +36,7 @@ from gymnasium import spaces
 from tello_npe.actions import N_LEVELS, action_to_velocity, hold_altitude_and_heading
 from tello_npe.apf import APFParams, apf_action, in_view, remembered
 from tello_npe.arena import DEFAULT_ALTITUDE, Arena, load_arena
-from tello_npe.geometry import goal_vector
+from tello_npe.geometry import goal_vector, ray_distances
 from tello_npe.observation import DEFAULT_DISTANCE_SCALE, FrameStack, goal_features
 from sim.twin import MotionParams, Twin
 
@@ -54,6 +54,7 @@ class TelloNPEEnv(gym.Env):
                  teacher_view_deg: float | None = None, teacher_memory: bool = False, frame_spacing: int = 1,
                  teacher_escape: str = "goal", teacher_repulsion_gain: float = 1.0,
                  teacher_extra_margin: float = 0.0, teacher_swirl: float = 1.0,
+                 aux_rays: int = 0, aux_range: float = 4.0,
                  render_mode: str | None = None, seed: int | None = None):
         self.arena = arena if isinstance(arena, Arena) else load_arena(arena)
         self.image_size, self.frame_stack = image_size, frame_stack
@@ -78,6 +79,12 @@ class TelloNPEEnv(gym.Env):
         self.apf_params = apf or APFParams(safety_margin=self.arena.collision_clearance + teacher_extra_margin,
                                            tangential_gain=teacher_swirl, repulsion_gain=teacher_repulsion_gain,
                                            view_half_angle=view, escape_side=teacher_escape)
+        # aux_rays > 0: info["rays"] holds the distances (/ aux_range, clipped to 1) to the nearest obstacle or wall
+        # along that many directions from -90 to +90 degrees of the heading: a training-only depth target.
+        self.aux_angles = np.radians(np.linspace(-90.0, 90.0, aux_rays)) if aux_rays else None
+        self.aux_range = float(aux_range)
+        tall = self.altitude - self.arena.collision_clearance  # lower pieces are flown over
+        self._tall = lambda: [o for o in self.twin.layout.obstacles if o.height > tall]
         self.render_mode = render_mode
         self.twin = Twin(self.arena, seed=0 if seed is None else seed, motion=motion, physics_hz=physics_hz,
                          randomize_appearance=randomize_appearance)
@@ -121,10 +128,20 @@ class TelloNPEEnv(gym.Env):
         obstacles = self.twin.layout.obstacles
         self._seen.append(in_view(self.twin.position[:2], self.twin.yaw, obstacles, self.apf_params.view_half_angle))
 
+    def rays(self) -> np.ndarray:
+        """The aux depth target now: distances along `aux_angles` / aux_range, float32 in [0, 1]."""
+        b = self.arena.bounds_min, self.arena.bounds_max
+        d = ray_distances(self.twin.position[:2], self.twin.yaw, self.aux_angles, self._tall(), b[0], b[1],
+                          self.aux_range)
+        return (d / self.aux_range).astype(np.float32)
+
     def _info(self, outcome: str | None) -> dict[str, Any]:
-        return {"outcome": outcome, "clearance": self._clearance, "distance": self._distance,
+        info = {"outcome": outcome, "clearance": self._clearance, "distance": self._distance,
                 "teacher_action": self.teacher_action(), "path_length": self._path_length,
                 "energy": self._energy, "steps": self._steps, "min_clearance": self._min_clearance}
+        if self.aux_angles is not None:
+            info["rays"] = self.rays()
+        return info
 
     # ------------------------------------------------------------ gym API
 

@@ -112,6 +112,57 @@ def nearest_obstacle(point_xy, obstacles: Iterable):
     return best
 
 
+def _ray_hits(ox: float, oy: float, dx: float, dy: float, obstacle) -> float:
+    """Distance along a unit horizontal ray to an obstacle's footprint (0 from inside, inf if missed)."""
+    if obstacle.shape == "cylinder":
+        fx, fy = ox - obstacle.x, oy - obstacle.y
+        c = fx * fx + fy * fy - obstacle.radius ** 2
+        if c <= 0.0:
+            return 0.0
+        b = fx * dx + fy * dy
+        disc = b * b - c
+        if b >= 0.0 or disc < 0.0:  # pointing away, or passing by
+            return math.inf
+        return -b - math.sqrt(disc)
+    lx, ly = _box_local(ox, oy, obstacle)
+    ldx, ldy = world_to_body(dx, dy, obstacle.yaw)
+    t_near, t_far = 0.0, math.inf
+    for o, d, h in ((lx, ldx, obstacle.size[0] / 2.0), (ly, ldy, obstacle.size[1] / 2.0)):
+        if abs(d) < 1e-12:
+            if abs(o) > h:
+                return math.inf
+            continue
+        t1, t2 = (-h - o) / d, (h - o) / d
+        t_near, t_far = max(t_near, min(t1, t2)), min(t_far, max(t1, t2))
+        if t_near > t_far:
+            return math.inf
+    return t_near
+
+
+def ray_distances(point_xy, yaw: float, angles, obstacles: Iterable, bounds_min, bounds_max,
+                  max_range: float) -> np.ndarray:
+    """Horizontal distance from a point to the nearest obstacle or wall along body-frame directions.
+
+    `angles` (rad, counter-clockwise from the body x axis); each distance is clipped to `max_range`.
+    A training-only target (what a depth sensor at the camera would read), never an input.
+    """
+    ox, oy = float(point_xy[0]), float(point_xy[1])
+    obstacles = list(obstacles)
+    out = np.empty(len(angles))
+    for i, a in enumerate(angles):
+        dx, dy = math.cos(yaw + a), math.sin(yaw + a)
+        best = max_range
+        for axis_o, axis_d, lo, hi in ((ox, dx, bounds_min[0], bounds_max[0]), (oy, dy, bounds_min[1], bounds_max[1])):
+            if axis_d > 1e-12:
+                best = min(best, max(0.0, (hi - axis_o) / axis_d))
+            elif axis_d < -1e-12:
+                best = min(best, max(0.0, (lo - axis_o) / axis_d))
+        for o in obstacles:
+            best = min(best, _ray_hits(ox, oy, dx, dy, o))
+        out[i] = best
+    return out
+
+
 def distance_to_bounds(point, bounds_min, bounds_max) -> float:
     """Distance from a point to the nearest face of the bounds box (negative outside)."""
     p = np.asarray(point, dtype=float)[: len(bounds_min)]

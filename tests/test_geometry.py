@@ -72,3 +72,21 @@ def test_obstacle_field_matches_scalar_clearance(obstacles, points):
     batch = field.clearance(np.array(points), body_radius=0.1)
     for p, d in zip(points, batch):
         assert d == pytest.approx(clearance(p, obstacles, body_radius=0.1), abs=1e-9)
+
+
+def test_depth_rays_hit_boxes_cylinders_and_walls():
+    from tello_npe.arena import Box, Cylinder
+    from tello_npe.geometry import ray_distances
+
+    box, post = Box(2.0, 0.0, (1.0, 1.0, 2.0)), Cylinder(0.0, 3.0, 0.5, 2.0)
+    ahead_left_right_back = [0.0, math.pi / 2, -math.pi / 2, math.pi]
+    d = ray_distances((0.0, 0.0), 0.0, ahead_left_right_back, [box, post], (-5, -5), (5, 5), 4.0)
+    assert d == pytest.approx([1.5, 2.5, 4.0, 4.0])  # box face, post, then clipped at the range
+    d = ray_distances((0.0, 0.0), 0.0, ahead_left_right_back, [], (-5, -2), (5, 5), 4.0)
+    assert d == pytest.approx([4.0, 4.0, 2.0, 4.0])  # a wall 2 m to the right
+    turned = Box(2.0, 0.0, (1.0, 1.0, 2.0), yaw=math.pi / 4)  # a corner points at the drone
+    assert ray_distances((0.0, 0.0), 0.0, [0.0], [turned], (-5, -5), (5, 5), 4.0)[0] == pytest.approx(2 - math.sqrt(0.5))
+    # the body frame: facing +y, "right" is +x
+    assert ray_distances((0.0, 0.0), math.pi / 2, [-math.pi / 2], [box], (-5, -5), (5, 5), 4.0)[0] == pytest.approx(1.5)
+    assert ray_distances((2.0, 0.0), 0.0, [0.0], [box], (-5, -5), (5, 5), 4.0)[0] == 0.0  # from inside
+    assert ray_distances((0.0, 0.0), 0.0, [0.0], [Box(2.0, 3.0, (1.0, 1.0, 2.0))], (-5, -5), (5, 5), 4.0)[0] == 4.0

@@ -126,3 +126,24 @@ def test_ctrl_c_keeps_the_weights_and_says_so(tmp_path, monkeypatch):
     assert record["status"] == "stopped (interrupted)" and record["progress"]["grad_steps"] == 29
     assert record["env"]["frame_interval"] == pytest.approx(0.6)
     assert (out / "policy.pt").exists() and (out / "checkpoint.pt").exists()
+
+
+def test_the_aux_depth_head_trains_and_stays_out_of_the_export(tmp_path):
+    out = tmp_path / "aux"
+    args = parse(["--method", "npe", "--preset", "imitation", "--arena", "simple", "--episodes", "4", "--seed", "4",
+                  "--out", str(out), "--quiet", "--aux-rays", "5"] + TINY)
+    assert train_mod.run(args) == 0
+    record = json.loads((out / "run.json").read_text())
+    assert record["network"]["aux_outputs"] == 5 and record["progress"]["grad_steps"] > 0
+    onnx_path, _ = export_mod.export(out, tmp_path / "aux.onnx")
+    policy = Policy(onnx_path)  # two outputs, as the runtime requires
+    assert [o.name for o in policy.session.get_outputs()] == ["q_forward", "q_lateral"]
+    _, net = export_mod.load_run(out)
+    env = train_mod.make_env("lab", train_mod.Settings(image_size=32, frame_stack=2, aux_rays=5))
+    obs, info = env.reset(seed=EVAL_SEED_BASE)
+    assert info["rays"].shape == (5,) and 0.0 <= info["rays"].min() and info["rays"].max() <= 1.0
+    with torch.no_grad():
+        q, aux = net.forward_with_aux(torch.from_numpy(obs["image"][None]), torch.from_numpy(obs["goal"][None]))
+    assert aux.shape == (1, 5)
+    np.testing.assert_allclose(policy.q_values(obs["image"], obs["goal"])[0], q[0][0].numpy(), rtol=1e-4, atol=1e-5)
+    env.close()

@@ -54,6 +54,9 @@ class NetworkConfig:
     """discrete levels per head"""
     n_heads: int = 2
     """action heads (forward, lateral)"""
+    aux_outputs: int = 0
+    """training only: a small head on the image features that predicts this many depth rays (0: none); not
+    part of the exported graph"""
 
     def __post_init__(self) -> None:
         if not (len(self.conv_channels) == len(self.conv_kernels) == len(self.conv_strides)):
@@ -126,12 +129,20 @@ class QNetwork(nn.Module):
             f_in = units
         self.trunk = nn.Sequential(*trunk)
         self.heads = nn.ModuleList(DuelingHead(f_in, config.n_levels) for _ in range(config.n_heads))
+        if config.aux_outputs:
+            self.aux_head = nn.Sequential(nn.Linear(self.image_features, 128), nn.ReLU(),
+                                          nn.Linear(128, config.aux_outputs))
 
     def forward(self, image: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        return self.forward_with_aux(image, goal)[0]
+
+    def forward_with_aux(self, image: torch.Tensor, goal: torch.Tensor):
+        """(Q per head, the aux head's prediction or None): one pass through the encoder for both."""
         x = image.to(torch.float32) * (1.0 / 255.0)
-        h = torch.cat([self.encoder(x), self.goal(goal.to(torch.float32))], dim=1)
-        h = self.trunk(h)
-        return tuple(head(h) for head in self.heads)
+        features = self.encoder(x)
+        h = self.trunk(torch.cat([features, self.goal(goal.to(torch.float32))], dim=1))
+        aux = self.aux_head(features) if self.config.aux_outputs else None
+        return tuple(head(h) for head in self.heads), aux
 
 
 def count_parameters(model: nn.Module) -> int:

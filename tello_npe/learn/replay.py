@@ -40,13 +40,14 @@ class Batch:
     next_goal: np.ndarray
     terminated: np.ndarray  # float32 (B,), 1 when s' is terminal (no bootstrap)
     positions: np.ndarray  # int64 (B,), absolute positions of s (for tests and debugging)
+    aux: np.ndarray | None = None  # float32 (B, aux_dim): the training-only target of s, where stored
 
 
 class FrameReplay:
     """Ring of single uint8 frames with episode boundaries; see the module docstring."""
 
     def __init__(self, capacity: int, frame_shape: tuple[int, int, int], stack: int, goal_dim: int = 2,
-                 n_heads: int = 2, spacing: int = 1):
+                 n_heads: int = 2, spacing: int = 1, aux_dim: int = 0):
         if spacing < 1:
             raise ValueError(f"FrameReplay: spacing {spacing} must be >= 1")
         self.span = (int(stack) - 1) * int(spacing) + 1  # frames from the oldest stacked one to the newest
@@ -64,6 +65,7 @@ class FrameReplay:
         self.terminated = np.zeros(capacity, dtype=np.bool_)
         self.has_next = np.zeros(capacity, dtype=np.bool_)
         self.episode_start = np.zeros(capacity, dtype=np.int64)  # absolute position of the episode's first frame
+        self.aux = np.zeros((capacity, aux_dim), dtype=np.float32) if aux_dim else None  # of the state in the slot
         self.next_pos = 0  # absolute position the next frame goes to
         self._episode_first = -1  # absolute position of the current episode's first frame
         self._open = False  # a frame is waiting for the step that leaves it
@@ -88,14 +90,19 @@ class FrameReplay:
         self._write_frame(frame, goal)
 
     def add_step(self, action, teacher, reward: float, next_frame: np.ndarray, next_goal: np.ndarray,
-                 terminated: bool) -> None:
+                 terminated: bool, aux=None) -> None:
         """The step that left the last frame: actions taken, reward, and the newest frame of s'.
 
-        `terminated` is true only for a real end (goal, collision); a time limit is not terminal.
+        `terminated` is true only for a real end (goal, collision); a time limit is not terminal. `aux` is
+        the auxiliary target of s (the state that step left), like `teacher`.
         """
         if not self._open:
             raise RuntimeError("FrameReplay: add_step before start_episode")
         slot = (self.next_pos - 1) % self.capacity
+        if self.aux is not None:
+            if aux is None:
+                raise ValueError("FrameReplay: this memory stores an aux target per step; add_step got none")
+            self.aux[slot] = aux
         self.actions[slot] = action
         self.teacher[slot] = teacher
         self.rewards[slot] = reward
@@ -138,7 +145,8 @@ class FrameReplay:
         lo = max(self.next_pos - self.capacity, 0)
         return int(self.valid(np.arange(lo, self.next_pos)).sum())
 
-    def sample(self, batch_size: int, rng: np.random.Generator) -> Batch:
+    def sample(self, batch_size: int, rng: np.random.Generator, need_next: bool = True) -> Batch:
+        """A minibatch of valid transitions; need_next=False leaves next_image empty (imitation alone reads no s')."""
         lo = max(self.next_pos - self.capacity, 0)
         hi = self.next_pos - 1  # the newest frame has no transition yet
         if hi <= lo:
@@ -160,10 +168,11 @@ class FrameReplay:
             action=self.actions[slots].copy(),
             teacher=self.teacher[slots].copy(),
             reward=self.rewards[slots].copy(),
-            next_image=self.stacks(nxt),
+            next_image=self.stacks(nxt) if need_next else np.empty((0,), np.uint8),
             next_goal=self.goals[nxt % self.capacity].copy(),
             terminated=self.terminated[slots].astype(np.float32),
             positions=pos,
+            aux=None if self.aux is None else self.aux[slots].copy(),
         )
 
 

@@ -165,6 +165,14 @@ class Settings:
     teacher_act_steps: int = 20_000
     """environment steps over which the teacher's probability falls linearly"""
 
+    aux_rays: int = 0
+    """training-only depth target: a head on the image features predicts the distance to the nearest obstacle or
+    wall along this many directions from -90 to +90 degrees of the heading (0: none; it is not exported)"""
+    aux_range: float = 4.0
+    """m: those distances are clipped here and divided by it"""
+    aux_weight: float = 10.0
+    """weight of the aux head's mean squared error in the loss"""
+
     augment: bool = True
     """brightness x U(0.7, 1.3) per frame and Gaussian noise on sampled batches"""
     brightness_low: float = 0.7
@@ -192,7 +200,7 @@ class Settings:
         return NetworkConfig(image_size=self.image_size, frame_stack=self.frame_stack,
                              conv_channels=ints(self.conv_channels), conv_kernels=ints(self.conv_kernels),
                              conv_strides=ints(self.conv_strides), goal_hidden=self.goal_hidden,
-                             hidden=ints(self.hidden))
+                             hidden=ints(self.hidden), aux_outputs=self.aux_rays)
 
     def alpha_schedule(self) -> AlphaSchedule:
         if self.method == "d3qn":
@@ -293,7 +301,7 @@ def make_env(arena: str, s: Settings, max_steps: int | None = None):
                        teacher_memory=s.teacher_memory and bool(s.teacher_view_deg),  # view 0: the authors' teacher
                        frame_spacing=s.frame_spacing, teacher_escape=s.teacher_escape,
                        teacher_repulsion_gain=s.teacher_repulsion_gain, teacher_extra_margin=s.teacher_extra_margin,
-                       teacher_swirl=s.teacher_swirl)
+                       teacher_swirl=s.teacher_swirl, aux_rays=s.aux_rays, aux_range=s.aux_range)
 
 
 def env_description(env, s: Settings) -> dict:
@@ -388,7 +396,7 @@ class Learner:
             with torch.no_grad():
                 q_online_next = self.online(x2, g2)
                 q_target_next = self.target(x2, g2)
-        q_all = self.online(x, g)
+        q_all, aux_pred = self.online.forward_with_aux(x, g)
         td = torch.zeros(())
         imitation = torch.zeros(())
         for h, q in enumerate(q_all):
@@ -404,6 +412,10 @@ class Learner:
                 imitation = imitation + F.cross_entropy(q / s.imitation_temperature, teacher[:, h],
                                                         weight=self.level_weights(h))
         loss = alpha * td + (1.0 - alpha) * imitation if alpha < 1.0 else td
+        aux_loss = None
+        if aux_pred is not None:  # the depth rays: teaches the encoder distance, whatever alpha is
+            aux_loss = F.mse_loss(aux_pred, torch.from_numpy(batch.aux))
+            loss = loss + s.aux_weight * aux_loss
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if s.max_grad_norm > 0:
@@ -412,8 +424,11 @@ class Learner:
         self.grad_steps += 1
         if self.grad_steps % s.target_update_interval == 0:
             self.target.load_state_dict(self.online.state_dict())
-        return {"loss": loss.item(), "td": td.item() if need_td else math.nan, "imitation": imitation.item(),
-                "alpha": alpha}
+        out = {"loss": loss.item(), "td": td.item() if need_td else math.nan, "imitation": imitation.item(),
+               "alpha": alpha}
+        if aux_loss is not None:
+            out["aux"] = aux_loss.item()
+        return out
 
 
 # -- curves -------------------------------------------------------------------------------------
@@ -498,7 +513,7 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
     learner = Learner(s)
     cfg = learner.online.config
     replay = FrameReplay(s.buffer_size, (3, cfg.image_size, cfg.image_size), cfg.frame_stack,
-                         spacing=s.frame_spacing)
+                         spacing=s.frame_spacing, aux_dim=s.aux_rays)
 
     state = {"episodes": 0, "env_steps": 0, "wall_seconds": 0.0, "best_validation": -1.0}
     curves_path = out / "curves.csv"
@@ -567,6 +582,7 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
             obs, info = env.reset(seed=train_layout_seed(s.seed, ep))
             replay.start_episode(newest_frame(obs["image"]), obs["goal"])
             teacher = np.asarray(info["teacher_action"], dtype=np.int64)
+            aux = info.get("rays")
             ep_return, ep_steps, losses = 0.0, 0, []
             while True:
                 t = state["env_steps"]
@@ -580,16 +596,18 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
                 else:
                     action = learner.greedy(obs["image"], obs["goal"])
                 obs, reward, terminated, truncated, info = env.step(action)
-                replay.add_step(action, teacher, reward, newest_frame(obs["image"]), obs["goal"], terminated)
+                replay.add_step(action, teacher, reward, newest_frame(obs["image"]), obs["goal"], terminated, aux)
                 learner.count_teacher(teacher)
                 teacher = np.asarray(info["teacher_action"], dtype=np.int64)
+                aux = info.get("rays")
                 ep_return += float(reward)
                 ep_steps += 1
                 state["env_steps"] += 1
                 steps_since_start += 1
                 if steps_since_start >= s.learning_starts and state["env_steps"] % s.train_frequency == 0:
                     for _ in range(s.gradient_steps):
-                        last = learner.update(replay.sample(s.batch_size, rng), rng)
+                        need_next = learner.alpha(learner.grad_steps) > 0.0  # imitation alone reads no s'
+                        last = learner.update(replay.sample(s.batch_size, rng, need_next), rng)
                         losses.append((last["loss"], last["td"], last["imitation"]))
                 now = time.monotonic()
                 if now - t_log >= s.log_every:
@@ -599,7 +617,8 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
                         sr = np.mean(recent) if recent else float("nan")
                         print(f"ep {ep}/{s.episodes} | success({len(recent)}) {sr:.2f} | alpha {last['alpha']:.2f} "
                               f"| loss {last['loss']:.4f} | eps {eps:.2f} | {rate:.0f} steps/s | "
-                              f"{state['env_steps']} steps | {(now - t_start) / 60:.1f} min", flush=True)
+                              f"{state['env_steps']} steps | {(now - t_start) / 60:.1f} min"
+                              + (f" | aux {last['aux']:.4f}" if "aux" in last else ""), flush=True)
                 if terminated or truncated:
                     break
             outcome = info.get("outcome") or ("timeout" if truncated else "unknown")
