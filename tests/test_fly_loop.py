@@ -115,8 +115,14 @@ def _flight(tmp_path, motive_kw: dict, settings: FlightSettings = FlightSettings
     return flight, drone, stop
 
 
-def test_the_loop_flies_the_stand_in_to_the_goal(tmp_path):
-    flight, drone, stop = _flight(tmp_path, {})
+@pytest.mark.parametrize("body_yaw, offset", [(0.0, 0.0), (-math.pi / 2, math.pi / 2)], ids=["aligned", "askew"])
+def test_the_loop_flies_the_stand_in_to_the_goal(tmp_path, body_yaw, offset):
+    """askew: the drone's rigid body was created with its x axis 90 degrees right of the nose (mocap yaw -90
+    deg); `yaw_offset_deg = 90` puts the heading back, and the flight reaches the goal as the aligned one does."""
+    from tello_npe.geometry import quaternion_from_yaw
+
+    flight, drone, stop = _flight(tmp_path, {"orientation": quaternion_from_yaw(body_yaw)},
+                                  FlightSettings(yaw_offset=offset))
     try:
         code = flight.run()
     finally:
@@ -125,20 +131,6 @@ def test_the_loop_flies_the_stand_in_to_the_goal(tmp_path):
     assert math.hypot(drone.position[0] + 1.5, drone.position[1] + 2.5) < 0.5
     kinds = [s[0] for s in drone.sent]
     assert kinds[0] == "takeoff" and kinds[-1] == "land" and kinds.count("rc") > 20
-
-
-def test_a_rigid_body_created_askew_flies_with_its_yaw_offset(tmp_path):
-    """The body's x axis points 90 degrees right of the nose (mocap yaw -90 deg): yaw_offset_deg = 90 puts it back."""
-    from tello_npe.geometry import quaternion_from_yaw
-
-    askew = quaternion_from_yaw(-math.pi / 2)
-    flight, drone, stop = _flight(tmp_path, {"orientation": askew}, FlightSettings(yaw_offset=math.pi / 2))
-    try:
-        code = flight.run()
-    finally:
-        stop.set()
-    assert code == 0 and str(flight.supervisor.outcome) == "success"
-    assert math.hypot(drone.position[0] + 1.5, drone.position[1] + 2.5) < 0.5
 
 
 def test_an_exception_in_the_loop_lands(tmp_path):
