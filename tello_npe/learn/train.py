@@ -231,6 +231,9 @@ PRESETS: dict[str, dict] = {
     # `guided` and `imitation` with the wide-berth teacher (_WIDE_BERTH).
     "guided-wide": dict(_GUIDED, **_WIDE_BERTH),
     "imitation-wide": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0, **_WIDE_BERTH),
+    # `imitation` and `guided` with the training-only depth head (9 rays, -90..+90 degrees; docs/training.md).
+    "imitation-depth": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0, aux_rays=9),
+    "guided-depth": dict(_GUIDED, aux_rays=9),
     # The defaults: what trained models/npe_v1.onnx, the first policy (3 frames one step apart).
     "cpu": {},
     # 4 frames 3 steps apart, imitation temperature 0.2, the teacher limited to what those frames could show
