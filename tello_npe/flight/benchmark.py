@@ -62,7 +62,7 @@ def _pct(values, q):
     return None if not values else round(percentile(values, q), 3)
 
 
-def latency(model: str, flights: int, arena: str, goal: str, out_dir: Path) -> dict:
+def latency(model: str, flights: int, arena: str, goal: str, out_dir: Path, config: str | None = None) -> dict:
     from tello_npe.flight import log as flog
     from tello_npe.flight.log import read_flight_log
 
@@ -144,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--flights", type=int, default=3)
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--first-seed", type=int, default=0)
-    parser.add_argument("--config", default=None, help="success: a flight.toml passed to every `fly --config`")
+    parser.add_argument("--config", default=None, help="a flight.toml passed to every flight (`fly --config`)")
     parser.add_argument("--out", default=None, help="directory for the flight logs (default: a temporary one)")
     parser.add_argument("--json", default=None, help="also write the result here")
     args = parser.parse_args(argv)
@@ -158,7 +158,7 @@ def main(argv: list[str] | None = None) -> int:
     if not model:
         parser.error("--model or --reference")
     if args.what == "latency":
-        result = latency(model, args.flights, args.arena, args.goal, out_dir)
+        result = latency(model, args.flights, args.arena, args.goal, out_dir, args.config)
     else:
         result = success(model, args.seeds, args.arena, args.goal, out_dir, args.first_seed, args.config)
     result.update({"model": model, "arena": args.arena, "goal": args.goal, "logs": str(out_dir)})
