@@ -77,8 +77,8 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
         if forward_quantile is not None:  # try a cautious reading before it goes into the card (export)
             from tello_npe.policy.runtime import DecisionRule
 
-            temperature = float(policy.card.get("training", {}).get("settings", {}).get("imitation_temperature", 1.0))
-            policy = policy.with_decision(DecisionRule("cautious", temperature, forward_quantile))
+            settings = policy.card.get("training", {}).get("settings", {})
+            policy = policy.with_decision(DecisionRule.cautious_for(settings, forward_quantile))
         env = TelloNPEEnv(arena=arena, image_size=policy.image_size, frame_stack=policy.frame_stack,
                           max_steps=max_steps, step_seconds=policy.step_seconds, frame_spacing=policy.frame_spacing,
                           max_speed=policy.max_speed)

@@ -146,8 +146,7 @@ def export(run_dir: str | Path, out: str | Path, weights: str = "policy.pt",
     weights_episode = best_validation_episode(Path(run_dir)) if weights == "best.pt" else episodes
     card = make_card(record, net, out, sha256_file(out), weights, weights_episode)
     if forward_quantile is not None:
-        temperature = float(record["settings"].get("imitation_temperature", 1.0))
-        card["decision"] = DecisionRule("cautious", temperature, float(forward_quantile)).to_card()
+        card["decision"] = DecisionRule.cautious_for(record["settings"], forward_quantile).to_card()
     if old.get("sha256") == card["sha256"] and old.get("decision") == card.get("decision"):
         card["evaluation"] = old.get("evaluation", {})  # same graph: its evaluations still hold
     # the learning curves travel with the model (models/NAME.curves.png / .csv)

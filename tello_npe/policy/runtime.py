@@ -123,6 +123,11 @@ class DecisionRule:
     def to_card(self) -> dict:
         return {"forward": self.forward, "temperature": self.temperature, "quantile": self.quantile}
 
+    @classmethod
+    def cautious_for(cls, training_settings: dict, quantile: float) -> "DecisionRule":
+        """The cautious rule at the imitation temperature the policy was trained with (a run's or card's settings)."""
+        return cls("cautious", float(training_settings.get("imitation_temperature", 1.0)), float(quantile))
+
 
 @dataclass(frozen=True)
 class Action:
