@@ -83,8 +83,6 @@ class TelloNPEEnv(gym.Env):
         # along that many directions from -90 to +90 degrees of the heading: a training-only depth target.
         self.aux_angles = np.radians(np.linspace(-90.0, 90.0, aux_rays)) if aux_rays else None
         self.aux_range = float(aux_range)
-        tall = self.altitude - self.arena.collision_clearance  # lower pieces are flown over
-        self._tall = lambda: [o for o in self.twin.layout.obstacles if o.height > tall]
         self.render_mode = render_mode
         self.twin = Twin(self.arena, seed=0 if seed is None else seed, motion=motion, physics_hz=physics_hz,
                          randomize_appearance=randomize_appearance)
@@ -130,9 +128,10 @@ class TelloNPEEnv(gym.Env):
 
     def rays(self) -> np.ndarray:
         """The aux depth target now: distances along `aux_angles` / aux_range, float32 in [0, 1]."""
+        lowest = self.altitude - self.arena.collision_clearance  # lower pieces are flown over
+        tall = [o for o in self.twin.layout.obstacles if o.height > lowest]
         b = self.arena.bounds_min, self.arena.bounds_max
-        d = ray_distances(self.twin.position[:2], self.twin.yaw, self.aux_angles, self._tall(), b[0], b[1],
-                          self.aux_range)
+        d = ray_distances(self.twin.position[:2], self.twin.yaw, self.aux_angles, tall, b[0], b[1], self.aux_range)
         return (d / self.aux_range).astype(np.float32)
 
     def _info(self, outcome: str | None) -> dict[str, Any]:
