@@ -147,3 +147,33 @@ def test_the_aux_depth_head_trains_and_stays_out_of_the_export(tmp_path):
     assert aux.shape == (1, 5)
     np.testing.assert_allclose(policy.q_values(obs["image"], obs["goal"])[0], q[0][0].numpy(), rtol=1e-4, atol=1e-5)
     env.close()
+
+
+def test_an_ensemble_exports_as_one_graph_of_the_mean_q(trained, tmp_path):
+    """Several weights (here the run's final and best) export as one graph whose Q-values are the members' mean;
+    the card lists each member's training."""
+    onnx_path, card_path = export_mod.export([str(trained), f"{trained}:best.pt"], tmp_path / "ens.onnx")
+    card = json.loads(card_path.read_text())
+    assert card["ensemble"]["members"] == 2
+    assert [m["weights"] for m in card["training"]["members"]] == ["policy.pt", "best.pt"]
+    assert all(m["seed"] == 3 and m["command"].startswith("tello-npe") for m in card["training"]["members"])
+    nets = [export_mod.load_run(trained, w)[1] for w in ("policy.pt", "best.pt")]
+    policy = Policy(onnx_path)
+    image = torch.randint(0, 256, (2, 6, 32, 32), dtype=torch.uint8)
+    goal = torch.randn(2, 2)
+    with torch.no_grad():
+        outs = [net(image, goal) for net in nets]
+    for h, got in enumerate(policy.q_values(image.numpy(), goal.numpy())):
+        np.testing.assert_allclose(got, ((outs[0][h] + outs[1][h]) / 2).numpy(), rtol=1e-4, atol=1e-5)
+
+
+def test_an_ensemble_of_runs_that_fly_differently_is_refused(trained, tmp_path):
+    import shutil
+
+    other = tmp_path / "other"
+    shutil.copytree(trained, other)
+    record = json.loads((other / "run.json").read_text())
+    record["env"]["step_seconds"] = 0.5
+    (other / "run.json").write_text(json.dumps(record))
+    with pytest.raises(ValueError, match=r"other/run.json: env.step_seconds is 0.5"):
+        export_mod.export([trained, other], tmp_path / "bad.onnx")

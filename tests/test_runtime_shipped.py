@@ -36,13 +36,14 @@ def test_shipped_policy_succeeds_in_simple(shipped):
     assert summary["success_rate"] >= 0.8, results
 
 
-BOOKKEEPING = {"arena", "episodes", "seed", "max_minutes", "eval_every", "eval_episodes", "log_every"}
-"""Settings that say how long and where a run trained and how it reported, not how it learned."""
+BOOKKEEPING = {"arena", "episodes", "seed", "max_minutes", "eval_every", "eval_episodes", "log_every",
+               "weight_averages", "snapshot_minutes"}
+"""Settings that say how long and where a run trained and what it reported or saved, not how it learned."""
 
 BEFORE_THEY_EXISTED = {"frame_spacing": 1, "imitation_temperature": 1.0, "imitation_balance": 0.0, "teacher_view_deg": 0.0,
                        "teacher_memory": False, "teacher_escape": "goal",
                        "teacher_repulsion_gain": 1.0, "teacher_extra_margin": 0.0, "teacher_swirl": 1.0,
-                       "aux_rays": 0, "aux_range": 4.0, "aux_weight": 10.0}
+                       "aux_rays": 0, "aux_range": 4.0, "aux_weight": 10.0, "grayscale": False}
 """What the code did before these settings were added (a card written then does not list them)."""
 
 

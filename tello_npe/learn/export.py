@@ -5,6 +5,11 @@ inside) and `goal` (float32, (batch, 2)) and outputs `q_forward` and
 `q_lateral` (float32, (batch, 5)). The card beside it (models/NAME.json)
 says everything the flight needs to feed it and to trust it; see
 `tello_npe.policy.runtime` for the checks made when it is loaded.
+
+Several runs (or several weights of one run, `RUN:WEIGHTS`) export as one
+ensemble graph with the same inputs and outputs: each head's Q-values are
+the mean of the members'. The members must see the same observation and
+fly the same action levels; the card lists each member's training.
 """
 
 from __future__ import annotations
@@ -46,7 +51,53 @@ def load_run(run_dir: str | Path, weights: str = "policy.pt") -> tuple[dict, QNe
     return record, net
 
 
-def onnx_bytes(net: QNetwork) -> bytes:
+class EnsembleQ(torch.nn.Module):
+    """Members' Q-values averaged per head: one graph, the inputs and outputs of a single network."""
+
+    def __init__(self, members: list[QNetwork]):
+        super().__init__()
+        self.members = torch.nn.ModuleList(members)
+        self.config = members[0].config
+
+    def forward(self, image: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, ...]:
+        outs = [m(image, goal) for m in self.members]
+        return tuple(torch.stack([o[h] for o in outs]).mean(dim=0) for h in range(len(outs[0])))
+
+
+MEMBERS_MUST_AGREE = ("action_levels", "max_speed", "step_seconds", "frame_spacing", "goal_features")
+"""What the runs of an ensemble must share besides the network's inputs and outputs: what it sees and flies."""
+
+
+def parse_member(spec: str, default_weights: str) -> tuple[str, str]:
+    """'runs/NAME' or 'runs/NAME:WEIGHTS' -> (run directory, weights file)."""
+    run_dir, sep, weights = str(spec).rpartition(":")
+    if not sep or "/" in weights or not weights.endswith(".pt"):
+        return str(spec), default_weights
+    return run_dir, weights
+
+
+def load_members(specs: list[str], default_weights: str) -> list[tuple[str, str, dict, QNetwork]]:
+    """Each member's (run dir, weights, record, network); refuses members that see or fly differently."""
+    members = []
+    for spec in specs:
+        run_dir, weights = parse_member(spec, default_weights)
+        record, net = load_run(run_dir, weights)
+        members.append((run_dir, weights, record, net))
+    first_dir, _, first, first_net = members[0]
+    for run_dir, _, record, net in members[1:]:
+        for key in ("image_size", "frame_stack", "goal_dim", "n_levels", "n_heads"):
+            a, b = getattr(first_net.config, key), getattr(net.config, key)
+            if a != b:
+                raise ValueError(f"{run_dir}/run.json: network.{key} is {b}, {first_dir} has {a}: "
+                                 "the members of an ensemble must take the same inputs")
+        for key in MEMBERS_MUST_AGREE:
+            if first["env"].get(key) != record["env"].get(key):
+                raise ValueError(f"{run_dir}/run.json: env.{key} is {record['env'].get(key)!r}, {first_dir} has "
+                                 f"{first['env'].get(key)!r}: the members of an ensemble must see and fly alike")
+    return members
+
+
+def onnx_bytes(net: torch.nn.Module) -> bytes:
     cfg = net.config
     image = torch.zeros(1, cfg.in_channels, cfg.image_size, cfg.image_size, dtype=torch.uint8)
     goal = torch.zeros(1, cfg.goal_dim, dtype=torch.float32)
@@ -108,32 +159,54 @@ def make_card(record: dict, net: QNetwork, onnx_path: Path, sha256: str, weights
         "method": record["method"],
         "arena": record["arena"],
         "network": cfg.to_dict(),
-        "training": {
-            "command": record["command"],
-            "seed": record["seed"],
-            "episodes": record.get("progress", {}).get("episodes"),
-            "env_steps": record.get("progress", {}).get("env_steps"),
-            "grad_steps": record.get("progress", {}).get("grad_steps"),
-            "wall_seconds": record.get("progress", {}).get("wall_seconds"),
-            "weights": weights,
-            "weights_after_episode": weights_episode,
-            "settings": record["settings"],
-        },
+        "training": training_entry(record, weights, weights_episode),
         "evaluation": {},
     }
 
 
-def export(run_dir: str | Path, out: str | Path, weights: str = "policy.pt",
+def training_entry(record: dict, weights: str, weights_episode: int | None) -> dict:
+    """What the card says of one run's training: its command, seed, length and settings."""
+    progress = record.get("progress", {})
+    return {
+        "command": record["command"],
+        "seed": record["seed"],
+        "episodes": progress.get("episodes"),
+        "env_steps": progress.get("env_steps"),
+        "grad_steps": progress.get("grad_steps"),
+        "wall_seconds": progress.get("wall_seconds"),
+        "weights": weights,
+        "weights_after_episode": weights_episode,
+        "settings": record["settings"],
+    }
+
+
+def weights_episode(run_dir: Path, record: dict, weights: str) -> int | None:
+    """The episode after which those weights were saved, where the run says (best.pt: curves.csv)."""
+    if weights == "best.pt":
+        return best_validation_episode(run_dir)
+    if weights in ("policy.pt", "checkpoint.pt") or weights.startswith("average-"):
+        return record.get("progress", {}).get("episodes")
+    return None  # a snapshot: saved at the minute in its name
+
+
+def export(run_dir: str | Path | list, out: str | Path, weights: str = "policy.pt",
            forward_quantile: float | None = None) -> tuple[Path, Path]:
     """Write out (ONNX) and its card; check that the runtime loads it and agrees with torch.
 
+    `run_dir` is one run or a list of members (`RUN` or `RUN:WEIGHTS`, see `load_members`): several make an
+    ensemble (`EnsembleQ`), whose card lists every member's training under `training.members`; its other
+    fields (method, arena, settings, the curves) are the first member's.
     `forward_quantile` writes the card's `decision`: the forward level read cautiously
     (`runtime.cautious_forward`) at the run's imitation temperature; None: greedy.
     """
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    record, net = load_run(run_dir, weights)
-    blob = onnx_bytes(net)
+    specs = [run_dir] if isinstance(run_dir, (str, Path)) else list(run_dir)
+    members = load_members(specs, weights)
+    run_dir, weights, record, net = members[0]
+    run_dir = Path(run_dir)
+    graph = net if len(members) == 1 else EnsembleQ([m[3] for m in members])
+    blob = onnx_bytes(graph)
     out.write_bytes(blob)
     card_path = card_path_for(out)
     old = {}
@@ -142,9 +215,13 @@ def export(run_dir: str | Path, out: str | Path, weights: str = "policy.pt",
             old = json.loads(card_path.read_text())
         except json.JSONDecodeError:
             old = {}
-    episodes = record.get("progress", {}).get("episodes")
-    weights_episode = best_validation_episode(Path(run_dir)) if weights == "best.pt" else episodes
-    card = make_card(record, net, out, sha256_file(out), weights, weights_episode)
+    card = make_card(record, net, out, sha256_file(out), weights, weights_episode(run_dir, record, weights))
+    if len(members) > 1:
+        card["ensemble"] = {"members": len(members),
+                            "combine": "the mean of the members' Q-values, per head and level"}
+        card["training"]["members"] = [
+            dict(training_entry(rec, w, weights_episode(Path(d), rec, w)), run=str(d), network=n.config.to_dict())
+            for d, w, rec, n in members]
     if forward_quantile is not None:
         card["decision"] = DecisionRule.cautious_for(record["settings"], forward_quantile).to_card()
     if old.get("sha256") == card["sha256"] and old.get("decision") == card.get("decision"):
@@ -163,7 +240,7 @@ def export(run_dir: str | Path, out: str | Path, weights: str = "policy.pt",
     image = torch.randint(0, 256, (4, cfg.in_channels, cfg.image_size, cfg.image_size), dtype=torch.uint8, generator=g)
     goal = torch.randn(4, cfg.goal_dim, generator=g)
     with torch.no_grad():
-        expected = [q.numpy() for q in net(image, goal)]
+        expected = [q.numpy() for q in graph(image, goal)]
     got = policy.q_values(image.numpy(), goal.numpy())
     for head, e, o in zip(HEAD_NAMES, expected, got):
         err = float(abs(e - o).max())
@@ -173,10 +250,13 @@ def export(run_dir: str | Path, out: str | Path, weights: str = "policy.pt",
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("run_dir", help="training run directory (runs/NAME)")
+    parser.add_argument("run_dir", nargs="+",
+                        help="training run directory (runs/NAME); several, or RUN:WEIGHTS (runs/NAME:snapshot-40.pt), "
+                             "export one ensemble graph that averages their Q-values")
     parser.add_argument("--out", required=True, help="ONNX file to write (models/NAME.onnx); the card goes beside it")
     parser.add_argument("--weights", default="policy.pt",
-                        help="weights file in the run: policy.pt (final), best.pt, or checkpoint.pt (latest)")
+                        help="weights file in each run: policy.pt (final), best.pt, checkpoint.pt (latest), "
+                             "average-DECAY.pt (--weight-averages), snapshot-MINUTE.pt (--snapshot-minutes)")
     parser.add_argument("--forward-quantile", type=float, default=None,
                         help="read the forward level cautiously: the smallest level whose probability softmax(Q / the "
                              "imitation temperature), summed from 'back off' up, reaches this (runtime.cautious_forward); "

@@ -89,6 +89,9 @@ class Settings:
     """units of the goal-vector layer"""
     hidden: str = "256,256"
     """units of the layers after the concatenation"""
+    grayscale: bool = False
+    """the network reads each stacked RGB frame as luminance (computed inside the graph, so the flight feeds it
+    RGB as always): the first conv, most of an update's cost, reads a third of the channels"""
 
     max_steps: int = 200
     """episode time limit in steps (the paper: 200 in training)"""
@@ -184,6 +187,13 @@ class Settings:
 
     threads: int = 1
     """torch intra-op threads; 1 is as fast as 2 on the shared 2-core machine and never stalls under load"""
+    weight_averages: str = ""
+    """decays of exponential moving averages of the online weights (Polyak averaging), comma-separated, each
+    saved as average-DECAY.pt beside policy.pt (0.9998: about the last 5,000 updates); empty: none. They do not
+    change training: they are a smoother read of its last minutes"""
+    snapshot_minutes: float = 0.0
+    """save the online weights as snapshot-MINUTE.pt every this many minutes of wall clock (0: never), e.g. for
+    an ensemble of a run's last snapshots (tello-npe export with several weights)"""
     checkpoint_every: int = 25
     """episodes between checkpoints"""
     eval_every: int = 50
@@ -200,12 +210,19 @@ class Settings:
         return NetworkConfig(image_size=self.image_size, frame_stack=self.frame_stack,
                              conv_channels=ints(self.conv_channels), conv_kernels=ints(self.conv_kernels),
                              conv_strides=ints(self.conv_strides), goal_hidden=self.goal_hidden,
-                             hidden=ints(self.hidden), aux_outputs=self.aux_rays)
+                             hidden=ints(self.hidden), aux_outputs=self.aux_rays, grayscale=self.grayscale)
 
     def alpha_schedule(self) -> AlphaSchedule:
         if self.method == "d3qn":
             return AlphaSchedule.constant(1.0)
         return AlphaSchedule(self.alpha_start, self.alpha_increment, self.alpha_interval, self.alpha_cap)
+
+    def average_decays(self) -> list[float]:
+        decays = [float(v) for v in str(self.weight_averages).split(",") if v.strip()]
+        for d in decays:
+            if not 0.0 < d < 1.0:
+                raise ValueError(f"weight_averages: decay {d} must lie strictly between 0 and 1")
+        return decays
 
     def arenas(self) -> list[str]:
         return [a.strip() for a in self.arena.split(",") if a.strip()]
@@ -356,6 +373,13 @@ class Learner:
         self.grad_steps = 0
         self.teacher_counts = np.zeros((self.online.config.n_heads, self.online.config.n_levels))
         """teacher levels seen so far, per head (for imitation_balance)"""
+        self.averages = {d: copy.deepcopy(self.online).requires_grad_(False) for d in s.average_decays()}
+        """decay -> a network holding the exponential moving average of the online weights"""
+
+    def update_averages(self) -> None:
+        online = list(self.online.parameters())
+        for decay, avg in self.averages.items():
+            torch._foreach_lerp_(list(avg.parameters()), online, 1.0 - decay)
 
     def count_teacher(self, teacher) -> None:
         self.teacher_counts[np.arange(len(teacher)), np.asarray(teacher)] += 1
@@ -424,6 +448,7 @@ class Learner:
         if s.max_grad_norm > 0:
             torch.nn.utils.clip_grad_norm_(self.online.parameters(), s.max_grad_norm)
         self.optimizer.step()
+        self.update_averages()
         self.grad_steps += 1
         if self.grad_steps % s.target_update_interval == 0:
             self.target.load_state_dict(self.online.state_dict())
@@ -494,7 +519,8 @@ def _save_checkpoint(out: Path, learner: Learner, state: dict, rng: np.random.Ge
     tmp = out / "checkpoint.pt.tmp"
     torch.save({"online": learner.online.state_dict(), "target": learner.target.state_dict(),
                 "optimizer": learner.optimizer.state_dict(), "torch_rng": torch.get_rng_state(),
-                "teacher_counts": torch.from_numpy(learner.teacher_counts)}, tmp)
+                "teacher_counts": torch.from_numpy(learner.teacher_counts),
+                "averages": {str(d): avg.state_dict() for d, avg in learner.averages.items()}}, tmp)
     os.replace(tmp, out / "checkpoint.pt")
     state = dict(state, grad_steps=learner.grad_steps, numpy_rng=rng.bit_generator.state)
     (out / "state.json.tmp").write_text(json.dumps(state))
@@ -530,6 +556,8 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
         torch.set_rng_state(ck["torch_rng"])
         if "teacher_counts" in ck:
             learner.teacher_counts = ck["teacher_counts"].numpy().copy()
+        for d, avg in learner.averages.items():  # an average the checkpoint lacks starts from the weights
+            avg.load_state_dict(ck.get("averages", {}).get(str(d), ck["online"]))
         saved = json.loads((out / "state.json").read_text())
         rng.bit_generator.state = saved.pop("numpy_rng")
         learner.grad_steps = saved.pop("grad_steps")
@@ -569,6 +597,8 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
     steps_since_start = 0
     t_start = time.monotonic() - state["wall_seconds"]
     t_log, steps_at_log = time.monotonic(), state["env_steps"]
+    next_snapshot = s.snapshot_minutes * (1 + int(state["wall_seconds"] / 60 / s.snapshot_minutes)) \
+        if s.snapshot_minutes > 0 else math.inf
     rate = 0.0
     last = {"loss": math.nan, "td": math.nan, "imitation": math.nan, "alpha": learner.alpha(learner.grad_steps)}
     curve_file = open(curves_path, "a", newline="")
@@ -613,6 +643,9 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
                         last = learner.update(replay.sample(s.batch_size, rng, need_next), rng)
                         losses.append((last["loss"], last["td"], last["imitation"]))
                 now = time.monotonic()
+                if now - t_start >= 60 * next_snapshot:
+                    torch.save(learner.online.state_dict(), out / f"snapshot-{next_snapshot:g}.pt")
+                    next_snapshot += s.snapshot_minutes
                 if now - t_log >= s.log_every:
                     rate = (state["env_steps"] - steps_at_log) / (now - t_log)
                     t_log, steps_at_log = now, state["env_steps"]
@@ -656,6 +689,8 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
     state["wall_seconds"] = time.monotonic() - t_start
     _save_checkpoint(out, learner, state, rng)
     torch.save(learner.online.state_dict(), out / "policy.pt")
+    for d, avg in learner.averages.items():
+        torch.save(avg.state_dict(), out / f"average-{d:g}.pt")
     write_record("finished" if stop_reason == "done" else f"stopped ({stop_reason})")
     plot_curves(curves_path, out / "curves.png", s.success_window)
     if not quiet:
