@@ -14,7 +14,8 @@ Observation, actions, reward and episode ends follow the method
   an obstacle below the arena's collision clearance) or leaving the bounds;
   truncation at max_steps.
 - info: outcome, clearance, distance, teacher_action (the APF teacher's
-  action for the new state), path_length, energy, steps.
+  action for the new state) and teacher_velocity (its continuous velocity,
+  forward and left, as fractions of max_speed), path_length, energy, steps.
 
 Energy (our definition; the paper's formula is not public): the integral of
 the squared commanded speed over time, sum(|v_cmd|^2 * dt) in m^2/s, i.e.
@@ -34,7 +35,8 @@ import numpy as np
 from gymnasium import spaces
 
 from tello_npe.actions import N_LEVELS, action_to_velocity, hold_altitude_and_heading
-from tello_npe.apf import APFParams, apf_action, in_view, remembered
+from tello_npe.apf import APFParams, apf_velocity, in_view, remembered
+from tello_npe.fuzzy import discretise_forward, discretise_lateral
 from tello_npe.arena import DEFAULT_ALTITUDE, Arena, load_arena
 from tello_npe.geometry import goal_vector, ray_distances
 from tello_npe.observation import DEFAULT_DISTANCE_SCALE, FrameStack, goal_features
@@ -106,16 +108,21 @@ class TelloNPEEnv(gym.Env):
         d, b = self._goal()
         return {"image": self.frames.stacked(), "goal": goal_features(d, b, self.distance_scale)}
 
-    def teacher_action(self) -> np.ndarray:
-        """The APF teacher's action for the current state (reads the true layout)."""
+    def teacher_velocity(self) -> np.ndarray:
+        """The APF teacher's continuous body-frame velocity (forward, left) for the current state, m/s."""
         g = self.twin.layout.goal.position
         obstacles, params = self.twin.layout.obstacles, self.apf_params
         if self.teacher_memory:
             known = remembered(self._seen, self.frame_stack, self.frame_spacing)
             obstacles = [o for i, o in enumerate(obstacles) if i in known]
             params = dataclasses.replace(params, view_half_angle=None)
-        return np.array(apf_action(self.twin.position[:2], self.twin.yaw, g[:2], obstacles,
-                                   self.max_speed, params), dtype=np.int64)
+        return np.array(apf_velocity(self.twin.position[:2], self.twin.yaw, g[:2], obstacles, params))
+
+    def teacher_action(self, velocity: np.ndarray | None = None) -> np.ndarray:
+        """The APF teacher's action for the current state (reads the true layout): its velocity's levels."""
+        vx, vy = self.teacher_velocity() if velocity is None else velocity
+        return np.array([discretise_forward(vx, self.max_speed), discretise_lateral(vy, self.max_speed)],
+                        dtype=np.int64)
 
     def _look(self) -> None:
         """Record which obstacles the teacher's view holds now (for teacher_memory)."""
@@ -135,8 +142,10 @@ class TelloNPEEnv(gym.Env):
         return (d / self.aux_range).astype(np.float32)
 
     def _info(self, outcome: str | None) -> dict[str, Any]:
+        velocity = self.teacher_velocity()
         info = {"outcome": outcome, "clearance": self._clearance, "distance": self._distance,
-                "teacher_action": self.teacher_action(), "path_length": self._path_length,
+                "teacher_action": self.teacher_action(velocity),
+                "teacher_velocity": (velocity / self.max_speed).astype(np.float32), "path_length": self._path_length,
                 "energy": self._energy, "steps": self._steps, "min_clearance": self._min_clearance}
         if self.aux_angles is not None:
             info["rays"] = self.rays()

@@ -16,6 +16,8 @@ intended.
 
 from __future__ import annotations
 
+import numpy as np
+
 from tello_npe.actions import LEVELS
 
 HALF_WIDTH = 0.5  # level spacing, as fraction of max speed
@@ -40,6 +42,20 @@ def _discretise(v: float, prefer_larger: bool) -> int:
             if (abs(level) > current) if prefer_larger else (abs(level) < current):
                 best_index = i
     return best_index
+
+
+def memberships(v, max_speed: float = 1.0) -> np.ndarray:
+    """Membership of velocities v (m/s, any shape) in each level: shape (..., len(LEVELS)), float32.
+
+    The same saturated triangles as the discretisation, so each row sums to 1 and its largest entry is the
+    level `discretise_*` picks (up to the tie rules at midpoints, where two levels get 0.5 each). NaN (no
+    opinion) is all "hold still". The soft targets of `--imitation-targets fuzzy`.
+    """
+    frac = np.asarray(v, dtype=np.float64) / max_speed
+    nan = np.isnan(frac)
+    frac = np.clip(np.where(nan, 0.0, frac), LEVELS[0], LEVELS[-1])[..., None]
+    m = np.maximum(0.0, 1.0 - np.abs(frac - np.asarray(LEVELS)) / HALF_WIDTH)
+    return (m / m.sum(axis=-1, keepdims=True)).astype(np.float32)
 
 
 def discretise_forward(v: float, max_speed: float = 1.0) -> int:

@@ -9,6 +9,7 @@ import sim.envs  # noqa: F401 - registers the ids
 from sim.envs import TelloNPEEnv
 from tello_npe.actions import HOVER_INDEX
 from tello_npe.arena import parse_arena
+from tello_npe.fuzzy import discretise_forward, discretise_lateral
 
 OPEN = parse_arena({
     "name": "open", "bounds": {"min": [-10, -5, 0], "max": [10, 5, 4]},
@@ -42,6 +43,9 @@ def test_teacher_reaches_the_goal_in_an_empty_arena():
     for seed in range(3):
         obs, info = env.reset(seed=seed)
         for _ in range(200):
+            # the levels are the fuzzy discretisation of the velocity reported beside them
+            vx, vy = info["teacher_velocity"]  # fractions of max speed
+            assert [discretise_forward(vx), discretise_lateral(vy)] == list(info["teacher_action"])
             obs, reward, terminated, truncated, info = env.step(info["teacher_action"])
             if terminated or truncated:
                 break

@@ -162,6 +162,33 @@ def test_imitation_loss_by_hand(temperature):
     assert math.isnan(out["td"])  # alpha 0: the passes over s' are skipped, TD reported as not computed
 
 
+def test_fuzzy_imitation_targets_by_hand():
+    """--imitation-targets fuzzy: CE(Q / temperature) against the memberships of the teacher's velocity."""
+    from tello_npe.fuzzy import memberships
+
+    torch.manual_seed(0)
+    s = Settings(image_size=32, frame_stack=2, batch_size=4, augment=False, learning_rate=0.0, alpha_start=0.0,
+                 alpha_increment=0.0, alpha_cap=0.0, imitation_temperature=0.2, imitation_targets="fuzzy")
+    learner = Learner(s)
+    replay, rng = _batch()
+    b = replay.sample(4, rng)
+    with pytest.raises(ValueError, match="lacks the teacher's velocity"):
+        learner.update(b, rng)  # the memory was filled without velocities
+    b.teacher_velocity = np.array([[0.9, -0.25], [0.6, 0.0], [1.0, 0.1], [-0.4, 0.8]], dtype=np.float32)
+    with torch.no_grad():
+        q = learner.online(torch.from_numpy(b.obs_image), torch.from_numpy(b.obs_goal))
+    expected = 0.0
+    for h in range(2):
+        logits = q[h].numpy().astype(np.float64) / 0.2
+        logp = logits - logits.max(axis=1, keepdims=True)
+        logp -= np.log(np.exp(logp).sum(axis=1, keepdims=True))
+        expected += -np.mean((memberships(b.teacher_velocity[:, h]) * logp).sum(axis=1))
+    out = learner.update(b, rng)
+    assert out["imitation"] == pytest.approx(expected, rel=1e-4)
+    with pytest.raises(ValueError, match="imitation_targets: 'soft' is none of"):
+        Learner(Settings(image_size=32, frame_stack=2, imitation_targets="soft"))
+
+
 def test_every_setting_has_a_docstring():
     docs = _field_docs(Settings)
     missing = [f for f in Settings.__dataclass_fields__ if not docs.get(f)]

@@ -200,15 +200,16 @@ def test_frame_stack_spacing_by_hand():
         FrameStack(depth=3, size=S, spacing=0)
 
 
-def test_aux_targets_travel_with_their_state():
+def test_aux_targets_and_teacher_velocities_travel_with_their_state():
     r = FrameReplay(50, (3, 4, 4), stack=2, aux_dim=3)
     r.start_episode(np.zeros((3, 4, 4), np.uint8), np.zeros(2, np.float32))
     for k in range(10):
         r.add_step([4, 2], [4, 2], 0.0, np.full((3, 4, 4), k + 1, np.uint8), np.zeros(2, np.float32), False,
-                   aux=np.full(3, k, np.float32))
+                   aux=np.full(3, k, np.float32), teacher_velocity=np.array([k / 10, -k / 10], np.float32))
     b = r.sample(8, np.random.default_rng(0), need_next=False)
-    # the aux of the state at position p is what add_step got when leaving it: p
+    # the aux (and the teacher's velocity) of the state at position p is what add_step got when leaving it: p
     np.testing.assert_array_equal(b.aux[:, 0], b.positions.astype(np.float32))
+    np.testing.assert_allclose(b.teacher_velocity, np.stack([b.positions / 10, -b.positions / 10], 1), rtol=1e-6)
     assert b.next_image.size == 0 and b.obs_image.shape == (8, 6, 4, 4)
     with pytest.raises(ValueError, match="aux target"):
         r.add_step([4, 2], [4, 2], 0.0, np.zeros((3, 4, 4), np.uint8), np.zeros(2, np.float32), False)

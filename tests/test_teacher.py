@@ -8,7 +8,7 @@ from hypothesis import given, strategies as st
 from tello_npe.actions import LEVELS, RcScale, action_to_velocity, rc_to_velocity, velocity_to_rc
 from tello_npe.apf import APFParams, apf_action, apf_force, apf_velocity, escape_sign
 from tello_npe.arena import Box, Cylinder
-from tello_npe.fuzzy import discretise_forward, discretise_lateral, membership
+from tello_npe.fuzzy import discretise_forward, discretise_lateral, membership, memberships
 
 speeds = st.floats(-5, 5, allow_nan=False)
 
@@ -41,6 +41,22 @@ def test_symmetry_away_from_ties(v):
 def test_memberships_partition_unity():
     for v in (-0.8, -0.3, 0.1, 0.6):
         assert sum(membership(v, a) for a in LEVELS) == pytest.approx(1.0)
+
+
+@given(st.floats(-3, 3, allow_nan=False), st.floats(0.2, 2.0))
+def test_soft_memberships_sum_to_one_and_peak_at_the_discrete_level(v, max_speed):
+    m = memberships(v, max_speed)
+    assert m.shape == (len(LEVELS),) and m.min() >= 0.0 and m.sum() == pytest.approx(1.0, abs=1e-6)
+    assert m[discretise_forward(v, max_speed)] == pytest.approx(m.max(), abs=1e-6)  # ties: either of the two
+    assert m[discretise_lateral(v, max_speed)] == pytest.approx(m.max(), abs=1e-6)
+
+
+def test_soft_memberships_by_hand_and_vectorised():
+    m = memberships([[0.9, -0.25], [float("nan"), 7.0]])
+    assert m.shape == (2, 2, 5)
+    assert m[0, 0].tolist() == pytest.approx([0, 0, 0, 0.2, 0.8])  # slowing: already 0.2 "half speed"
+    assert m[0, 1].tolist() == pytest.approx([0, 0.5, 0.5, 0, 0])
+    assert m[1, 0].tolist() == [0, 0, 1, 0, 0] and m[1, 1].tolist() == [0, 0, 0, 0, 1]  # NaN: hold; saturated
 
 
 def test_max_speed_scales_levels():

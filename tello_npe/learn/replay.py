@@ -5,7 +5,7 @@ observation would cost 2 * stack frames if stored naively. Here the memory
 is a ring of single frames, one per environment step, with the goal vector,
 the actions and the reward of the step that *left* that frame:
 
-    slot t:  frame_t, goal_t, a_t, teacher_t, r_t, terminated_t, has_next_t, episode_start_t
+    slot t:  frame_t, goal_t, a_t, teacher_t (and its velocity), r_t, terminated_t, has_next_t, episode_start_t
 
 The stack of an observation is rebuilt from `stack` frames ending at its
 slot, `spacing` slots apart (positions p, p - spacing, p - 2 spacing, ...,
@@ -41,6 +41,7 @@ class Batch:
     terminated: np.ndarray  # float32 (B,), 1 when s' is terminal (no bootstrap)
     positions: np.ndarray  # int64 (B,), absolute positions of s (for tests and debugging)
     aux: np.ndarray | None = None  # float32 (B, aux_dim): the training-only target of s, where stored
+    teacher_velocity: np.ndarray | None = None  # float32 (B, 2): the teacher's continuous velocity of s, / max speed
 
 
 class FrameReplay:
@@ -61,6 +62,7 @@ class FrameReplay:
         self.goals = np.zeros((capacity, goal_dim), dtype=np.float32)
         self.actions = np.zeros((capacity, n_heads), dtype=np.int64)
         self.teacher = np.zeros((capacity, n_heads), dtype=np.int64)
+        self.teacher_velocity = np.full((capacity, n_heads), np.nan, dtype=np.float32)  # NaN: not given
         self.rewards = np.zeros(capacity, dtype=np.float32)
         self.terminated = np.zeros(capacity, dtype=np.bool_)
         self.has_next = np.zeros(capacity, dtype=np.bool_)
@@ -90,11 +92,12 @@ class FrameReplay:
         self._write_frame(frame, goal)
 
     def add_step(self, action, teacher, reward: float, next_frame: np.ndarray, next_goal: np.ndarray,
-                 terminated: bool, aux=None) -> None:
+                 terminated: bool, aux=None, teacher_velocity=None) -> None:
         """The step that left the last frame: actions taken, reward, and the newest frame of s'.
 
         `terminated` is true only for a real end (goal, collision); a time limit is not terminal. `aux` is
-        the auxiliary target of s (the state that step left), like `teacher`.
+        the auxiliary target of s (the state that step left), like `teacher`, and so is `teacher_velocity`
+        (the continuous velocity the teacher's levels come from, for fuzzy imitation targets).
         """
         if not self._open:
             raise RuntimeError("FrameReplay: add_step before start_episode")
@@ -105,6 +108,7 @@ class FrameReplay:
             self.aux[slot] = aux
         self.actions[slot] = action
         self.teacher[slot] = teacher
+        self.teacher_velocity[slot] = np.nan if teacher_velocity is None else teacher_velocity
         self.rewards[slot] = reward
         self.terminated[slot] = bool(terminated)
         self._write_frame(next_frame, next_goal)
@@ -173,6 +177,7 @@ class FrameReplay:
             terminated=self.terminated[slots].astype(np.float32),
             positions=pos,
             aux=None if self.aux is None else self.aux[slots].copy(),
+            teacher_velocity=self.teacher_velocity[slots].copy(),
         )
 
 

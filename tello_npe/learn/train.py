@@ -50,6 +50,7 @@ import torch
 import torch.nn.functional as F
 
 from tello_npe.apf import ESCAPE_SIDES
+from tello_npe.fuzzy import memberships
 from tello_npe.learn.episodes import VALIDATION_SEED_BASE, run_episodes, train_layout_seed
 from tello_npe.learn.network import NetworkConfig, QNetwork
 from tello_npe.learn.replay import FrameReplay, augment_torch
@@ -133,6 +134,10 @@ class Settings:
     """the imitation cross-entropy weighs each teacher level by (its frequency) ** -this, per head (0: the
     paper, unweighted). The teacher says full speed ahead in about 9 of 10 steps; braking and dodging are
     the rare levels that decide a collision"""
+    imitation_targets: str = "level"
+    """level: the imitation cross-entropy's target is the teacher's discretised level (the paper); fuzzy: the
+    fuzzy memberships of its continuous velocity in every level (tello_npe.fuzzy.memberships), a soft target
+    that already moves while the hard level still says full speed"""
     imitation_temperature: float = 1.0
     """the imitation cross-entropy takes Q / this as logits (the paper: 1). Below 1, a smaller Q margin for the
     teacher's level satisfies it, so TD (which wants the levels' Q close together) and imitation stop pulling
@@ -267,6 +272,11 @@ PRESETS: dict[str, dict] = {
 """Named starting points; flags given on the command line override them."""
 
 
+CHOICES = {"method": ["npe", "d3qn"], "td_loss": ["mse", "huber"], "teacher_escape": list(ESCAPE_SIDES),
+           "imitation_targets": ["level", "fuzzy"]}
+"""The values a text setting may take."""
+
+
 def _field_docs(cls) -> dict[str, str]:
     """The docstring under each dataclass field (CleanRL's habit), read from the source."""
     docs: dict[str, str] = {}
@@ -287,11 +297,7 @@ def add_settings_arguments(parser: argparse.ArgumentParser, cls=Settings) -> Non
                                 help=help_text)
         else:
             typ = {"int": int, "float": float, "str": str}.get(f.type if isinstance(f.type, str) else f.type.__name__)
-            kw = {"choices": ["npe", "d3qn"]} if f.name == "method" else {}
-            if f.name == "td_loss":
-                kw = {"choices": ["mse", "huber"]}
-            if f.name == "teacher_escape":
-                kw = {"choices": list(ESCAPE_SIDES)}
+            kw = {"choices": CHOICES[f.name]} if f.name in CHOICES else {}
             parser.add_argument(flag, dest=f.name, type=typ, default=None, help=help_text, **kw)
 
 
@@ -373,6 +379,8 @@ class Learner:
         self.grad_steps = 0
         self.teacher_counts = np.zeros((self.online.config.n_heads, self.online.config.n_levels))
         """teacher levels seen so far, per head (for imitation_balance)"""
+        if s.imitation_targets not in CHOICES["imitation_targets"]:
+            raise ValueError(f"imitation_targets: {s.imitation_targets!r} is none of {CHOICES['imitation_targets']}")
         self.averages = {d: copy.deepcopy(self.online).requires_grad_(False) for d in s.average_decays()}
         """decay -> a network holding the exponential moving average of the online weights"""
 
@@ -412,6 +420,11 @@ class Learner:
         g, g2 = torch.from_numpy(batch.obs_goal), torch.from_numpy(batch.next_goal)
         a = torch.from_numpy(batch.action)
         teacher = torch.from_numpy(batch.teacher)
+        targets = teacher  # (B, heads) level indices, or (B, heads, levels) memberships
+        if s.imitation_targets == "fuzzy":
+            if batch.teacher_velocity is None or np.isnan(batch.teacher_velocity).any():
+                raise ValueError("imitation_targets fuzzy: the batch lacks the teacher's velocity (replay add_step)")
+            targets = torch.from_numpy(memberships(batch.teacher_velocity))
         r = torch.from_numpy(batch.reward)
         not_done = 1.0 - torch.from_numpy(batch.terminated)
 
@@ -436,7 +449,7 @@ class Learner:
                 else:
                     td = td + F.mse_loss(q_taken, y)
             if alpha < 1.0:
-                imitation = imitation + F.cross_entropy(q / s.imitation_temperature, teacher[:, h],
+                imitation = imitation + F.cross_entropy(q / s.imitation_temperature, targets[:, h],
                                                         weight=self.level_weights(h))
         loss = alpha * td + (1.0 - alpha) * imitation if alpha < 1.0 else td
         aux_loss = None
@@ -615,6 +628,7 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
             obs, info = env.reset(seed=train_layout_seed(s.seed, ep))
             replay.start_episode(newest_frame(obs["image"]), obs["goal"])
             teacher = np.asarray(info["teacher_action"], dtype=np.int64)
+            teacher_velocity = info.get("teacher_velocity")
             aux = info.get("rays")
             ep_return, ep_steps, losses = 0.0, 0, []
             while True:
@@ -629,9 +643,11 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
                 else:
                     action = learner.greedy(obs["image"], obs["goal"])
                 obs, reward, terminated, truncated, info = env.step(action)
-                replay.add_step(action, teacher, reward, newest_frame(obs["image"]), obs["goal"], terminated, aux)
+                replay.add_step(action, teacher, reward, newest_frame(obs["image"]), obs["goal"], terminated, aux,
+                                teacher_velocity)
                 learner.count_teacher(teacher)
                 teacher = np.asarray(info["teacher_action"], dtype=np.int64)
+                teacher_velocity = info.get("teacher_velocity")
                 aux = info.get("rays")
                 ep_return += float(reward)
                 ep_steps += 1
