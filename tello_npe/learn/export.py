@@ -18,7 +18,9 @@ import argparse
 import csv
 import io
 import json
+import shlex
 import shutil
+import sys
 import warnings
 from pathlib import Path
 
@@ -190,14 +192,15 @@ def weights_episode(run_dir: Path, record: dict, weights: str) -> int | None:
 
 
 def export(run_dir: str | Path | list, out: str | Path, weights: str = "policy.pt",
-           forward_quantile: float | None = None) -> tuple[Path, Path]:
+           forward_quantile: float | None = None, command: str | None = None) -> tuple[Path, Path]:
     """Write out (ONNX) and its card; check that the runtime loads it and agrees with torch.
 
     `run_dir` is one run or a list of members (`RUN` or `RUN:WEIGHTS`, see `load_members`): several make an
     ensemble (`EnsembleQ`), whose card lists every member's training under `training.members`; its other
     fields (method, arena, settings, the curves) are the first member's.
     `forward_quantile` writes the card's `decision`: the forward level read cautiously
-    (`runtime.cautious_forward`) at the run's imitation temperature; None: greedy.
+    (`runtime.cautious_forward`) at the run's imitation temperature; None: greedy. `command`, the export's
+    own command line, goes into the card as `export_command`.
     """
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -216,6 +219,8 @@ def export(run_dir: str | Path | list, out: str | Path, weights: str = "policy.p
         except json.JSONDecodeError:
             old = {}
     card = make_card(record, net, out, sha256_file(out), weights, weights_episode(run_dir, record, weights))
+    if command:
+        card["export_command"] = command
     if len(members) > 1:
         card["ensemble"] = {"members": len(members),
                             "combine": "the mean of the members' Q-values, per head and level"}
@@ -264,6 +269,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    out, card = export(args.run_dir, args.out, args.weights, args.forward_quantile)
+    command = "tello-npe " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["export"] else None
+    out, card = export(args.run_dir, args.out, args.weights, args.forward_quantile, command)
     print(f"wrote {out} and {card}")
     return 0
