@@ -278,19 +278,3 @@ def test_weight_averages_follow_the_online_weights_by_their_decay():
     with pytest.raises(ValueError, match="weight_averages: decay 1.0"):
         Learner(Settings(image_size=32, frame_stack=2, weight_averages="1.0"))
 
-
-def test_grayscale_network_reads_luminance_of_each_frame():
-    """The graph takes the stacked RGB frames; the first conv reads one luminance channel per frame."""
-    torch.manual_seed(0)
-    net = QNetwork(NetworkConfig(image_size=32, frame_stack=2, grayscale=True))
-    assert net.encoder[0].in_channels == 2 and net.config.in_channels == 6
-    img = torch.randint(0, 256, (3, 6, 32, 32), dtype=torch.uint8)
-    luma = net.luminance(img.float())
-    frame1 = img[:, 3:6].float()
-    torch.testing.assert_close(luma[:, 1], 0.299 * frame1[:, 0] + 0.587 * frame1[:, 1] + 0.114 * frame1[:, 2])
-    # the same frames in another colour with the same luminance give the same Q-values
-    grey = img.clone()
-    grey[:, 0::3] = grey[:, 1::3] = grey[:, 2::3] = net.luminance(img.float()).round().clamp(0, 255).to(torch.uint8)
-    a, b = net(img, torch.zeros(3, 2)), net(grey, torch.zeros(3, 2))
-    for x, y in zip(a, b):
-        torch.testing.assert_close(x, y, atol=0.02, rtol=0.0)

@@ -57,10 +57,6 @@ class NetworkConfig:
     aux_outputs: int = 0
     """training only: a small head on the image features that predicts this many depth rays (0: none); not
     part of the exported graph"""
-    grayscale: bool = False
-    """the network turns each RGB frame into luminance (fixed ITU-R BT.601 weights) before the first conv: the
-    graph still takes the stacked RGB frames, and the first conv, most of an update's cost, reads a third of
-    the channels"""
 
     def __post_init__(self) -> None:
         if not (len(self.conv_channels) == len(self.conv_kernels) == len(self.conv_strides)):
@@ -73,13 +69,7 @@ class NetworkConfig:
 
     @property
     def in_channels(self) -> int:
-        """channels of the graph's image input: RGB per stacked frame"""
         return 3 * self.frame_stack
-
-    @property
-    def encoder_channels(self) -> int:
-        """channels the first conv reads: one per frame when grayscale, else RGB per frame"""
-        return self.frame_stack if self.grayscale else self.in_channels
 
     @classmethod
     def paper(cls, **overrides) -> "NetworkConfig":
@@ -118,14 +108,14 @@ class QNetwork(nn.Module):
         super().__init__()
         self.config = config
         layers: list[nn.Module] = []
-        c_in = config.encoder_channels
+        c_in = config.in_channels
         for c_out, k, s in zip(config.conv_channels, config.conv_kernels, config.conv_strides):
             layers += [nn.Conv2d(c_in, c_out, kernel_size=k, stride=s), nn.ReLU()]
             c_in = c_out
         layers.append(nn.Flatten())
         self.encoder = nn.Sequential(*layers)
         with torch.no_grad():
-            dummy = torch.zeros(1, config.encoder_channels, config.image_size, config.image_size)
+            dummy = torch.zeros(1, config.in_channels, config.image_size, config.image_size)
             n_image = self.encoder(dummy).shape[1]
         if n_image == 0:
             raise ValueError(f"NetworkConfig: image_size {config.image_size} too small for the conv layers")
@@ -143,23 +133,12 @@ class QNetwork(nn.Module):
             self.aux_head = nn.Sequential(nn.Linear(self.image_features, 128), nn.ReLU(),
                                           nn.Linear(128, config.aux_outputs))
 
-    def luminance(self, x: torch.Tensor) -> torch.Tensor:
-        """(N, stack*3, S, S) RGB frames -> (N, stack, S, S) luminance, frame order kept."""
-        s = self.config.image_size
-        rgb = x.reshape(-1, self.config.frame_stack, 3, s, s)
-        return (rgb * self.LUMA.to(x.dtype)).sum(dim=2)
-
-    LUMA = torch.tensor([0.299, 0.587, 0.114]).reshape(1, 1, 3, 1, 1)
-    """ITU-R BT.601 luma weights of R, G, B"""
-
     def forward(self, image: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, ...]:
         return self.forward_with_aux(image, goal)[0]
 
     def forward_with_aux(self, image: torch.Tensor, goal: torch.Tensor):
         """(Q per head, the aux head's prediction or None): one pass through the encoder for both."""
         x = image.to(torch.float32) * (1.0 / 255.0)
-        if self.config.grayscale:
-            x = self.luminance(x)
         features = self.encoder(x)
         h = self.trunk(torch.cat([features, self.goal(goal.to(torch.float32))], dim=1))
         aux = self.aux_head(features) if self.config.aux_outputs else None

@@ -90,9 +90,6 @@ class Settings:
     """units of the goal-vector layer"""
     hidden: str = "256,256"
     """units of the layers after the concatenation"""
-    grayscale: bool = False
-    """the network reads each stacked RGB frame as luminance (computed inside the graph, so the flight feeds it
-    RGB as always): the first conv, most of an update's cost, reads a third of the channels"""
 
     max_steps: int = 200
     """episode time limit in steps (the paper: 200 in training)"""
@@ -215,7 +212,7 @@ class Settings:
         return NetworkConfig(image_size=self.image_size, frame_stack=self.frame_stack,
                              conv_channels=ints(self.conv_channels), conv_kernels=ints(self.conv_kernels),
                              conv_strides=ints(self.conv_strides), goal_hidden=self.goal_hidden,
-                             hidden=ints(self.hidden), aux_outputs=self.aux_rays, grayscale=self.grayscale)
+                             hidden=ints(self.hidden), aux_outputs=self.aux_rays)
 
     def alpha_schedule(self) -> AlphaSchedule:
         if self.method == "d3qn":
