@@ -59,7 +59,11 @@ def test_each_shipped_policy_is_reproduced_by_a_preset(model, preset):
     path = DEFAULT_MODEL.parent / model
     card = json.loads(card_path_for(path).read_text())
     assert card["sha256"] == sha256_file(path) and card["method"] == "npe"
-    trained = {**BEFORE_THEY_EXISTED, **card["training"]["settings"]}
     wanted = dataclasses.asdict(Settings(**PRESETS[preset]))
-    differ = {k: (trained.get(k), v) for k, v in wanted.items() if k not in BOOKKEEPING and trained.get(k) != v}
-    assert not differ, differ
+    members = card["training"].get("members", [card["training"]])  # an ensemble: every member's training
+    assert len(members) == card.get("ensemble", {}).get("members", 1)
+    for member in members:
+        assert member["command"].startswith("tello-npe train --method npe")
+        trained = {**BEFORE_THEY_EXISTED, **member["settings"]}
+        differ = {k: (trained.get(k), v) for k, v in wanted.items() if k not in BOOKKEEPING and trained.get(k) != v}
+        assert not differ, (member["seed"], differ)

@@ -247,6 +247,9 @@ PRESETS: dict[str, dict] = {
     # `guided` with alpha held at 0: imitation of the teacher alone, no RL (the ablation behind
     # models/npe_imitation.onnx: 97% / 70% / 86%, better in `complex` than with RL at this budget).
     "imitation": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0),
+    # `imitation` with fuzzy targets: the memberships of the teacher's velocity in every level (docs/training.md,
+    # fourth round: level with hard targets for one network; two of them make models/npe_ensemble.onnx).
+    "imitation-fuzzy": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0, imitation_targets="fuzzy"),
     # `guided` and `imitation` with the wide-berth teacher (_WIDE_BERTH).
     "guided-wide": dict(_GUIDED, **_WIDE_BERTH),
     "imitation-wide": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0, **_WIDE_BERTH),
