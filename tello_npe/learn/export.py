@@ -182,7 +182,7 @@ def training_entry(record: dict, weights: str, weights_episode: int | None) -> d
     }
 
 
-def weights_episode(run_dir: Path, record: dict, weights: str) -> int | None:
+def episode_of_weights(run_dir: Path, record: dict, weights: str) -> int | None:
     """The episode after which those weights were saved, where the run says (best.pt: curves.csv)."""
     if weights == "best.pt":
         return best_validation_episode(run_dir)
@@ -218,14 +218,14 @@ def export(run_dir: str | Path | list, out: str | Path, weights: str = "policy.p
             old = json.loads(card_path.read_text())
         except json.JSONDecodeError:
             old = {}
-    card = make_card(record, net, out, sha256_file(out), weights, weights_episode(run_dir, record, weights))
+    card = make_card(record, net, out, sha256_file(out), weights, episode_of_weights(run_dir, record, weights))
     if command:
         card["export_command"] = command
     if len(members) > 1:
         card["ensemble"] = {"members": len(members),
                             "combine": "the mean of the members' Q-values, per head and level"}
         card["training"]["members"] = [
-            dict(training_entry(rec, w, weights_episode(Path(d), rec, w)), run=str(d), network=n.config.to_dict())
+            dict(training_entry(rec, w, episode_of_weights(Path(d), rec, w)), run=str(d), network=n.config.to_dict())
             for d, w, rec, n in members]
     if forward_quantile is not None:
         card["decision"] = DecisionRule.cautious_for(record["settings"], forward_quantile).to_card()
