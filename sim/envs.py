@@ -35,8 +35,7 @@ import numpy as np
 from gymnasium import spaces
 
 from tello_npe.actions import N_LEVELS, action_to_velocity, hold_altitude_and_heading
-from tello_npe.apf import APFParams, apf_velocity, in_view, remembered
-from tello_npe.fuzzy import discretise_forward, discretise_lateral
+from tello_npe.apf import APFParams, apf_velocity, in_view, remembered, velocity_levels
 from tello_npe.arena import DEFAULT_ALTITUDE, Arena, load_arena
 from tello_npe.geometry import goal_vector, ray_distances
 from tello_npe.observation import DEFAULT_DISTANCE_SCALE, FrameStack, goal_features
@@ -121,8 +120,7 @@ class TelloNPEEnv(gym.Env):
     def teacher_action(self, velocity: np.ndarray | None = None) -> np.ndarray:
         """The APF teacher's action for the current state (reads the true layout): its velocity's levels."""
         vx, vy = self.teacher_velocity() if velocity is None else velocity
-        return np.array([discretise_forward(vx, self.max_speed), discretise_lateral(vy, self.max_speed)],
-                        dtype=np.int64)
+        return np.array(velocity_levels(vx, vy, self.max_speed), dtype=np.int64)
 
     def _look(self) -> None:
         """Record which obstacles the teacher's view holds now (for teacher_memory)."""

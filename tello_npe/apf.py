@@ -132,5 +132,9 @@ def apf_velocity(drone_xy, yaw: float, goal_xy, obstacles,
 def apf_action(drone_xy, yaw: float, goal_xy, obstacles, max_speed: float = 1.0,
                params: APFParams = APFParams()) -> tuple[int, int]:
     """The teacher's discrete action (forward level index, lateral level index)."""
-    vx, vy = apf_velocity(drone_xy, yaw, goal_xy, obstacles, params)
+    return velocity_levels(*apf_velocity(drone_xy, yaw, goal_xy, obstacles, params), max_speed)
+
+
+def velocity_levels(vx: float, vy: float, max_speed: float = 1.0) -> tuple[int, int]:
+    """The level indices of a body-frame velocity (m/s): the fuzzy discretisation of each head."""
     return discretise_forward(vx, max_speed), discretise_lateral(vy, max_speed)
