@@ -177,3 +177,26 @@ def test_an_ensemble_of_runs_that_fly_differently_is_refused(trained, tmp_path):
     (other / "run.json").write_text(json.dumps(record))
     with pytest.raises(ValueError, match=r"other/run.json: env.step_seconds is 0.5"):
         export_mod.export([trained, other], tmp_path / "bad.onnx")
+
+
+def test_mirror_augmented_training_and_a_mirrored_export(tmp_path):
+    """--mirror-augment trains (imitation alone, so no s' is sampled), and --mirror exports one graph that the
+    runtime reads as the mean of the network on the observation and on its mirror."""
+    out = tmp_path / "mirror"
+    args = parse(["--method", "npe", "--preset", "imitation-mirror", "--arena", "simple", "--episodes", "3",
+                  "--seed", "4", "--out", str(out), "--quiet"] + TINY)
+    assert train_mod.run(args) == 0
+    record = json.loads((out / "run.json").read_text())
+    assert record["settings"]["mirror_augment"] == 0.5 and record["progress"]["grad_steps"] > 0
+    onnx_path, card_path = export_mod.export(out, tmp_path / "m.onnx", mirror=True)
+    assert "MirroredQ" in json.loads(card_path.read_text())["mirror"]["combine"]
+    _, net = export_mod.load_run(out)
+    image = torch.randint(0, 256, (2, 6, 32, 32), dtype=torch.uint8)
+    goal = torch.randn(2, 2)
+    with torch.no_grad():
+        direct = net(image, goal)
+        mirrored = net(torch.flip(image, dims=[-1]), goal * torch.tensor([1.0, -1.0]))
+    fwd, lat = Policy(onnx_path).q_values(image.numpy(), goal.numpy())
+    np.testing.assert_allclose(fwd, ((direct[0] + mirrored[0]) / 2).numpy(), rtol=1e-4, atol=1e-5)
+    np.testing.assert_allclose(lat, ((direct[1] + torch.flip(mirrored[1], dims=[-1])) / 2).numpy(),
+                               rtol=1e-4, atol=1e-5)

@@ -26,6 +26,7 @@ from pathlib import Path
 
 import torch
 
+from tello_npe.learn.mirror import MirroredQ
 from tello_npe.learn.network import NetworkConfig, QNetwork
 from tello_npe.policy.runtime import CARD_FORMAT, HEAD_NAMES, DecisionRule, Policy, card_path_for, sha256_file
 
@@ -192,7 +193,8 @@ def episode_of_weights(run_dir: Path, record: dict, weights: str) -> int | None:
 
 
 def export(run_dir: str | Path | list, out: str | Path, weights: str = "policy.pt",
-           forward_quantile: float | None = None, command: str | None = None) -> tuple[Path, Path]:
+           forward_quantile: float | None = None, command: str | None = None,
+           mirror: bool = False) -> tuple[Path, Path]:
     """Write out (ONNX) and its card; check that the runtime loads it and agrees with torch.
 
     `run_dir` is one run or a list of members (`RUN` or `RUN:WEIGHTS`, see `load_members`): several make an
@@ -200,7 +202,8 @@ def export(run_dir: str | Path | list, out: str | Path, weights: str = "policy.p
     fields (method, arena, settings, the curves) are the first member's.
     `forward_quantile` writes the card's `decision`: the forward level read cautiously
     (`runtime.cautious_forward`) at the run's imitation temperature; None: greedy. `command`, the export's
-    own command line, goes into the card as `export_command`.
+    own command line, goes into the card as `export_command`. `mirror` averages the graph with itself on the
+    left-right mirror of its input (`tello_npe.learn.mirror.MirroredQ`); the card says so under `mirror`.
     """
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -209,6 +212,8 @@ def export(run_dir: str | Path | list, out: str | Path, weights: str = "policy.p
     run_dir, weights, record, net = members[0]
     run_dir = Path(run_dir)
     graph = net if len(members) == 1 else EnsembleQ([m[3] for m in members])
+    if mirror:
+        graph = MirroredQ(graph)
     blob = onnx_bytes(graph)
     out.write_bytes(blob)
     card_path = card_path_for(out)
@@ -227,6 +232,10 @@ def export(run_dir: str | Path | list, out: str | Path, weights: str = "policy.p
         card["training"]["members"] = [
             dict(training_entry(rec, w, episode_of_weights(Path(d), rec, w)), run=str(d), network=n.config.to_dict())
             for d, w, rec, n in members]
+    if mirror:
+        card["mirror"] = {"combine": "the mean of the Q-values on the observation and on its left-right mirror "
+                                     "(image flipped along its width, goal bearing negated, lateral levels "
+                                     "reversed back): tello_npe.learn.mirror.MirroredQ"}
     if forward_quantile is not None:
         card["decision"] = DecisionRule.cautious_for(record["settings"], forward_quantile).to_card()
     if old.get("sha256") == card["sha256"] and old.get("decision") == card.get("decision"):
@@ -266,10 +275,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="read the forward level cautiously: the smallest level whose probability softmax(Q / the "
                              "imitation temperature), summed from 'back off' up, reaches this (runtime.cautious_forward); "
                              "default: greedy")
+    parser.add_argument("--mirror", action="store_true",
+                        help="average the Q-values on each observation and on its left-right mirror "
+                             "(tello_npe.learn.mirror.MirroredQ): twice the inference, one network's symmetry used")
 
 
 def run(args: argparse.Namespace) -> int:
     command = "tello-npe " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["export"] else None
-    out, card = export(args.run_dir, args.out, args.weights, args.forward_quantile, command)
+    out, card = export(args.run_dir, args.out, args.weights, args.forward_quantile, command, args.mirror)
     print(f"wrote {out} and {card}")
     return 0

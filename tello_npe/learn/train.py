@@ -53,6 +53,7 @@ from tello_npe.apf import ESCAPE_SIDES
 from tello_npe.fuzzy import memberships
 from tello_npe.learn.episodes import VALIDATION_SEED_BASE, run_episodes, train_layout_seed
 from tello_npe.learn.network import NetworkConfig, QNetwork
+from tello_npe.learn.mirror import mirror_batch
 from tello_npe.learn.replay import FrameReplay, augment_torch
 from tello_npe.learn.schedule import AlphaSchedule, linear
 
@@ -186,6 +187,9 @@ class Settings:
     """upper brightness factor"""
     noise_std: float = 5.0
     """Gaussian noise std in 0..255 units"""
+    mirror_augment: float = 0.0
+    """probability that a sampled transition is replaced by its left-right mirror image (image flipped, goal
+    bearing, lateral levels and the teacher's lateral velocity negated: tello_npe.learn.mirror); 0: never"""
 
     threads: int = 1
     """torch intra-op threads; 1 is as fast as 2 on the shared 2-core machine and never stalls under load"""
@@ -250,6 +254,9 @@ PRESETS: dict[str, dict] = {
     # `imitation` with fuzzy targets: the memberships of the teacher's velocity in every level (docs/training.md,
     # fourth round: level with hard targets for one network; two of them make models/npe_ensemble.onnx).
     "imitation-fuzzy": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0, imitation_targets="fuzzy"),
+    # `imitation-fuzzy` with every sampled transition mirrored left-right with probability 0.5 (fifth round).
+    "imitation-mirror": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0, imitation_targets="fuzzy",
+                             mirror_augment=0.5),
     # `guided` and `imitation` with the wide-berth teacher (_WIDE_BERTH).
     "guided-wide": dict(_GUIDED, **_WIDE_BERTH),
     "imitation-wide": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0, **_WIDE_BERTH),
@@ -407,10 +414,15 @@ class Learner:
         return np.array([int(q[0].argmax()) for q in qs], dtype=np.int64)
 
     def update(self, batch, rng: np.random.Generator | None = None) -> dict:
-        """One gradient step on a sampled batch; augmentation draws from torch's (seeded) generator."""
+        """One gradient step on a sampled batch; augmentation draws from torch's (seeded) generator, the mirror
+        (`mirror_augment`) from `rng`."""
         s = self.s
         alpha = self.alpha(self.grad_steps)
         need_td = alpha > 0.0
+        if s.mirror_augment > 0.0:
+            if rng is None:
+                raise ValueError("mirror_augment: Learner.update needs the training's rng to draw the mirrored samples")
+            batch = mirror_batch(batch, rng.random(len(batch.reward)) < s.mirror_augment)
         x, x2 = torch.from_numpy(batch.obs_image), torch.from_numpy(batch.next_image)
         if s.augment:
             lohi = (s.brightness_low, s.brightness_high)
