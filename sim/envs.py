@@ -38,7 +38,7 @@ from tello_npe.actions import N_LEVELS, action_to_velocity, hold_altitude_and_he
 from tello_npe.apf import APFParams, apf_velocity, in_view, remembered, velocity_levels
 from tello_npe.arena import DEFAULT_ALTITUDE, Arena, load_arena
 from tello_npe.geometry import goal_vector, ray_distances
-from tello_npe.observation import DEFAULT_DISTANCE_SCALE, FrameStack, goal_features
+from tello_npe.observation import DEFAULT_DISTANCE_SCALE, FrameStack, StepStack, goal_features
 from sim.twin import MotionParams, Twin
 
 
@@ -55,7 +55,7 @@ class TelloNPEEnv(gym.Env):
                  teacher_view_deg: float | None = None, teacher_memory: bool = False, frame_spacing: int = 1,
                  teacher_escape: str = "goal", teacher_repulsion_gain: float = 1.0,
                  teacher_extra_margin: float = 0.0, teacher_swirl: float = 1.0,
-                 aux_rays: int = 0, aux_range: float = 4.0,
+                 aux_rays: int = 0, aux_range: float = 4.0, goal_stack: bool = False,
                  render_mode: str | None = None, seed: int | None = None):
         self.arena = arena if isinstance(arena, Arena) else load_arena(arena)
         self.image_size, self.frame_stack = image_size, frame_stack
@@ -89,10 +89,14 @@ class TelloNPEEnv(gym.Env):
                          randomize_appearance=randomize_appearance)
         self.frame_spacing = frame_spacing  # steps between stacked frames (see observation.FrameStack)
         self.frames = FrameStack(frame_stack, image_size, frame_spacing)
+        # goal_stack: the goal vector at the times of every stacked frame, oldest first, instead of the newest
+        # only: how the drone moved since each frame (its heading is held), i.e. where what it saw then is now.
+        self.goals = StepStack(frame_stack if goal_stack else 1, frame_spacing)
+        goal_low = np.tile(np.array([0.0, -1.0], np.float32), self.goals.depth)
+        goal_high = np.tile(np.array([100.0, 1.0], np.float32), self.goals.depth)
         self.observation_space = spaces.Dict({
             "image": spaces.Box(0, 255, (frame_stack * 3, image_size, image_size), np.uint8),
-            "goal": spaces.Box(np.array([0.0, -1.0], np.float32), np.array([100.0, 1.0], np.float32),
-                               dtype=np.float32),
+            "goal": spaces.Box(goal_low, goal_high, dtype=np.float32),
         })
         self.action_space = spaces.MultiDiscrete([N_LEVELS, N_LEVELS])
         self._last_frame: np.ndarray | None = None
@@ -104,8 +108,10 @@ class TelloNPEEnv(gym.Env):
         return goal_vector(self.twin.position[:2], self.twin.yaw, g[:2])
 
     def _observation(self) -> dict[str, np.ndarray]:
-        d, b = self._goal()
-        return {"image": self.frames.stacked(), "goal": goal_features(d, b, self.distance_scale)}
+        return {"image": self.frames.stacked(), "goal": self.goals.stacked()}
+
+    def _goal_features(self) -> np.ndarray:
+        return goal_features(*self._goal(), self.distance_scale)
 
     def teacher_velocity(self) -> np.ndarray:
         """The APF teacher's continuous body-frame velocity (forward, left) for the current state, m/s."""
@@ -162,6 +168,7 @@ class TelloNPEEnv(gym.Env):
         self._min_clearance = self._clearance
         self._last_frame = self.twin.render(self.image_size, self.image_size)
         self.frames.reset(self._last_frame)
+        self.goals.reset(self._goal_features())
         self._look()
         return self._observation(), self._info(None)
 
@@ -199,6 +206,7 @@ class TelloNPEEnv(gym.Env):
             outcome = "timeout"
         self._last_frame = self.twin.render(self.image_size, self.image_size)
         self.frames.push(self._last_frame)
+        self.goals.push(self._goal_features())
         self._look()
         return self._observation(), reward, terminated, truncated, self._info(outcome)
 

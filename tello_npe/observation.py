@@ -29,71 +29,107 @@ def preprocess_frame(rgb: np.ndarray, size: int) -> np.ndarray:
     return np.ascontiguousarray(rgb.transpose(2, 0, 1))
 
 
-class FrameStack:
-    """`depth` frames, `spacing` steps apart, ending with the newest (training: one frame per env step).
+class StepStack:
+    """`depth` arrays, `spacing` steps apart, ending with the newest, concatenated along axis 0 oldest first.
 
-    spacing 1 stacks the `depth` newest frames; spacing 3 stacks t, t-3, t-6, ...: the same input size
-    remembers three times as far back (what the drone saw beside it before it left the camera's view).
+    spacing 1 stacks the `depth` newest arrays; spacing 3 stacks t, t-3, t-6, ...: the same input size
+    remembers three times as far back. The first array of an episode fills every slot.
     """
 
-    def __init__(self, depth: int, size: int, spacing: int = 1):
+    def __init__(self, depth: int, spacing: int = 1):
         if depth < 1 or spacing < 1:
-            raise ValueError(f"FrameStack: depth {depth} and spacing {spacing} must be >= 1")
-        self.depth, self.size, self.spacing = depth, size, spacing
-        self._frames: collections.deque[np.ndarray] = collections.deque(maxlen=(depth - 1) * spacing + 1)
+            raise ValueError(f"{type(self).__name__}: depth {depth} and spacing {spacing} must be >= 1")
+        self.depth, self.spacing = depth, spacing
+        self._items: collections.deque[np.ndarray] = collections.deque(maxlen=(depth - 1) * spacing + 1)
 
-    def reset(self, rgb: np.ndarray) -> np.ndarray:
-        """Start a new episode: the first frame fills every slot."""
-        frame = preprocess_frame(rgb, self.size)
-        self._frames.clear()
-        self._frames.extend([frame] * self._frames.maxlen)
+    def _prepare(self, item) -> np.ndarray:
+        return np.asarray(item)
+
+    def reset(self, item) -> np.ndarray:
+        """Start a new episode: the first array fills every slot."""
+        item = self._prepare(item)
+        self._items.clear()
+        self._items.extend([item] * self._items.maxlen)
         return self.stacked()
 
-    def push(self, rgb: np.ndarray) -> np.ndarray:
-        if not self._frames:
-            return self.reset(rgb)
-        self._frames.append(preprocess_frame(rgb, self.size))
+    def push(self, item) -> np.ndarray:
+        if not self._items:
+            return self.reset(item)
+        self._items.append(self._prepare(item))
         return self.stacked()
 
     def stacked(self) -> np.ndarray:
-        frames = list(self._frames)
-        return np.concatenate(frames[::-1][::self.spacing][::-1], axis=0)  # every spacing-th, oldest first
+        items = list(self._items)
+        return np.concatenate(items[::-1][::self.spacing][::-1], axis=0)  # every spacing-th, oldest first
 
 
-class TimedFrameStack:
-    """A frame stack for a loop faster than the policy's training step.
+class FrameStack(StepStack):
+    """Camera frames in a StepStack (training: one frame per env step): (depth * 3, size, size) uint8.
 
-    The flight decides at the video rate (30 Hz) but the policy was trained on
-    frames one step (e.g. 0.3 s) apart. This keeps a short history of
-    preprocessed frames and stacks the newest frame at or before t, t - dt,
-    t - 2 dt, ... so that the spacing matches training.
+    Spacing 3 remembers what the drone saw beside it before it left the camera's view.
     """
 
-    def __init__(self, depth: int, size: int, interval: float, max_fps: float = 60.0):
-        self.depth, self.size, self.interval = depth, size, interval
+    def __init__(self, depth: int, size: int, spacing: int = 1):
+        super().__init__(depth, spacing)
+        self.size = size
+
+    def _prepare(self, rgb) -> np.ndarray:
+        return preprocess_frame(rgb, self.size)
+
+
+class TimedStack:
+    """A stack for a loop faster than the policy's training step.
+
+    The flight decides at the video rate (30 Hz) but the policy was trained on
+    observations one step (e.g. 0.3 s) apart. This keeps a short history and
+    stacks the newest entry at or before t, t - dt, t - 2 dt, ... so that the
+    spacing matches training.
+    """
+
+    def __init__(self, depth: int, interval: float, max_fps: float = 60.0):
+        self.depth, self.interval = depth, interval
         self._history: collections.deque[tuple[float, np.ndarray]] = collections.deque(
             maxlen=int(math.ceil(depth * interval * max_fps)) + 2)
 
-    def push(self, t: float, rgb: np.ndarray) -> None:
-        self._history.append((t, preprocess_frame(rgb, self.size)))
+    def _prepare(self, item) -> np.ndarray:
+        return np.asarray(item)
+
+    def push(self, t: float, item) -> None:
+        self._history.append((t, self._prepare(item)))
 
     def __len__(self) -> int:
         return len(self._history)
 
     def stacked(self, t: float | None = None) -> np.ndarray:
         if not self._history:
-            raise ValueError("no frame yet")
+            raise ValueError("no entry yet")
         t = self._history[-1][0] if t is None else t
-        frames = []
+        items = []
         for k in range(self.depth - 1, -1, -1):  # oldest first
             target = t - k * self.interval
             chosen = self._history[0][1]
-            for stamp, frame in reversed(self._history):
+            for stamp, item in reversed(self._history):
                 if stamp <= target + 1e-9:
-                    chosen = frame
+                    chosen = item
                     break
-            frames.append(chosen)
-        return np.concatenate(frames, axis=0)
+            items.append(chosen)
+        return np.concatenate(items, axis=0)
+
+
+class TimedFrameStack(TimedStack):
+    """Camera frames in a TimedStack, preprocessed as they arrive."""
+
+    def __init__(self, depth: int, size: int, interval: float, max_fps: float = 60.0):
+        super().__init__(depth, interval, max_fps)
+        self.size = size
+
+    def _prepare(self, rgb) -> np.ndarray:
+        return preprocess_frame(rgb, self.size)
+
+    def stacked(self, t: float | None = None) -> np.ndarray:
+        if not self._history:
+            raise ValueError("no frame yet")
+        return super().stacked(t)
 
 
 def goal_features(distance: float, bearing: float, distance_scale: float = DEFAULT_DISTANCE_SCALE) -> np.ndarray:

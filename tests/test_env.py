@@ -125,6 +125,28 @@ def test_frame_stack_shifts_oldest_first():
     assert np.array_equal(obs["image"][3:6], first)  # the previous newest moved one slot older
 
 
+def test_goal_stack_holds_the_goal_vector_at_each_stacked_frames_time():
+    """goal_stack: 2 x frame_stack features, oldest first, at the same steps as the frames (spacing 3)."""
+    from tello_npe.geometry import goal_vector
+    from tello_npe.observation import goal_features
+
+    env = TelloNPEEnv(OPEN, image_size=16, frame_stack=3, frame_spacing=3, goal_stack=True)
+    assert env.observation_space["goal"].shape == (6,)
+    obs, _ = env.reset(seed=0)
+    history = [obs["goal"][-2:].copy()]
+    assert np.allclose(obs["goal"], np.tile(history[0], 3))  # the first goal vector fills the stack
+    for _ in range(7):
+        obs, *_ = env.step([4, 3])
+        d, b = goal_vector(env.twin.position[:2], env.twin.yaw, env.twin.layout.goal.position[:2])
+        assert np.allclose(obs["goal"][-2:], goal_features(d, b, env.distance_scale))
+        history.append(obs["goal"][-2:].copy())
+        assert env.observation_space["goal"].contains(obs["goal"])
+    # step 7: the frames of steps 1, 4 and 7
+    assert np.allclose(obs["goal"], np.concatenate([history[1], history[4], history[7]]))
+    assert not np.allclose(history[1], history[7])  # it moved: the slots differ
+    env.close()
+
+
 def test_stable_baselines3_ppo_trains_on_it():
     from stable_baselines3 import PPO
 

@@ -89,7 +89,7 @@ class StandInMotive:
         return Pose(name, 1, self.frame, 0, tuple(self.drone.position), self.orientation), 0.005
 
 
-def _flight(tmp_path, motive_kw: dict, settings: FlightSettings = FlightSettings(), stream=None):
+def _flight(tmp_path, motive_kw: dict, settings: FlightSettings = FlightSettings(), stream=None, goal_stack=1):
     from tello_npe.flight.reference_policy import build
     from tello_npe.policy.runtime import Policy
 
@@ -97,7 +97,7 @@ def _flight(tmp_path, motive_kw: dict, settings: FlightSettings = FlightSettings
     drone = StandInDrone()
     wake = threading.Event()
     frames = FrameSlot(wake)
-    policy = Policy(build(tmp_path / "seeker.onnx", image_size=32))
+    policy = Policy(build(tmp_path / "seeker.onnx", image_size=32, goal_stack=goal_stack))
     flight = Flight(arena=arena, goal=parse_goal("-1.5,-2.5", arena), link=drone,
                     poses=StandInMotive(drone, **motive_kw), policy=policy, model_error=None,
                     supervisor_config=SupervisorConfig(), settings=settings, drone="tello1", dry_run=False,
@@ -131,6 +131,29 @@ def test_the_loop_flies_the_stand_in_to_the_goal(tmp_path, body_yaw, offset):
     assert math.hypot(drone.position[0] + 1.5, drone.position[1] + 2.5) < 0.5
     kinds = [s[0] for s in drone.sent]
     assert kinds[0] == "takeoff" and kinds[-1] == "land" and kinds.count("rc") > 20
+
+
+def test_a_policy_that_stacks_goal_vectors_gets_them_at_its_frames_times(tmp_path):
+    """Card goal_features.stack 4: the flight feeds the goal vectors of the frames' times, oldest first, and the
+    newest last (the stand-in steers by the last two features and still reaches the goal)."""
+    from tello_npe.observation import goal_features
+
+    flight, drone, stop = _flight(tmp_path, {}, goal_stack=4)
+    try:
+        code = flight.run()
+    finally:
+        stop.set()
+    assert code == 0 and str(flight.supervisor.outcome) == "success"
+    pol = [m.data for m in read_flight_log(tmp_path / "loop.mcap").topic(flog.POLICY)]
+    assert len(pol) > 30 and all(len(r["goal_features"]) == 8 for r in pol)
+    newest = {r["frame_ns"]: r["goal_features"][-2:] for r in pol}
+    interval_ns = 0.3e9  # the reference card: frames one 0.3 s step apart
+    for r in pol[len(pol) // 2:]:
+        assert r["goal_features"][-2:] == pytest.approx(list(goal_features(r["distance"], r["bearing"], 10.0)))
+        for k, older in zip((3, 2, 1), (r["goal_features"][0:2], r["goal_features"][2:4], r["goal_features"][4:6])):
+            before = [t for t in newest if t <= r["frame_ns"] - k * interval_ns + 1e3]  # newest at or before
+            assert before, "the flight ran long enough to fill the stack"
+            assert older == pytest.approx(newest[max(before)], abs=1e-6)
 
 
 def test_an_exception_in_the_loop_lands(tmp_path):

@@ -87,6 +87,15 @@ def test_mirror_batch_by_hand():
         assert np.array_equal(getattr(twice, name), getattr(b, name)), name
 
 
+def test_mirror_batch_negates_every_stacked_bearing():
+    b = _batch()
+    b.obs_goal = np.arange(16, dtype=np.float32).reshape(4, 4)  # (distance, bearing) at two stacked times
+    b.next_goal = b.obs_goal + 100
+    m = mirror_batch(b, np.array([False, True, False, False]))
+    assert m.obs_goal[1].tolist() == [4, -5, 6, -7] and m.next_goal[1].tolist() == [104, -105, 106, -107]
+    assert m.obs_goal[0].tolist() == [0, 1, 2, 3]
+
+
 def test_mirror_batch_without_next_states():
     """Imitation alone samples no s' (empty arrays): those are left alone."""
     b = _batch()
@@ -96,13 +105,14 @@ def test_mirror_batch_without_next_states():
     assert m.next_image.shape[0] == 0 and np.array_equal(m.obs_image, b.obs_image[..., ::-1])
 
 
-def test_mirrored_q_is_equivariant_and_the_mean_of_both_views():
+@pytest.mark.parametrize("goal_dim", [2, 4])
+def test_mirrored_q_is_equivariant_and_the_mean_of_both_views(goal_dim):
     torch.manual_seed(0)
-    net = QNetwork(NetworkConfig(image_size=48, frame_stack=2)).eval()
+    net = QNetwork(NetworkConfig(image_size=48, frame_stack=2, goal_dim=goal_dim)).eval()
     both = MirroredQ(net).eval()
     image = torch.randint(0, 256, (3, 6, 48, 48), dtype=torch.uint8)
-    goal = torch.randn(3, 2)
-    flip_goal = goal * torch.tensor([1.0, -1.0])
+    goal = torch.randn(3, goal_dim)
+    flip_goal = goal * torch.tensor([1.0, -1.0] * (goal_dim // 2))
     with torch.no_grad():
         q = both(image, goal)
         qm = both(torch.flip(image, dims=[-1]), flip_goal)

@@ -164,3 +164,56 @@ def test_cut_short_log_is_reported(flown, tmp_path, capsys):
     r = _replay(capsys, cut)
     assert not r["complete"] and r["cut_short"]
     assert math.isfinite(r["log_duration_s"])
+
+
+def test_stacked_goal_features_take_the_newest_logged_decision_at_or_before_each_time():
+    from tello_npe.flight.replay import stacked_goal_features
+
+    times = np.array([0, 100, 200, 300, 400], dtype=np.int64)
+    rows = [(1.0, 0.0), (2.0, 0.1), (3.0, 0.2), (4.0, 0.3), (5.0, 0.4)]
+    got = stacked_goal_features(times, rows, 350, (6.0, 0.5), depth=3, interval_ns=150, scale=10.0)
+    # slots at 50 (-> the decision at 0), 200 (-> at 200, exactly), and the decision itself
+    want = np.concatenate([goal_features(1.0, 0.0, 10.0), goal_features(3.0, 0.2, 10.0), goal_features(6.0, 0.5, 10.0)])
+    np.testing.assert_allclose(got, want)
+    # older than the log: the first decision fills the slot, as the flight's stack fills at its start
+    early = stacked_goal_features(times, rows, 20, (1.5, 0.0), depth=2, interval_ns=1000, scale=10.0)
+    np.testing.assert_allclose(early, np.concatenate([goal_features(1.0, 0.0, 10.0), goal_features(1.5, 0.0, 10.0)]))
+    assert stacked_goal_features(times, rows, 350, (6.0, 0.5), 1, 150, 10.0).tolist() == \
+        pytest.approx(goal_features(6.0, 0.5, 10.0).tolist())
+
+
+def test_a_model_that_stacks_goal_vectors_is_replayed_with_them(flown, capsys, tmp_path):
+    """A goal-stacking model (card goal_features.stack 4) is fed the logged goal vectors at its frames' times:
+    its agreement is what it picks on exactly those inputs, counted here by hand."""
+    from tello_npe.flight.replay import stacked_goal_features
+    from tello_npe.flight.log import read_flight_log
+    from tello_npe.flight import log as flog
+
+    path, _, _, _ = flown
+    torch.manual_seed(5)
+    cfg = NetworkConfig(image_size=64, frame_stack=4, goal_dim=8)
+    run = tmp_path / "runs" / "d"
+    run.mkdir(parents=True)
+    torch.save(QNetwork(cfg).eval().state_dict(), run / "policy.pt")
+    (run / "run.json").write_text(json.dumps({
+        "method": "npe", "arena": "lab", "seed": 5, "command": "test", "settings": {}, "network": cfg.to_dict(),
+        "env": {"action_levels": [-1.0, -0.5, 0.0, 0.5, 1.0], "max_speed": 1.0, "step_seconds": 0.1,
+                "max_steps": 200, "goal_features": {"distance_scale": 10.0, "stack": 4}}, "progress": {}}))
+    model_d, _ = export_mod.export(run, tmp_path / "d.onnx")
+    policy = Policy(model_d)
+    assert policy.goal_stack == 4
+    data = read_flight_log(path)
+    recs = [m.data for m in data.topic(flog.POLICY)]
+    raw = {flog.stamp_ns(m.data): m.data for m in data.topic(flog.OBSERVATION)}
+    times = np.array([r["frame_ns"] for r in recs], dtype=np.int64)
+    rows = [(r["distance"], r["bearing"]) for r in recs]
+    same = 0
+    for r in recs:
+        image = np.concatenate([flog.decode_raw(raw[int(s)]) for s in r["stack_ns"]], axis=0)
+        goal = stacked_goal_features(times, rows, r["frame_ns"], (r["distance"], r["bearing"]), 4, int(0.1e9), 10.0)
+        assert goal.shape == (8,)
+        act = policy.act(image, goal)
+        same += [act.forward, act.lateral] == r["action"]
+    a = _replay(capsys, path, "--model", model_d)["agreement"]
+    assert a["observations"] == "exact logged inputs" and a["decisions"] == 40
+    assert a["both"] == round(same / 40, 4)

@@ -104,6 +104,17 @@ def test_refuses_inconsistent_frame_stack(exported, tmp_path):
         Policy(_copy(exported, tmp_path, edit_card=edit))
 
 
+@pytest.mark.parametrize("stack, message", [
+    (4, r"field 'inputs.goal.shape' is \[None, 2\], goal_features.stack 4 says \[batch, 8\]"),
+    (3, r"field 'goal_features.stack' is 3: .* must be 1 or frame_stack \(4\)"),
+    (True, r"field 'goal_features.stack' is True")])
+def test_refuses_a_goal_stack_the_graph_does_not_take(exported, tmp_path, stack, message):
+    def edit(card):
+        card["goal_features"]["stack"] = stack
+    with pytest.raises(ModelCardError, match=message):
+        Policy(_copy(exported, tmp_path, edit_card=edit))
+
+
 def test_refuses_wrong_levels_dtype_and_missing(exported, tmp_path):
     def levels(card):
         card["action_levels"] = [-1, 0, 1]

@@ -252,6 +252,7 @@ class Flight:
         self.path = PathMeter()
         self.min_clearance = math.inf
         self._stack = None
+        self._goal_stack = None
         self._stack_stamps: list[tuple[float, int]] = []
         if policy is not None:
             from tello_npe.observation import TimedFrameStack
@@ -259,6 +260,10 @@ class Flight:
             self._interval = policy.frame_interval
             self._stack = TimedFrameStack(policy.frame_stack, policy.image_size, self._interval)
             self._scale = float(policy.goal_features.get("distance_scale", 10.0))
+            if policy.goal_stack > 1:  # the goal vector at the stacked frames' times too (card goal_features.stack)
+                from tello_npe.observation import TimedStack
+
+                self._goal_stack = TimedStack(policy.goal_stack, self._interval)
         self._last_decision_t = -math.inf
         self._heading = settings.heading
         self._goal_last: tuple[float, float, float] | None = goal.position
@@ -421,6 +426,9 @@ class Flight:
         image = self._stack.stacked(t_frame)
         stamps = _stack_stamps(self._stack_stamps, t_frame, self._stack.depth, self._interval)
         gf = goal_features(distance, bearing, self._scale)
+        if self._goal_stack is not None:
+            self._goal_stack.push(t_frame, gf)
+            gf = self._goal_stack.stacked(t_frame)
         t0 = time.perf_counter()
         act = self.policy.act(image, gf)
         inference = (time.perf_counter() - t0) * 1e3

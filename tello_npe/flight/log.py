@@ -65,7 +65,7 @@ _JSON_SCHEMAS: dict[str, tuple[str, dict]] = {
     POLICY: ("tello_npe.PolicyStep", {
         "type": "object", "title": "One policy decision: goal vector, Q-values per head, chosen action",
         "properties": {
-            "frame_stamp_ns": {"type": "integer"}, "stack_ns": {"type": "array", "items": {"type": "integer"}},
+            "frame_ns": {"type": "integer"}, "stack_ns": {"type": "array", "items": {"type": "integer"}},
             "distance": _NUM, "bearing": _NUM, "goal_features": _NUMS,
             "q_forward": _NUMS, "q_lateral": _NUMS,
             "action": {"type": "array", "items": {"type": "integer"}},

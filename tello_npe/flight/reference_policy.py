@@ -24,8 +24,12 @@ LEVELS = (-1.0, -0.5, 0.0, 0.5, 1.0)
 
 def build(out: str | Path, image_size: int = 64, frame_stack: int = 4, distance_scale: float = 10.0,
           slow_radius: float = 0.75, max_speed: float = 1.0, step_seconds: float = 0.3,
-          nan: bool = False) -> Path:
-    """Write out (ONNX) and its card beside it; returns the ONNX path. `nan=True`: every Q-value is NaN."""
+          nan: bool = False, goal_stack: int = 1) -> Path:
+    """Write out (ONNX) and its card beside it; returns the ONNX path. `nan=True`: every Q-value is NaN.
+
+    `goal_stack` > 1 takes the goal vectors at the times of every stacked frame (card `goal_features.stack`)
+    and steers by the newest, the last two features, as trained policies order them.
+    """
     import numpy as np
     import onnx
     from onnx import TensorProto, helper, numpy_helper
@@ -35,10 +39,10 @@ def build(out: str | Path, image_size: int = 64, frame_stack: int = 4, distance_
     c = lambda name, value: numpy_helper.from_array(np.asarray(value, dtype=np.float32), name)  # noqa: E731
     inits = [c("levels", np.array(LEVELS, np.float32)[None, :]), c("pi", [math.pi]), c("zero", [0.0]),
              c("one", [1.0]), c("dscale", [distance_scale / slow_radius]), c("nan", [math.nan if nan else 0.0]),
-             helper.make_tensor("idx0", TensorProto.INT64, [1], [0]),
-             helper.make_tensor("idx1", TensorProto.INT64, [1], [1]),
+             helper.make_tensor("idx0", TensorProto.INT64, [1], [2 * goal_stack - 2]),
+             helper.make_tensor("idx1", TensorProto.INT64, [1], [2 * goal_stack - 1]),
              helper.make_tensor("axis1", TensorProto.INT64, [1], [1]),
-             helper.make_tensor("ends", TensorProto.INT64, [1], [2])]
+             helper.make_tensor("ends", TensorProto.INT64, [1], [2 * goal_stack])]
     nodes = [
         helper.make_node("Cast", ["image"], ["imgf"], to=TensorProto.FLOAT),
         helper.make_node("ReduceMean", ["imgf"], ["imgm"], keepdims=0),
@@ -64,7 +68,7 @@ def build(out: str | Path, image_size: int = 64, frame_stack: int = 4, distance_
     graph = helper.make_graph(
         nodes, "goal_seeker",
         [helper.make_tensor_value_info("image", TensorProto.UINT8, [None, 3 * frame_stack, image_size, image_size]),
-         helper.make_tensor_value_info("goal", TensorProto.FLOAT, [None, 2])],
+         helper.make_tensor_value_info("goal", TensorProto.FLOAT, [None, 2 * goal_stack])],
         [helper.make_tensor_value_info("q_forward", TensorProto.FLOAT, [None, len(LEVELS)]),
          helper.make_tensor_value_info("q_lateral", TensorProto.FLOAT, [None, len(LEVELS)])],
         inits)
@@ -80,7 +84,7 @@ def build(out: str | Path, image_size: int = 64, frame_stack: int = 4, distance_
         "sha256": hashlib.sha256(blob).hexdigest(),
         "inputs": {"image": {"name": "image", "shape": [None, 3 * frame_stack, image_size, image_size],
                              "dtype": "uint8"},
-                   "goal": {"name": "goal", "shape": [None, 2], "dtype": "float32"}},
+                   "goal": {"name": "goal", "shape": [None, 2 * goal_stack], "dtype": "float32"}},
         "outputs": {"forward": {"name": "q_forward", "shape": [None, len(LEVELS)], "dtype": "float32"},
                     "lateral": {"name": "q_lateral", "shape": [None, len(LEVELS)], "dtype": "float32"}},
         "image_size": image_size,
@@ -90,7 +94,8 @@ def build(out: str | Path, image_size: int = 64, frame_stack: int = 4, distance_
         "max_speed": max_speed,
         "step_seconds": step_seconds,
         "goal_features": {"distance_scale": distance_scale, "function":
-                          "tello_npe.observation.goal_features(distance, bearing, distance_scale)"},
+                          "tello_npe.observation.goal_features(distance, bearing, distance_scale)",
+                          **({"stack": goal_stack} if goal_stack > 1 else {})},
         "method": "reference (hand-written goal seeker, ignores the camera; for testing the flight machinery)",
         "arena": "any",
         "evaluation": {},

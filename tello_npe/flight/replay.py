@@ -124,9 +124,27 @@ def analyse(data: FlightLogData) -> dict:
     return report
 
 
+def stacked_goal_features(times_ns: np.ndarray, rows: list[tuple[float, float]], newest_ns: int,
+                          newest: tuple[float, float], depth: int, interval_ns: int, scale: float) -> np.ndarray:
+    """The goal features a policy stacking `depth` goal vectors `interval_ns` apart would have had at newest_ns.
+
+    `times_ns` (sorted) and `rows` (distance, bearing) are the logged decisions; each older slot takes the
+    newest one at or before its time (the first logged where none is that old, as the flight's TimedStack
+    fills), the newest slot `newest`, the decision's own. Oldest first, as `goal_features` per slot.
+    """
+    from tello_npe.observation import goal_features
+
+    parts = []
+    for k in range(depth - 1, 0, -1):
+        i = int(np.searchsorted(times_ns, newest_ns - k * interval_ns, side="right")) - 1
+        parts.append(goal_features(*rows[max(i, 0)], scale))
+    parts.append(goal_features(*newest, scale))
+    return np.concatenate(parts)
+
+
 def agreement(data: FlightLogData, policy) -> dict:
     """How often `policy` (a tello_npe.policy.runtime.Policy) picks the logged action."""
-    from tello_npe.observation import DEFAULT_DISTANCE_SCALE, goal_features, preprocess_frame
+    from tello_npe.observation import DEFAULT_DISTANCE_SCALE, preprocess_frame
 
     records = [m for m in data.topic(flog.POLICY) if m.data.get("action") and m.data.get("stack_ns")]
     obs_meta = data.meta("flight", "observation", {}) or {}
@@ -139,6 +157,12 @@ def agreement(data: FlightLogData, policy) -> dict:
     cam_times = np.array(sorted(cams), dtype=np.int64)
     scale = float(policy.goal_features.get("distance_scale", DEFAULT_DISTANCE_SCALE))
     cache: dict[int, np.ndarray] = {}
+    # a policy that stacks goal vectors gets the logged ones at its own frames' times
+    frame_time = (lambda r: int(r.get("frame_ns", r["stack_ns"][-1])))  # noqa: E731
+    goal_times = np.array([frame_time(m.data) for m in records], dtype=np.int64)
+    order = np.argsort(goal_times, kind="stable")
+    goal_times = goal_times[order]
+    goal_rows = [(float(records[i].data["distance"]), float(records[i].data["bearing"])) for i in order]
 
     def camera_frame(t: int) -> np.ndarray | None:
         """The policy's preprocessed frame from the newest camera frame at or before t."""
@@ -167,8 +191,8 @@ def agreement(data: FlightLogData, policy) -> dict:
                 skipped += 1
                 continue
             image = np.concatenate(frames, axis=0)
-        distance, bearing = float(r["distance"]), float(r["bearing"])
-        goal = goal_features(distance, bearing, scale)
+        goal = stacked_goal_features(goal_times, goal_rows, frame_time(r), (float(r["distance"]), float(r["bearing"])),
+                                     policy.goal_stack, interval_ns, scale)
         act = policy.act(image, goal)
         logged = [int(v) for v in r["action"]]
         f_ok, l_ok = act.forward == logged[0], act.lateral == logged[1]

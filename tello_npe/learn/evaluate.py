@@ -81,7 +81,7 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
             policy = policy.with_decision(DecisionRule.cautious_for(settings, forward_quantile))
         env = TelloNPEEnv(arena=arena, image_size=policy.image_size, frame_stack=policy.frame_stack,
                           max_steps=max_steps, step_seconds=policy.step_seconds, frame_spacing=policy.frame_spacing,
-                          max_speed=policy.max_speed)
+                          max_speed=policy.max_speed, goal_stack=policy.goal_stack > 1)
 
         def act(image, goal):
             a = policy.act(image, goal)

@@ -1,7 +1,7 @@
 """The left-right mirror of an observation and of the actions it calls for.
 
 The twin is symmetric under the reflection y -> -y of the body frame: the
-camera image flips left to right, the goal's bearing changes sign, the
+camera image flips left to right, every bearing of the goal changes sign, the
 lateral velocity changes sign and the forward one does not. The teacher's
 choices follow the same symmetry (its escape side is the side of the line
 to the goal that the drone is on). So every stored transition is also a
@@ -28,8 +28,8 @@ from tello_npe import actions
 from tello_npe.policy.runtime import HEAD_NAMES
 
 LATERAL = HEAD_NAMES.index("lateral")
-BEARING = 1
-"""Index of the bearing in the goal features ([distance / scale, bearing / pi])."""
+BEARINGS = slice(1, None, 2)
+"""The bearings in the goal features: [distance / scale, bearing / pi] per stacked time."""
 
 if tuple(-v for v in reversed(actions.LEVELS)) != tuple(actions.LEVELS):
     raise ImportError(f"tello_npe.learn.mirror needs levels symmetric about hover, got {actions.LEVELS}")
@@ -38,7 +38,7 @@ if tuple(-v for v in reversed(actions.LEVELS)) != tuple(actions.LEVELS):
 def mirror_batch(batch, mask: np.ndarray):
     """The batch with the samples where `mask` is True replaced by their mirror images (a new Batch).
 
-    Images (B, C, S, S) flip along the width; the bearing of the goal changes sign; the lateral level of the
+    Images (B, C, S, S) flip along the width; every bearing of the goal changes sign; the lateral level of the
     agent's and the teacher's actions becomes n_levels - 1 - level; the teacher's lateral velocity changes
     sign; depth rays (symmetric angles, -90..+90 degrees) reverse their order. Reward and termination are
     unchanged: the mirrored scene is as far from the goal and as close to the obstacles.
@@ -59,7 +59,7 @@ def mirror_batch(batch, mask: np.ndarray):
         if len(g) != len(mask):
             return g
         g = g.copy()
-        g[mask, BEARING] = -g[mask, BEARING]
+        g[np.ix_(mask, np.arange(g.shape[1])[BEARINGS])] *= -1.0
         return g
 
     def levels(a):
@@ -89,7 +89,7 @@ class MirroredQ(torch.nn.Module):
         self.net = net
         self.config = net.config
         sign = torch.ones(net.config.goal_dim)
-        sign[BEARING] = -1.0
+        sign[BEARINGS] = -1.0
         self.register_buffer("goal_sign", sign)
 
     def forward(self, image: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, ...]:

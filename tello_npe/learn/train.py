@@ -187,6 +187,9 @@ class Settings:
     """upper brightness factor"""
     noise_std: float = 5.0
     """Gaussian noise std in 0..255 units"""
+    goal_stack: bool = False
+    """feed the goal vector at the times of every stacked frame, oldest first (2 x frame_stack features), not
+    only the newest: with the heading held, how the drone moved since each frame it remembers"""
     mirror_augment: float = 0.0
     """probability that a sampled transition is replaced by its left-right mirror image (image flipped, goal
     bearing, lateral levels and the teacher's lateral velocity negated: tello_npe.learn.mirror); 0: never"""
@@ -216,7 +219,8 @@ class Settings:
         return NetworkConfig(image_size=self.image_size, frame_stack=self.frame_stack,
                              conv_channels=ints(self.conv_channels), conv_kernels=ints(self.conv_kernels),
                              conv_strides=ints(self.conv_strides), goal_hidden=self.goal_hidden,
-                             hidden=ints(self.hidden), aux_outputs=self.aux_rays)
+                             hidden=ints(self.hidden), aux_outputs=self.aux_rays,
+                             goal_dim=2 * (self.frame_stack if self.goal_stack else 1))
 
     def alpha_schedule(self) -> AlphaSchedule:
         if self.method == "d3qn":
@@ -334,7 +338,8 @@ def make_env(arena: str, s: Settings, max_steps: int | None = None):
                        teacher_memory=s.teacher_memory and bool(s.teacher_view_deg),  # view 0: the authors' teacher
                        frame_spacing=s.frame_spacing, teacher_escape=s.teacher_escape,
                        teacher_repulsion_gain=s.teacher_repulsion_gain, teacher_extra_margin=s.teacher_extra_margin,
-                       teacher_swirl=s.teacher_swirl, aux_rays=s.aux_rays, aux_range=s.aux_range)
+                       teacher_swirl=s.teacher_swirl, aux_rays=s.aux_rays, aux_range=s.aux_range,
+                       goal_stack=s.goal_stack)
 
 
 def env_description(env, s: Settings) -> dict:
@@ -348,6 +353,17 @@ def env_description(env, s: Settings) -> dict:
             break
     if scale is None:
         scale = observation.DEFAULT_DISTANCE_SCALE
+    goal = {
+        "function": "tello_npe.observation.goal_features(distance, bearing, distance_scale)",
+        "features": ["distance / distance_scale", "bearing / pi"],
+        "distance_scale": float(scale),
+        "bearing_scale": 1.0 / math.pi,
+        "bearing": "rad from the body x axis, counter-clockwise positive, wrapped to [-pi, pi]",
+    }
+    if s.goal_stack:
+        goal["stack"] = s.frame_stack
+        goal["stacking"] = ("the features at the times of the stacked frames, oldest first, frame_interval apart "
+                            "(tello_npe.observation.StepStack, TimedStack); the first of an episode fills the stack")
     return {
         "action_levels": list(actions.LEVELS),
         "max_speed": s.max_speed,
@@ -355,13 +371,7 @@ def env_description(env, s: Settings) -> dict:
         "frame_spacing": s.frame_spacing,
         "frame_interval": round(s.frame_spacing * s.step_seconds, 6),
         "max_steps": s.max_steps,
-        "goal_features": {
-            "function": "tello_npe.observation.goal_features(distance, bearing, distance_scale)",
-            "features": ["distance / distance_scale", "bearing / pi"],
-            "distance_scale": float(scale),
-            "bearing_scale": 1.0 / math.pi,
-            "bearing": "rad from the body x axis, counter-clockwise positive, wrapped to [-pi, pi]",
-        },
+        "goal_features": goal,
     }
 
 
@@ -567,7 +577,7 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
     learner = Learner(s)
     cfg = learner.online.config
     replay = FrameReplay(s.buffer_size, (3, cfg.image_size, cfg.image_size), cfg.frame_stack,
-                         spacing=s.frame_spacing, aux_dim=s.aux_rays)
+                         goal_dim=cfg.goal_dim, spacing=s.frame_spacing, aux_dim=s.aux_rays)
 
     state = {"episodes": 0, "env_steps": 0, "wall_seconds": 0.0, "best_validation": -1.0}
     curves_path = out / "curves.csv"

@@ -8,8 +8,9 @@ Before a model is used, the card must describe exactly the file beside it:
 - the file's sha256 equals the card's `sha256`;
 - the graph's inputs and outputs have the names, element types and shapes
   the card lists (batch dimension free);
-- the card's `image_size`, `frame_stack` and `action_levels` agree with
-  those shapes;
+- the card's `image_size`, `frame_stack`, `goal_features.stack` (1, the
+  newest goal vector, where absent; or frame_stack, one per stacked frame)
+  and `action_levels` agree with those shapes;
 - the numbers the flight flies by are usable: `action_levels` are the
   levels `tello_npe.actions` maps to velocities (a model trained on other
   levels would fly at speeds it never learned), `max_speed`, `step_seconds`
@@ -215,6 +216,13 @@ class Policy:
         expected = [3 * int(card["frame_stack"]), int(card["image_size"]), int(card["image_size"])]
         if [int(d) for d in image_shape[1:]] != expected:
             self._fail("inputs.image.shape", f"is {image_shape}, image_size/frame_stack say [batch, {expected}]")
+        stack = card["goal_features"].get("stack", 1) if isinstance(card["goal_features"], dict) else None
+        if stack not in (1, card["frame_stack"]) or isinstance(stack, bool):
+            self._fail("goal_features.stack", f"is {stack!r}: the goal vector stacks at the frames' times, so it "
+                                              f"must be 1 or frame_stack ({card['frame_stack']})")
+        goal_shape = card["inputs"]["goal"]["shape"]
+        if [int(d) for d in goal_shape[1:]] != [2 * stack]:
+            self._fail("inputs.goal.shape", f"is {goal_shape}, goal_features.stack {stack} says [batch, {2 * stack}]")
 
     def _check_flight_numbers(self) -> None:
         card = self.card
@@ -317,3 +325,8 @@ class Policy:
     @property
     def goal_features(self) -> dict:
         return dict(self.card["goal_features"])
+
+    @property
+    def goal_stack(self) -> int:
+        """How many goal vectors the input stacks, at the times of the stacked frames, oldest first (1: the newest)."""
+        return int(self.card["goal_features"].get("stack", 1))
