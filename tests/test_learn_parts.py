@@ -278,3 +278,18 @@ def test_weight_averages_follow_the_online_weights_by_their_decay():
     with pytest.raises(ValueError, match="weight_averages: decay 1.0"):
         Learner(Settings(image_size=32, frame_stack=2, weight_averages="1.0"))
 
+
+
+def test_the_learning_rate_decays_by_a_cosine_to_its_final_value():
+    s = Settings(image_size=32, frame_stack=2, alpha_start=0.0, alpha_increment=0.0, alpha_cap=0.0,
+                 learning_rate=1e-3, lr_final=1e-4, lr_decay_updates=4, batch_size=8)
+    learner = Learner(s)
+    # by hand: 1e-4 + 9e-4 * (1 + cos(pi * k / 4)) / 2
+    want = [1e-3, 1e-4 + 9e-4 * (1 + math.cos(math.pi / 4)) / 2, 5.5e-4,
+            1e-4 + 9e-4 * (1 + math.cos(3 * math.pi / 4)) / 2, 1e-4, 1e-4]
+    assert [learner.learning_rate(k) for k in range(6)] == pytest.approx(want)
+    replay, rng = _batch()
+    used = [learner.update(replay.sample(8, rng), rng)["lr"] for _ in range(6)]
+    assert used == pytest.approx(want)  # update k steps with the rate of k, the optimiser's own
+    constant = Learner(Settings(image_size=32, frame_stack=2, learning_rate=3e-4))
+    assert constant.learning_rate(10 ** 6) == 3e-4

@@ -101,6 +101,11 @@ class Settings:
 
     learning_rate: float = 1e-4
     """Adam learning rate (the paper: 1e-4)"""
+    lr_decay_updates: int = 0
+    """cosine decay of the learning rate from learning_rate to lr_final over this many updates, then lr_final
+    (0: constant). A 44-minute imitation run on this CPU makes about 110,000 updates"""
+    lr_final: float = 1e-5
+    """the learning rate at the end of lr_decay_updates"""
     batch_size: int = 32
     """minibatch size (the paper: 64)"""
     gamma: float = 0.99
@@ -401,6 +406,14 @@ class Learner:
         self.averages = {d: copy.deepcopy(self.online).requires_grad_(False) for d in s.average_decays()}
         """decay -> a network holding the exponential moving average of the online weights"""
 
+    def learning_rate(self, grad_steps: int) -> float:
+        """The learning rate of update number `grad_steps` (lr_decay_updates: a cosine from learning_rate down)."""
+        s = self.s
+        if s.lr_decay_updates <= 0:
+            return s.learning_rate
+        done = min(1.0, grad_steps / s.lr_decay_updates)
+        return s.lr_final + (s.learning_rate - s.lr_final) * 0.5 * (1.0 + math.cos(math.pi * done))
+
     def update_averages(self) -> None:
         online = list(self.online.parameters())
         for decay, avg in self.averages.items():
@@ -478,6 +491,9 @@ class Learner:
         if aux_pred is not None:  # the depth rays: teaches the encoder distance, whatever alpha is
             aux_loss = F.mse_loss(aux_pred, torch.from_numpy(batch.aux))
             loss = loss + s.aux_weight * aux_loss
+        if s.lr_decay_updates > 0:
+            for group in self.optimizer.param_groups:
+                group["lr"] = self.learning_rate(self.grad_steps)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if s.max_grad_norm > 0:
@@ -488,7 +504,7 @@ class Learner:
         if self.grad_steps % s.target_update_interval == 0:
             self.target.load_state_dict(self.online.state_dict())
         out = {"loss": loss.item(), "td": td.item() if need_td else math.nan, "imitation": imitation.item(),
-               "alpha": alpha}
+               "alpha": alpha, "lr": self.optimizer.param_groups[0]["lr"]}
         if aux_loss is not None:
             out["aux"] = aux_loss.item()
         return out
