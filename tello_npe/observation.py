@@ -100,6 +100,10 @@ class TimedStack:
     def __len__(self) -> int:
         return len(self._history)
 
+    @property
+    def newest_time(self) -> float:
+        return self._history[-1][0]
+
     def stacked(self, t: float | None = None) -> np.ndarray:
         if not self._history:
             raise ValueError("no entry yet")

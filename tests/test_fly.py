@@ -161,6 +161,7 @@ def test_lab_flight_reaches_the_goal_lands_and_logs_everything(work, capsys):
     assert data.summary["latency_ms_p50"] is not None and data.summary["decisions"] > 50
     assert data.meta("flight", "twin") is True and data.meta("flight", "model_card")["sha256"]
     assert data.meta("flight", "config")["supervisor"]["pose_hold_age"] == 0.3
+    assert data.meta("flight", "observation")["goal_stack"] == 1  # the reference takes the newest goal vector
     for topic in (flog.CAMERA, flog.OBSERVATION, flog.POLICY, flog.RC, flog.TELLO_STATE, flog.pose_topic("tello1")):
         assert data.topic(topic), topic
     kinds = {m.data["kind"] for m in data.topic(flog.RC)}

@@ -293,3 +293,38 @@ def test_the_learning_rate_decays_by_a_cosine_to_its_final_value():
     assert used == pytest.approx(want)  # update k steps with the rate of k, the optimiser's own
     constant = Learner(Settings(image_size=32, frame_stack=2, learning_rate=3e-4))
     assert constant.learning_rate(10 ** 6) == 3e-4
+
+
+def test_mirror_augment_trains_on_the_mirrored_batch():
+    """mirror_augment 1: the update is the one on mirror_batch(batch) (TD and imitation both), and
+    mirror_augment 0.5 mirrors some samples and not others."""
+    from tello_npe.learn.mirror import mirror_batch
+
+    kw = dict(image_size=32, frame_stack=2, alpha_start=0.3, alpha_increment=0.0, alpha_cap=0.3,
+              learning_rate=1e-3, batch_size=16, augment=False)
+    torch.manual_seed(0)
+    mirrored = Learner(Settings(**kw, mirror_augment=1.0))
+    torch.manual_seed(0)
+    by_hand = Learner(Settings(**kw))
+    replay, rng = _batch()
+    batch = replay.sample(16, rng, True)
+    a = mirrored.update(batch, np.random.default_rng(1))
+    b = by_hand.update(mirror_batch(batch, np.ones(16, bool)), np.random.default_rng(1))
+    c = Learner(Settings(**kw)).update(batch, np.random.default_rng(1))
+    assert a["td"] == pytest.approx(b["td"]) and a["imitation"] == pytest.approx(b["imitation"])
+    assert a["imitation"] != pytest.approx(c["imitation"])  # the mirror changed what was learned
+    for p, q in zip(mirrored.online.parameters(), by_hand.online.parameters()):
+        torch.testing.assert_close(p, q)
+    with pytest.raises(ValueError, match="mirror_augment: Learner.update needs the training's rng"):
+        mirrored.update(batch)
+
+
+def test_mirrored_lateral_labels_get_symmetric_level_weights():
+    s = Settings(image_size=32, frame_stack=2, imitation_balance=1.0, mirror_augment=0.5)
+    learner = Learner(s)
+    for _ in range(30):
+        learner.count_teacher([4, 0])  # forward full speed, lateral always hard right
+    lateral = learner.level_weights(1).numpy()
+    assert lateral == pytest.approx(lateral[::-1])  # half the labels trained on are mirrored: hard left too
+    assert lateral[0] < lateral[2]  # and the common levels still weigh less than the rare ones
+    assert learner.level_weights(0).numpy()[4] < learner.level_weights(0).numpy()[0]  # forward: unmirrored

@@ -200,3 +200,20 @@ def test_mirror_augmented_training_and_a_mirrored_export(tmp_path):
     np.testing.assert_allclose(fwd, ((direct[0] + mirrored[0]) / 2).numpy(), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(lat, ((direct[1] + torch.flip(mirrored[1], dims=[-1])) / 2).numpy(),
                                rtol=1e-4, atol=1e-5)
+
+
+def test_a_goal_stacking_policy_trains_exports_and_evaluates(tmp_path):
+    """--goal-stack: 2 x frame_stack goal features from the env through the replay, the card and the runtime
+    into the evaluation, mirrored at export too."""
+    out = tmp_path / "goals"
+    args = parse(["--method", "npe", "--preset", "imitation-mirror", "--goal-stack", "--arena", "simple",
+                  "--episodes", "3", "--seed", "6", "--out", str(out), "--quiet"] + TINY)
+    assert train_mod.run(args) == 0
+    record = json.loads((out / "run.json").read_text())
+    assert record["network"]["goal_dim"] == 4 and record["env"]["goal_features"]["stack"] == 2
+    assert record["progress"]["grad_steps"] > 0
+    onnx_path, card_path = export_mod.export(out, tmp_path / "g.onnx", mirror=True)
+    policy = Policy(onnx_path)
+    assert policy.goal_stack == 2 and policy.goal_shape == (4,)
+    summary, results = evaluate_mod.evaluate(str(onnx_path), "simple", episodes=2, seed=0, max_steps=30)
+    assert summary["episodes"] == 2 and len(results) == 2

@@ -77,7 +77,8 @@ def test_mirror_batch_by_hand():
             assert m.teacher_velocity[i].tolist() == [b.teacher_velocity[i, 0], -b.teacher_velocity[i, 1]]
             assert m.aux[i].tolist() == b.aux[i][::-1].tolist()  # rays -90..+90 become +90..-90
         else:
-            for name in ("obs_image", "next_image", "obs_goal", "action", "teacher", "teacher_velocity", "aux"):
+            for name in ("obs_image", "next_image", "obs_goal", "next_goal", "action", "teacher", "teacher_velocity",
+                         "aux"):
                 assert np.array_equal(getattr(m, name)[i], getattr(b, name)[i]), name
     assert np.array_equal(m.reward, b.reward) and np.array_equal(m.terminated, b.terminated)
     # the input batch is left as it was, and mirroring twice gives it back

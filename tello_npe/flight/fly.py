@@ -342,6 +342,10 @@ class Flight:
             self._stack.push(t_frame, chw.transpose(1, 2, 0))
             self._stack_stamps.append((t_frame, self.ns(t_frame)))
             del self._stack_stamps[: max(0, len(self._stack_stamps) - self._stack._history.maxlen)]
+            if self._goal_stack is not None and position is not None and goal is not None:
+                # the goal vector of every frame, as the image stack keeps every frame (before takeoff too: both
+                # stacks hold what the drone saw and where it was, whatever rate the policy decides at)
+                self._push_goal(t_frame, position, yaw, goal, goal_vector)
         if self.settings.rate_hz <= 0:  # at the video rate: on every new frame
             due = frame is not None
         else:  # at the configured rate, over the newest frame (its arrival starts the latency clock)
@@ -418,6 +422,11 @@ class Flight:
             gc.collect(0 if self._ticks % 50 else 1)
         return decision
 
+    def _push_goal(self, t_frame, position, yaw, goal, goal_vector) -> None:
+        from tello_npe.observation import goal_features
+
+        self._goal_stack.push(t_frame, goal_features(*goal_vector(position[:2], yaw, goal[:2]), self._scale))
+
     def _decide(self, t_frame, position, yaw, goal, goal_vector):
         from tello_npe.actions import action_to_velocity
         from tello_npe.observation import goal_features
@@ -427,7 +436,8 @@ class Flight:
         stamps = _stack_stamps(self._stack_stamps, t_frame, self._stack.depth, self._interval)
         gf = goal_features(distance, bearing, self._scale)
         if self._goal_stack is not None:
-            self._goal_stack.push(t_frame, gf)
+            if not len(self._goal_stack) or self._goal_stack.newest_time < t_frame:
+                self._goal_stack.push(t_frame, gf)  # no pose at that frame's arrival: this decision's own
             gf = self._goal_stack.stacked(t_frame)
         t0 = time.perf_counter()
         act = self.policy.act(image, gf)
@@ -714,7 +724,7 @@ def run(args: argparse.Namespace) -> int:
         "obstacles": obstacles_to_json(obstacles), "body_radius": body_radius, "dry_run": bool(args.dry_run),
         "observation": {} if policy is None else {
             "image_size": policy.image_size, "frame_stack": policy.frame_stack,
-            "interval": policy.frame_interval,
+            "interval": policy.frame_interval, "goal_stack": policy.goal_stack,
             "distance_scale": float(policy.goal_features.get("distance_scale", 10.0))},
         "sim": twin_meta, "seed": args.seed if args.sim else None, "faults": args.faults or "",
         "tello": f"{host}:{port}",

@@ -148,7 +148,7 @@ def agreement(data: FlightLogData, policy) -> dict:
 
     records = [m for m in data.topic(flog.POLICY) if m.data.get("action") and m.data.get("stack_ns")]
     obs_meta = data.meta("flight", "observation", {}) or {}
-    interval_ns = int(policy.frame_interval * 1e9)  # the other policy's own frame spacing
+    interval_ns = int(round(policy.frame_interval * 1e9))  # the other policy's own frame spacing
     exact = (int(obs_meta.get("image_size", -1)) == policy.image_size
              and int(obs_meta.get("frame_stack", -1)) == policy.frame_stack
              and abs(float(obs_meta.get("interval", -1.0)) - policy.frame_interval) < 1e-6)
@@ -191,8 +191,13 @@ def agreement(data: FlightLogData, policy) -> dict:
                 skipped += 1
                 continue
             image = np.concatenate(frames, axis=0)
-        goal = stacked_goal_features(goal_times, goal_rows, frame_time(r), (float(r["distance"]), float(r["bearing"])),
-                                     policy.goal_stack, interval_ns, scale)
+        logged_goal = r.get("goal_features") or []
+        if exact and len(logged_goal) == 2 * policy.goal_stack:  # the stack the flight fed, as it was
+            goal = np.asarray(logged_goal, dtype=np.float32)
+        else:  # rebuilt from the decisions' goal vectors at this policy's frame times
+            goal = stacked_goal_features(goal_times, goal_rows, frame_time(r),
+                                         (float(r["distance"]), float(r["bearing"])), policy.goal_stack, interval_ns,
+                                         scale)
         act = policy.act(image, goal)
         logged = [int(v) for v in r["action"]]
         f_ok, l_ok = act.forward == logged[0], act.lateral == logged[1]

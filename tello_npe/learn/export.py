@@ -1,7 +1,8 @@
 """`tello-npe export runs/NAME --out models/NAME.onnx`: the ONNX graph and its JSON card.
 
 The graph takes `image` (uint8, (batch, stack*3, S, S), scaled to [0, 1]
-inside) and `goal` (float32, (batch, 2)) and outputs `q_forward` and
+inside) and `goal` (float32, (batch, 2 x the card's goal_features.stack,
+1 unless trained with --goal-stack)) and outputs `q_forward` and
 `q_lateral` (float32, (batch, 5)). The card beside it (models/NAME.json)
 says everything the flight needs to feed it and to trust it; see
 `tello_npe.policy.runtime` for the checks made when it is loaded.

@@ -53,7 +53,7 @@ from tello_npe.apf import ESCAPE_SIDES
 from tello_npe.fuzzy import memberships
 from tello_npe.learn.episodes import VALIDATION_SEED_BASE, run_episodes, train_layout_seed
 from tello_npe.learn.network import NetworkConfig, QNetwork
-from tello_npe.learn.mirror import mirror_batch
+from tello_npe.learn.mirror import LATERAL, mirror_batch
 from tello_npe.learn.replay import FrameReplay, augment_torch
 from tello_npe.learn.schedule import AlphaSchedule, linear
 
@@ -427,6 +427,8 @@ class Learner:
         if self.s.imitation_balance <= 0 or self.teacher_counts[head].sum() == 0:
             return None
         counts = self.teacher_counts[head] + 1.0  # a level never seen yet still gets a finite weight
+        if head == LATERAL and self.s.mirror_augment > 0:  # the labels trained on: mirrored with that probability
+            counts = (1.0 - self.s.mirror_augment) * counts + self.s.mirror_augment * counts[::-1]
         freq = counts / counts.sum()
         w = freq ** -self.s.imitation_balance
         return torch.as_tensor(w / float((freq * w).sum()), dtype=torch.float32)
@@ -491,9 +493,8 @@ class Learner:
         if aux_pred is not None:  # the depth rays: teaches the encoder distance, whatever alpha is
             aux_loss = F.mse_loss(aux_pred, torch.from_numpy(batch.aux))
             loss = loss + s.aux_weight * aux_loss
-        if s.lr_decay_updates > 0:
-            for group in self.optimizer.param_groups:
-                group["lr"] = self.learning_rate(self.grad_steps)
+        for group in self.optimizer.param_groups:  # every update: a resumed optimiser keeps its old rate otherwise
+            group["lr"] = self.learning_rate(self.grad_steps)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if s.max_grad_norm > 0:

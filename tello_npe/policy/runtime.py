@@ -264,9 +264,9 @@ class Policy:
     # -- inference ---------------------------------------------------------------------------------
 
     def q_values(self, image: np.ndarray, goal: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Q-values (5,) per head for one observation: image uint8 (stack*3, S, S), goal float32 (2,).
+        """Q-values (5,) per head for one observation: image uint8 (stack*3, S, S), goal float32 (2 * goal_stack,).
 
-        A batch (B, stack*3, S, S) / (B, 2) gives (B, 5) per head.
+        A batch (B, stack*3, S, S) / (B, 2 * goal_stack) gives (B, 5) per head.
         """
         single = image.ndim == len(self.image_shape)
         if single:
