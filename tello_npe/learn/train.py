@@ -266,6 +266,8 @@ PRESETS: dict[str, dict] = {
     # `imitation-fuzzy` with every sampled transition mirrored left-right with probability 0.5 (fifth round).
     "imitation-mirror": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0, imitation_targets="fuzzy",
                              mirror_augment=0.5),
+    # `guided` (alpha rising to 0.3: NPE-DRL's TD term) with fuzzy targets and the mirror (fifth round).
+    "guided-mirror": dict(_GUIDED, imitation_targets="fuzzy", mirror_augment=0.5),
     # `guided` and `imitation` with the wide-berth teacher (_WIDE_BERTH).
     "guided-wide": dict(_GUIDED, **_WIDE_BERTH),
     "imitation-wide": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0, **_WIDE_BERTH),
