@@ -93,7 +93,8 @@ class MirroredQ(torch.nn.Module):
         self.register_buffer("goal_sign", sign)
 
     def forward(self, image: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        direct = self.net(image, goal)
-        mirrored = self.net(torch.flip(image, dims=[-1]), goal * self.goal_sign)
-        return tuple((d + (torch.flip(m, dims=[-1]) if h == LATERAL else m)) / 2.0
-                     for h, (d, m) in enumerate(zip(direct, mirrored)))
+        # one pass over a batch of both views: cheaper in flight than two passes of one
+        n = image.shape[0]
+        both = self.net(torch.cat([image, torch.flip(image, dims=[-1])]), torch.cat([goal, goal * self.goal_sign]))
+        return tuple((q[:n] + (torch.flip(q[n:], dims=[-1]) if h == LATERAL else q[n:])) / 2.0
+                     for h, q in enumerate(both))
