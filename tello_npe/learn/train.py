@@ -251,19 +251,21 @@ _WIDE_BERTH = dict(teacher_repulsion_gain=3.0, teacher_extra_margin=0.2, teacher
 """A teacher that reacts about 0.5 m earlier and slides round an obstacle more than it brakes in front of it."""
 
 PRESETS: dict[str, dict] = {
-    # What trains models/npe.onnx, the policy `fly` flies by default: 4 frames 3 steps apart (2.7 s of
-    # memory); the teacher flies first (probability 1 falling to 0 over 30k steps) and is imitated alone
-    # (alpha 0) for the first 3,000 updates, then alpha rises by 0.05 every 3,000 updates to 0.3; imitation
-    # temperature 0.2; the all-seeing teacher sliding round the flank it is on (teacher_escape "drone");
-    # a 100k-frame replay. docs/training.md: 97% / 54% / 88% (simple / complex / lab), 44 minutes.
+    # What trained models/npe_guided.onnx (the default of `fly` until the fifth round): 4 frames 3 steps apart
+    # (2.7 s of memory); the teacher flies first (probability 1 falling to 0 over 30k steps) and is imitated
+    # alone (alpha 0) for the first 3,000 updates, then alpha rises by 0.05 every 3,000 updates to 0.3;
+    # imitation temperature 0.2; the all-seeing teacher sliding round the flank it is on (teacher_escape
+    # "drone"); a 100k-frame replay. docs/training.md: 97% / 54% / 88% (simple / complex / lab), 44 minutes.
     "guided": _GUIDED,
     # `guided` with alpha held at 0: imitation of the teacher alone, no RL (the ablation behind
     # models/npe_imitation.onnx: 97% / 70% / 86%, better in `complex` than with RL at this budget).
     "imitation": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0),
     # `imitation` with fuzzy targets: the memberships of the teacher's velocity in every level (docs/training.md,
-    # fourth round: level with hard targets for one network; two of them make models/npe_ensemble.onnx).
+    # fourth round: level with hard targets for one network; two of them made the fourth round's ensemble).
     "imitation-fuzzy": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0, imitation_targets="fuzzy"),
-    # `imitation-fuzzy` with every sampled transition mirrored left-right with probability 0.5 (fifth round).
+    # `imitation-fuzzy` with every sampled transition mirrored left-right with probability 0.5 (fifth round):
+    # two runs side by side, exported as one mirrored ensemble, are models/npe.onnx, the default of `fly`
+    # (100% / 84% / 91%, 44 minutes).
     "imitation-mirror": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0, imitation_targets="fuzzy",
                              mirror_augment=0.5),
     # `guided` (alpha rising to 0.3: NPE-DRL's TD term) with fuzzy targets and the mirror (fifth round).
@@ -776,7 +778,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the replay memory refills)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     parser.add_argument("--preset", choices=sorted(PRESETS), default=None,
-                        help="guided: what trained models/npe.onnx (the default of fly); imitation: guided with "
+                        help="imitation-mirror: two runs of it side by side make models/npe.onnx (the default of "
+                             "fly; export both with --mirror); guided: models/npe_guided.onnx; imitation: guided with "
                              "alpha 0 (models/npe_imitation.onnx); cpu: the defaults "
                              "(trained models/npe_v1.onnx, the first policy); memory: 4 frames 3 steps apart with the "
                              "memory teacher; paper: the authors' configuration (224x224, for a GPU)")
