@@ -1,4 +1,4 @@
-"""Fault profiles for the mock Tello (and the simulated Motive).
+"""Fault profiles for the mock Tello, the simulated Motive, and the twin's drone.
 
 A profile is a named built-in or a TOML/JSON file with one section per
 simulated device, so that each device reads only its own section:
@@ -21,6 +21,12 @@ battery_sag = { after_s = 0.0, percent = 60.0, per_minute = 0.0 }   # after `com
 link_loss = { after_s = 5.0, duration_s = 4.0 }                     # after `command`; duration 0 = forever
 
 [motive]                     # read by sim/motive.py; this module keeps it as a plain dict
+
+[drone]                      # the twin's drone unlike the default one (sim/twin.py MotionParams)
+speed_per_unit = 0.03        # m/s per horizontal rc unit (default 0.04): what `tello-npe calibrate` measures
+vertical_per_unit = 0.01     # m/s per rc unit, climb
+yaw_rate_per_unit_deg = 1.0  # deg/s per rc unit
+tau_horizontal = 0.25        # s, how fast it reaches a commanded velocity
 ```
 
 Every random draw comes from a per-kind generator seeded from (seed, kind),
@@ -102,11 +108,25 @@ class TelloFaults:
 
 
 @dataclass(frozen=True)
+class DroneVariation:
+    """How the twin's drone differs from the default motion model; None keeps the default."""
+
+    speed_per_unit: float | None = None  # m/s per rc unit (a, b)
+    vertical_per_unit: float | None = None  # m/s per rc unit (c)
+    yaw_rate_per_unit_deg: float | None = None  # deg/s per rc unit (d)
+    tau_horizontal: float | None = None  # s
+
+    def overrides(self) -> dict[str, float]:
+        return {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None}
+
+
+@dataclass(frozen=True)
 class FaultProfile:
     name: str
     description: str = ""
     seed: int = 0
     tello: TelloFaults = field(default_factory=TelloFaults)
+    drone: DroneVariation = field(default_factory=DroneVariation)
     #: raw sections for other devices (``motive``, ...), validated by their owners
     sections: dict[str, dict[str, Any]] = field(default_factory=dict)
 
@@ -143,10 +163,14 @@ BUILTIN: dict[str, dict[str, Any]] = {
         "description": "takeoff answers error",
         "tello": {"error_commands": ["takeoff"]},
     },
+    "slow-drone": {
+        "description": "the drone flies 25 % slower per rc unit than the default rc scale says (0.03 m/s)",
+        "drone": {"speed_per_unit": 0.03},
+    },
 }
 
 _TOP_KEYS = {"seed", "description", "name"}
-_SECTIONS = {"tello", "motive"}
+_SECTIONS = {"tello", "motive", "drone"}
 
 
 def _num(src: str, key: str, value: Any, lo: float | None = None, hi: float | None = None) -> float:
@@ -221,14 +245,28 @@ def parse_profile(data: dict[str, Any], src: str, name: str | None = None) -> Fa
     if not isinstance(desc, str):
         raise FaultProfileError(f"{src}: description must be a string")
     tello = parse_tello(data.get("tello", {}), src, seed)
+    drone = parse_drone(data.get("drone", {}), src)
     sections = {}
-    for k in _SECTIONS - {"tello"}:
+    for k in _SECTIONS - {"tello", "drone"}:
         if k in data:
             if not isinstance(data[k], dict):
                 raise FaultProfileError(f"{src}: [{k}] must be a table")
             sections[k] = dict(data[k])
     return FaultProfile(name=name or str(data.get("name", src)), description=desc, seed=seed,
-                        tello=tello, sections=sections)
+                        tello=tello, drone=drone, sections=sections)
+
+
+def parse_drone(section: dict[str, Any], src: str) -> DroneVariation:
+    """Validate a [drone] section into ``DroneVariation`` (every value a positive number)."""
+    if not isinstance(section, dict):
+        raise FaultProfileError(f"{src}: [drone] must be a table")
+    names = {f.name for f in fields(DroneVariation)}
+    kw: dict[str, float] = {}
+    for key, value in section.items():
+        if key not in names:
+            raise FaultProfileError(f"{src}: unknown key drone.{key} (known: {', '.join(sorted(names))})")
+        kw[key] = _num(src, f"drone.{key}", value, 1e-6, 100.0)
+    return DroneVariation(**kw)
 
 
 def load_profile(name_or_path: str | Path | None, seed: int | None = None) -> FaultProfile:

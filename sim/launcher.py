@@ -85,7 +85,7 @@ def usage_text(host: str, port: int) -> str:
 def run(args: argparse.Namespace) -> int:
     from sim.faults import FaultProfileError, load_profile
     from sim.mock_tello import MockConfig, MockTello
-    from sim.twin import Twin
+    from sim.twin import MotionParams, Twin
     from tello_npe.arena import ArenaError, load_arena
 
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
@@ -98,7 +98,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"tello-npe twin: {e}", file=sys.stderr)
         return 2
     host, port = args.tello
-    twin = Twin(arena, seed=args.seed)
+    twin = Twin(arena, seed=args.seed, motion=MotionParams().varied(profile.drone))
     if args.goal:
         twin.reset(goal=args.goal)
     lock = threading.RLock()

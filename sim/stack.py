@@ -175,13 +175,13 @@ def _child(argv: list[str]) -> int:
         from sim.faults import load_profile
         from sim.mock_tello import MockConfig, MockTello
         from sim.motive import MotiveFaults, SimulatedMotive
-        from sim.twin import Twin
+        from sim.twin import MotionParams, Twin
         from tello_npe.arena import load_arena
         from tello_npe.flight.summary import obstacles_to_json
 
         arena = load_arena(args.arena)
         profile = load_profile(args.faults, seed=args.seed) if args.faults else None
-        twin = Twin(arena, seed=args.seed)
+        twin = Twin(arena, seed=args.seed, motion=MotionParams().varied(profile.drone) if profile else None)
         goal = args.goal if args.goal in arena.goals else None
         layout = twin.reset(seed=args.seed, goal=goal)
         lock = threading.RLock()

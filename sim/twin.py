@@ -16,7 +16,7 @@ replaced, one body each.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 import pybullet as p
@@ -59,6 +59,15 @@ class MotionParams:
     tilt_per_acceleration: float = math.radians(2.5)  # rad per m/s^2: the attitude the state stream shows
     velocity_noise: float = 0.0  # m/s, std of a random gust added per physics step (seeded)
     rc_scale: RcScale = field(default_factory=RcScale)
+
+    def varied(self, drone) -> "MotionParams":
+        """These parameters with a fault profile's `[drone]` overrides (`sim.faults.DroneVariation`)."""
+        o = drone.overrides()
+        scale = {k: o[k] for k in ("speed_per_unit", "vertical_per_unit") if k in o}
+        if "yaw_rate_per_unit_deg" in o:
+            scale["yaw_rate_per_unit"] = math.radians(o["yaw_rate_per_unit_deg"])
+        rest = {k: o[k] for k in ("tau_horizontal",) if k in o}
+        return replace(self, rc_scale=replace(self.rc_scale, **scale), **rest)
 
 
 @dataclass(frozen=True)

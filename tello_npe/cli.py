@@ -22,6 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "export": ("tello_npe.learn.export", "export a training run to ONNX with its model card"),
     "fly": ("tello_npe.flight.fly", "fly the Tello to a goal with the policy (--sim: in the twin)"),
     "replay": ("tello_npe.flight.replay", "replay a flight log: what happened, what another policy would do"),
+    "calibrate": ("tello_npe.flight.calibrate", "measure the drone's rc scale and response from flight logs"),
     "bench": ("tello_npe.bench", "run the speed benchmarks and print their figures"),
 }
 

@@ -180,6 +180,36 @@ def test_lab_flight_reaches_the_goal_lands_and_logs_everything(work, capsys):
     assert a["both"] == 1.0 and a["decisions"] == len(data.topic(flog.POLICY))
     assert report["outcome"] == "success" and report["min_clearance_m"] > 0.5
 
+    # calibrate: the twin's default drone answers 0.04 m/s per horizontal rc unit, what the flight assumed
+    from tello_npe.flight.calibrate import calibrate
+
+    cal = calibrate([log_path])
+    assert cal["horizontal_per_unit"] == pytest.approx(0.04, rel=0.08), cal
+    assert cal["flown_with_rc_speed_per_unit"] == 0.04
+
+
+@pytest.mark.slow
+def test_calibrate_measures_a_slow_drone_and_its_calibrated_config_flies_it(work, capsys):
+    """The `slow-drone` twin moves 0.03 m/s per rc unit. Flown with the rc scale that says so, the rc sent is
+    the velocity over 0.03, and calibrating from that flight measures 0.03 again: the drone moved as asked."""
+    cfg = work["dir"] / "slow.toml"
+    cfg.write_text("[flight]\nrc_speed_per_unit = 0.03\n")
+    log_path = work["dir"] / "slow.mcap"
+    code, out, err, twin = fly("--arena", "lab", "--goal=-1.5,-2.5", "--model", work["model"], "--seed", "0",
+                               "--faults", "slow-drone", "--config", str(cfg), "--log", str(log_path))
+    assert code == 0, err[-3000:]
+    data = read_flight_log(log_path)
+    sent = [m.data for m in data.topic(flog.RC) if m.data["kind"] == "rc"]
+    assert sent and all(r["rc"][1] == max(-100, min(100, round(r["velocity"][0] / 0.03))) for r in sent)
+    from tello_npe import cli
+
+    assert cli.main(["calibrate", str(log_path), "--json"]) == 0
+    cal = json.loads(capsys.readouterr().out)
+    assert cal["horizontal_per_unit"] == pytest.approx(0.03, rel=0.08), cal
+    assert cal["flown_with_rc_speed_per_unit"] == 0.03
+    assert cal["suggested_flight_settings"]["rc_speed_per_unit"] == pytest.approx(0.03, rel=0.08)
+    assert cal["fits"]["vertical"]["per_unit"] is None  # altitude held: not commanded enough to measure
+
 
 @pytest.mark.slow
 def test_goal_box_is_the_live_rigid_body(work):

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from tello_npe.actions import RcScale
 from tello_npe.arena import load_arena
 from tello_npe.flight.fly import FlightSettings, _stack_stamps, load_config, parse_goal
 from tello_npe.flight.supervisor import SupervisorConfigError
@@ -51,11 +52,13 @@ def test_tello_address():
 def test_config_file_has_both_tables(tmp_path):
     p = tmp_path / "flight.toml"
     p.write_text("[supervisor]\nvideo_hold_age = 0.5\n[flight]\nrate_hz = 10\nheading_deg = 90\nkp_altitude = 2\n"
-                 "yaw_offset_deg = -4.5\n")
+                 "yaw_offset_deg = -4.5\nrc_speed_per_unit = 0.03\nrc_yaw_rate_per_unit_deg = 1.2\n")
     sup, flight = load_config(str(p), LAB)
     assert sup.video_hold_age == 0.5 and sup.geofence_margin == LAB.geofence_margin
     assert flight.rate_hz == 10 and flight.heading == pytest.approx(math.pi / 2) and flight.kp_altitude == 2
     assert flight.yaw_offset == pytest.approx(math.radians(-4.5))
+    # a calibrated rc scale replaces the default one (vertical: not set, so the default)
+    assert flight.rc_scale == RcScale(0.03, RcScale().vertical_per_unit, math.radians(1.2))
     p.write_text("[supervisor]\ngeofence_margin = 0.8\n")
     assert load_config(str(p), LAB)[0].geofence_margin == 0.8  # the file wins over the arena
     assert load_config(None, LAB)[1] == FlightSettings()
@@ -63,8 +66,10 @@ def test_config_file_has_both_tables(tmp_path):
 
 @pytest.mark.parametrize("text, message", [
     ("[flight]\nrate = 3\n", "[flight] unknown key 'rate'"),
-    ("[flight]\nheading = 1\n", "[flight] unknown key 'heading'"),
-    ("[flight]\nyaw_offset = 1\n", "[flight] unknown key 'yaw_offset'"),
+    ("[flight]\nheading = 1\n", "[flight] key 'heading': angles in config files are degrees, write 'heading_deg'"),
+    ("[flight]\nyaw_offset = 1\n", "write 'yaw_offset_deg'"),
+    ("[flight]\nrc_yaw_rate_per_unit = 0.02\n", "write 'rc_yaw_rate_per_unit_deg'"),
+    ("[flight]\nrc_speed_per_unit = 0\n", "[flight] key 'rc_speed_per_unit' must be > 0"),
     ("[flight]\nkp_heading = 'x'\n", "must be a number"),
     ("[fly]\nx = 1\n", "unknown table(s) ['fly']"),
     ("[supervisor]\nvideo_land_age = 0.1\n", "must not exceed 'video_land_age'"),

@@ -211,11 +211,26 @@ def test_profile_file_toml_and_json_with_motive_section(tmp_path):
     ({"tello": {"video_freeze": {"after_s": 1, "mode": "melt"}}}, "tello.video_freeze.mode"),
     ({"tello": {"link_loss": {"after": 1}}}, "tello.link_loss.after"),
     ({"telo": {}}, "'telo'"),
+    ({"drone": {"speed": 0.03}}, "drone.speed"),
+    ({"drone": {"speed_per_unit": 0}}, "drone.speed_per_unit"),
+    ({"drone": 0.03}, "[drone] must be a table"),
 ])
 def test_bad_profiles_name_the_source_and_key(data, needle):
     with pytest.raises(FaultProfileError) as e:
         parse_profile(data, "faults.toml")
     assert "faults.toml" in str(e.value) and needle in str(e.value)
+
+
+def test_drone_section_varies_the_twins_motion_and_nothing_else():
+    from sim.twin import MotionParams
+
+    p = parse_profile({"drone": {"speed_per_unit": 0.03, "yaw_rate_per_unit_deg": 2.0}}, "d.toml")
+    m = MotionParams().varied(p.drone)
+    assert m.rc_scale.speed_per_unit == 0.03 and m.rc_scale.yaw_rate_per_unit == pytest.approx(math.radians(2.0))
+    assert m.rc_scale.vertical_per_unit == MotionParams().rc_scale.vertical_per_unit
+    assert m.tau_horizontal == MotionParams().tau_horizontal and not p.tello.any
+    assert MotionParams().varied(load_profile("none").drone) == MotionParams()
+    assert MotionParams().varied(load_profile("slow-drone").drone).rc_scale.speed_per_unit == 0.03
 
 
 def test_missing_profile_names_the_builtins():

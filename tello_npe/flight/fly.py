@@ -52,6 +52,7 @@ from typing import Any
 
 import numpy as np
 
+from tello_npe.actions import RcScale
 from tello_npe.flight.supervisor import (Action, Decision, Geofence, Inputs, State, Supervisor, SupervisorConfig,
                                          SupervisorConfigError)
 
@@ -80,6 +81,13 @@ class FlightSettings:
     yaw_offset: float = 0.0
     """Added to the drone's mocap yaw (rad; TOML `yaw_offset_deg`): the angle from its rigid body's x axis to the
     Tello's camera, when the body was not created with the nose along Motive's +x (docs/mocap.md)."""
+    rc_speed_per_unit: float = RcScale.speed_per_unit
+    """How fast this drone flies per horizontal rc unit (m/s; rc a and b). The default is the paper's mapping
+    (±1 m/s onto ±25 units); measure yours with `tello-npe calibrate FLIGHT.mcap` (docs/flight.md)."""
+    rc_vertical_per_unit: float = RcScale.vertical_per_unit
+    """Climb rate per rc unit (m/s; rc c)."""
+    rc_yaw_rate_per_unit: float = RcScale.yaw_rate_per_unit
+    """Yaw rate per rc unit (rad/s; TOML `rc_yaw_rate_per_unit_deg` in deg/s; rc d)."""
     watchdog: float = 0.05
     """The loop wakes at least this often (s) when no frame arrives, so that stalls are noticed."""
     status_interval: float = 0.25
@@ -106,7 +114,10 @@ class FlightSettings:
         values: dict[str, Any] = {}
         for key, value in data.items():
             name = key[:-4] if key.endswith("_deg") else key
-            if name not in known or (name in ("heading", "yaw_offset") and not key.endswith("_deg")):
+            if name in _ANGLES and not key.endswith("_deg"):
+                raise SupervisorConfigError(f"{source}: [flight] key '{key}': angles in config files are degrees, "
+                                            f"write '{key}_deg'")
+            if name not in known:
                 raise SupervisorConfigError(f"{source}: [flight] unknown key '{key}'")
             if name == "log_dir":
                 if not isinstance(value, str):
@@ -116,7 +127,16 @@ class FlightSettings:
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
                 raise SupervisorConfigError(f"{source}: [flight] key '{key}' must be a number, got {value!r}")
             values[name] = math.radians(value) if key.endswith("_deg") else value
+            if name.startswith("rc_") and values[name] <= 0:
+                raise SupervisorConfigError(f"{source}: [flight] key '{key}' must be > 0, got {value!r}")
         return cls(**values)
+
+    @property
+    def rc_scale(self) -> RcScale:
+        return RcScale(self.rc_speed_per_unit, self.rc_vertical_per_unit, self.rc_yaw_rate_per_unit)
+
+
+_ANGLES = ("heading", "yaw_offset", "rc_yaw_rate_per_unit")  # given in degrees in TOML, as `<name>_deg`
 
 
 def load_config(path: str | None, arena=None) -> tuple[SupervisorConfig, FlightSettings]:
@@ -224,15 +244,13 @@ class Flight:
                  log_path: Path, metadata: dict, obstacles, body_radius: float, wake: threading.Event,
                  frames: FrameSlot, preflight_errors: tuple[str, ...] = (), quiet: bool = False,
                  stream=sys.stderr):
-        from tello_npe.actions import RcScale
-
         self.arena, self.goal_spec, self.link, self.poses, self.policy = arena, goal, link, poses, policy
         self.model_error, self.cfg, self.settings, self.drone = model_error, supervisor_config, settings, drone
         self.dry_run, self.obstacles, self.body_radius = dry_run, list(obstacles), body_radius
         self.wake, self.frames = wake, frames
         self.preflight_errors = tuple(preflight_errors)
         self.quiet, self.stream = quiet, stream
-        self.rc_scale = RcScale()
+        self.rc_scale = settings.rc_scale
         fence = Geofence.from_bounds(arena.bounds_min, arena.bounds_max, supervisor_config.geofence_margin)
         self.supervisor = Supervisor(supervisor_config, fence, dry_run=dry_run, obstacles=obstacles,
                                      body_radius=body_radius)
