@@ -104,7 +104,7 @@ def test_logged_stack_stamps_are_the_frames_the_stack_uses():
 def test_flight_code_imports_no_torch_pybullet_or_sim():
     code = ("import sys, tello_npe.flight.fly, tello_npe.flight.replay, tello_npe.flight.log, "
             "tello_npe.flight.supervisor, tello_npe.flight.tello_link, "
-            "tello_npe.flight.summary, tello_npe.policy.runtime; "
+            "tello_npe.flight.summary, tello_npe.flight.calibrate, tello_npe.policy.runtime; "
             "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'pybullet', 'sim', 'gymnasium')]; "
             "print(bad); sys.exit(1 if bad else 0)")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
