@@ -45,10 +45,7 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-try:  # Python 3.11+
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover - 3.10
-    import tomli as tomllib  # type: ignore[no-redef]
+from tello_npe.tomlfile import read_toml
 
 
 class FaultProfileError(ValueError):
@@ -283,16 +280,13 @@ def load_profile(name_or_path: str | Path | None, seed: int | None = None) -> Fa
             raise FaultProfileError(
                 f"fault profile {key!r}: no such file and not a built-in (built-ins: {', '.join(BUILTIN)})")
         src = str(path)
-        text = path.read_text()
-        try:
-            if path.suffix.lower() == ".json":
-                data = json.loads(text)
-            else:
-                data = tomllib.loads(text)
-        except json.JSONDecodeError as e:
-            raise FaultProfileError(f"{src}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
-        except tomllib.TOMLDecodeError as e:
-            raise FaultProfileError(f"{src}: invalid TOML: {e}") from None
+        if path.suffix.lower() == ".json":
+            try:
+                data = json.loads(path.read_text(encoding="utf-8"))
+            except json.JSONDecodeError as e:
+                raise FaultProfileError(f"{src}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
+        else:
+            data = read_toml(path, FaultProfileError)
     if seed is not None:
         data = dict(data, seed=int(seed))
         if isinstance(data.get("tello"), dict) and "seed" in data["tello"]:

@@ -18,12 +18,8 @@ from typing import Any, Union
 
 import numpy as np
 
-try:  # Python 3.11+
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover - 3.10
-    import tomli as tomllib
-
 from tello_npe.geometry import clearance as _clearance, horizontal_nearest_point
+from tello_npe.tomlfile import read_toml
 
 ARENA_DIR = Path(__file__).with_name("arenas")
 BUILTIN_ARENAS = ("simple", "complex", "lab")
@@ -499,8 +495,4 @@ def load_arena(name_or_path: str | Path) -> Arena:
     path = arena_path(name_or_path)
     if not path.exists():
         raise ArenaError(f"{path}: no such arena file (built-in arenas: {', '.join(BUILTIN_ARENAS)})")
-    try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise ArenaError(f"{path}: not valid TOML: {e}") from None
-    return parse_arena(data, str(path))
+    return parse_arena(read_toml(path, ArenaError), str(path))

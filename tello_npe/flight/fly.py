@@ -55,11 +55,7 @@ import numpy as np
 from tello_npe.actions import RcScale
 from tello_npe.flight.supervisor import (Action, Decision, Geofence, Inputs, State, Supervisor, SupervisorConfig,
                                          SupervisorConfigError)
-
-try:  # Python 3.11+
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover - 3.10
-    import tomli as tomllib
+from tello_npe.tomlfile import read_toml
 
 EXIT_SUCCESS, EXIT_ABORTED, EXIT_REFUSED, EXIT_USAGE = 0, 1, 3, 2
 
@@ -145,12 +141,7 @@ def load_config(path: str | None, arena=None) -> tuple[SupervisorConfig, FlightS
     if path is None:
         return default, FlightSettings()
     p = Path(path)
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise SupervisorConfigError(f"{p}: file not found") from None
-    except tomllib.TOMLDecodeError as e:
-        raise SupervisorConfigError(f"{p}: not valid TOML: {e}") from None
+    data = read_toml(p, SupervisorConfigError)
     unknown = set(data) - {"supervisor", "flight"}
     if unknown:
         raise SupervisorConfigError(f"{p}: unknown table(s) {sorted(unknown)} (known: [supervisor], [flight])")

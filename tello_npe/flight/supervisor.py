@@ -39,11 +39,7 @@ from typing import Sequence
 import numpy as np
 
 from tello_npe.geometry import horizontal_nearest_point
-
-try:  # Python 3.11+
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover - 3.10
-    import tomli as tomllib
+from tello_npe.tomlfile import read_toml
 
 
 class SupervisorConfigError(ValueError):
@@ -156,12 +152,7 @@ class SupervisorConfig:
     def from_toml(cls, path: str | Path) -> "SupervisorConfig":
         """Read the `[supervisor]` table of a TOML file (a file with only top-level keys also works)."""
         path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise SupervisorConfigError(f"{path}: file not found") from None
-        except tomllib.TOMLDecodeError as e:
-            raise SupervisorConfigError(f"{path}: not valid TOML: {e}") from None
+        data = read_toml(path, SupervisorConfigError)
         table = data.get("supervisor", data if "supervisor" not in data else None)
         if not isinstance(table, dict):
             raise SupervisorConfigError(f"{path}: [supervisor] must be a table")
