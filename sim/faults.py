@@ -179,7 +179,8 @@ def _num(src: str, key: str, value: Any, lo: float | None = None, hi: float | No
     return v
 
 
-def _table(src: str, key: str, value: Any, cls: type) -> Any:
+def _table(src: str, key: str, value: Any, cls: type, lo: float = 0.0, hi: float | None = None) -> Any:
+    """A table of numbers (and a video freeze's `mode`) into dataclass `cls`; each number within [lo, hi]."""
     if not isinstance(value, dict):
         raise FaultProfileError(f"{src}: {key} must be a table, got {value!r}")
     names = {f.name for f in fields(cls)}
@@ -192,7 +193,7 @@ def _table(src: str, key: str, value: Any, cls: type) -> Any:
                 raise FaultProfileError(f"{src}: {key}.mode must be 'stall' or 'repeat', got {v!r}")
             kwargs[k] = v
         else:
-            kwargs[k] = _num(src, f"{key}.{k}", v, lo=0.0)
+            kwargs[k] = _num(src, f"{key}.{k}", v, lo, hi)
     return cls(**kwargs)
 
 
@@ -255,15 +256,7 @@ def parse_profile(data: dict[str, Any], src: str, name: str | None = None) -> Fa
 
 def parse_drone(section: dict[str, Any], src: str) -> DroneVariation:
     """Validate a [drone] section into ``DroneVariation`` (every value a positive number)."""
-    if not isinstance(section, dict):
-        raise FaultProfileError(f"{src}: [drone] must be a table")
-    names = {f.name for f in fields(DroneVariation)}
-    kw: dict[str, float] = {}
-    for key, value in section.items():
-        if key not in names:
-            raise FaultProfileError(f"{src}: unknown key drone.{key} (known: {', '.join(sorted(names))})")
-        kw[key] = _num(src, f"drone.{key}", value, 1e-6, 100.0)
-    return DroneVariation(**kw)
+    return _table(src, "drone", section, DroneVariation, lo=1e-6, hi=100.0)
 
 
 def load_profile(name_or_path: str | Path | None, seed: int | None = None) -> FaultProfile:

@@ -213,7 +213,7 @@ def test_profile_file_toml_and_json_with_motive_section(tmp_path):
     ({"telo": {}}, "'telo'"),
     ({"drone": {"speed": 0.03}}, "drone.speed"),
     ({"drone": {"speed_per_unit": 0}}, "drone.speed_per_unit"),
-    ({"drone": 0.03}, "[drone] must be a table"),
+    ({"drone": 0.03}, "drone must be a table"),
 ])
 def test_bad_profiles_name_the_source_and_key(data, needle):
     with pytest.raises(FaultProfileError) as e:
