@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from tello_npe.learn.replay import FrameReplay, augment_torch
+from tello_npe.learn.replay import FrameReplay, augment_torch, shift_torch
 
 S = 4  # frame side
 STACK = 3
@@ -151,6 +151,27 @@ def test_augment_brightness_and_noise():
     assert int(images.max()) == 100  # the stored batch is untouched
     dark = augment_torch(torch.zeros((4, 3, 8, 8), dtype=torch.uint8), stack=1, noise_std=50.0).numpy()
     assert dark.min() == 0.0 and dark.max() > 0  # clamped to [0, 255]
+
+
+def test_shift_moves_every_frame_of_a_sample_alike_within_the_pad():
+    import torch
+
+    torch.manual_seed(0)
+    b, stack, size, pad = 200, 4, 12, 2
+    # each pixel holds its own coordinates, so a shifted image says by how much it moved
+    ys, xs = np.meshgrid(np.arange(size), np.arange(size), indexing="ij")
+    coords = np.stack([ys, xs, ys * 0], axis=0).astype(np.uint8)  # (3, S, S)
+    images = torch.from_numpy(np.tile(coords, (b, stack, 1, 1)))
+    out = shift_torch(images, pad).numpy().astype(int)
+    assert out.shape == images.shape and shift_torch(images, pad).dtype == torch.uint8
+    frames = out.reshape(b, stack, 3, size, size)
+    dy = frames[:, :, 0, size // 2, size // 2] - size // 2  # the centre pixel came from (centre + shift)
+    dx = frames[:, :, 1, size // 2, size // 2] - size // 2
+    assert (dy == dy[:, :1]).all() and (dx == dx[:, :1]).all()  # one offset per sample, all its frames
+    assert set(np.unique(dy)) == set(range(-pad, pad + 1)) == set(np.unique(dx))  # every offset, none beyond
+    # edges are replicated, not zero: the corner pixel stays inside the image's own values
+    assert frames[:, :, 0].min() == 0 and frames[:, :, 0].max() == size - 1
+    assert shift_torch(images, 0) is images
 
 
 def _rgb(tag: int) -> np.ndarray:

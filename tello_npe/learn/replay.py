@@ -201,6 +201,21 @@ def _noise_window(n: int, generator=None):
     return _noise_bank[start:start + n]
 
 
+def shift_torch(images, pad: int, generator=None):
+    """Random translation of each sample by up to `pad` pixels in x and y, edges replicated (DrQ's shift):
+    (B, C, S, S) in, same shape and dtype out. Every frame of a sample moves alike (one camera, one offset),
+    so the motion between stacked frames is kept; a few pixels is a few degrees of the 70-degree view."""
+    import torch
+    import torch.nn.functional as F
+
+    if pad <= 0:
+        return images
+    b, c, h, w = images.shape
+    padded = F.pad(images, (pad, pad, pad, pad), mode="replicate")  # uint8 stays uint8: a quarter of the bytes
+    offsets = torch.randint(0, 2 * pad + 1, (b, 2), generator=generator).tolist()
+    return torch.stack([padded[i, :, y:y + h, x:x + w] for i, (y, x) in enumerate(offsets)])
+
+
 def augment_torch(images, stack: int, brightness: tuple[float, float] = (0.7, 1.3), noise_std: float = 5.0,
                   generator=None):
     """Per-frame brightness x U(lo, hi) and Gaussian noise (std in 0..255 units): uint8 tensor in, float32 in

@@ -54,7 +54,7 @@ from tello_npe.fuzzy import memberships
 from tello_npe.learn.episodes import VALIDATION_SEED_BASE, run_episodes, train_layout_seed
 from tello_npe.learn.network import NetworkConfig, QNetwork
 from tello_npe.learn.mirror import LATERAL, mirror_batch
-from tello_npe.learn.replay import FrameReplay, augment_torch
+from tello_npe.learn.replay import FrameReplay, augment_torch, shift_torch
 from tello_npe.learn.schedule import AlphaSchedule, linear
 
 
@@ -192,6 +192,9 @@ class Settings:
     """upper brightness factor"""
     noise_std: float = 5.0
     """Gaussian noise std in 0..255 units"""
+    shift_pixels: int = 0
+    """random translation of sampled images by up to this many pixels each way, edges replicated, every frame
+    of a sample alike (DrQ); 0: none"""
     goal_stack: bool = False
     """feed the goal vector at the times of every stacked frame, oldest first (2 x frame_stack features), not
     only the newest: with the heading held, how the drone moved since each frame it remembers"""
@@ -453,6 +456,10 @@ class Learner:
                 raise ValueError("mirror_augment: Learner.update needs the training's rng to draw the mirrored samples")
             batch = mirror_batch(batch, rng.random(len(batch.reward)) < s.mirror_augment)
         x, x2 = torch.from_numpy(batch.obs_image), torch.from_numpy(batch.next_image)
+        if s.shift_pixels > 0:
+            x = shift_torch(x, s.shift_pixels)
+            if need_td:
+                x2 = shift_torch(x2, s.shift_pixels)
         if s.augment:
             lohi = (s.brightness_low, s.brightness_high)
             x = augment_torch(x, s.frame_stack, lohi, s.noise_std)
