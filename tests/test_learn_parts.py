@@ -319,6 +319,33 @@ def test_mirror_augment_trains_on_the_mirrored_batch():
         mirrored.update(batch)
 
 
+def test_shift_pixels_trains_on_shifted_images():
+    """shift_pixels: the update sees the batch's images through shift_torch (same torch draws), and with
+    shift_pixels 0 it sees them unshifted."""
+    from dataclasses import replace
+
+    from tello_npe.learn.replay import shift_torch
+
+    kw = dict(image_size=32, frame_stack=2, alpha_start=0.3, alpha_increment=0.0, alpha_cap=0.3,
+              learning_rate=1e-3, batch_size=16, augment=False)
+    replay, rng = _batch()
+    batch = replay.sample(16, rng, True)
+    torch.manual_seed(0)
+    shifted = Learner(Settings(**kw, shift_pixels=3))
+    torch.manual_seed(0)
+    by_hand = Learner(Settings(**kw))
+    torch.manual_seed(0)
+    plain = Learner(Settings(**kw))  # the same weights, shown the unshifted batch
+    torch.manual_seed(7)
+    a = shifted.update(batch)
+    torch.manual_seed(7)
+    x = shift_torch(torch.from_numpy(batch.obs_image), 3).numpy()
+    x2 = shift_torch(torch.from_numpy(batch.next_image), 3).numpy()
+    b = by_hand.update(replace(batch, obs_image=x, next_image=x2))
+    assert a["imitation"] == pytest.approx(b["imitation"]) and a["td"] == pytest.approx(b["td"])
+    assert plain.update(batch)["imitation"] != pytest.approx(a["imitation"])
+
+
 def test_mirrored_lateral_labels_get_symmetric_level_weights():
     s = Settings(image_size=32, frame_stack=2, imitation_balance=1.0, mirror_augment=0.5)
     learner = Learner(s)
