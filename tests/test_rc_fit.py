@@ -96,7 +96,7 @@ def test_a_drone_that_does_not_follow_its_commands_is_reported_as_such():
 # -- from a flight log (tello_npe/flight/calibrate.py) ------------------------------------------------------
 
 
-def write_log(path, seg: Segment | None, *, drone="tello1", yaw_offset=0.0, rc_kind="rc", poses=True):
+def write_log(path, seg: Segment, *, drone="tello1", yaw_offset=0.0, rc_kind="rc", poses=True):
     """A flight log written by the flight's own writer: takeoff, FLYING over the segment, LANDING."""
     from tello_npe.flight.log import FlightLogWriter
     from tello_npe.geometry import quaternion_from_yaw

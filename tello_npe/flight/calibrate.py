@@ -93,7 +93,7 @@ def calibrate(paths: list[str | Path], drone: str | None = None) -> dict:
         path = Path(path)
         if not path.exists():
             raise CalibrationError(f"{path}: no such file")
-        data = flog.read_flight_log(path, topics=None)
+        data = flog.read_flight_log(path)
         segs = segments_of(data, drone)
         segments += segs
         seconds += sum(float(s.rc_times[-1] - s.rc_times[0]) for s in segs)

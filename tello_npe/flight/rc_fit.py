@@ -87,7 +87,7 @@ def grid_series(seg: Segment, dt: float) -> tuple[np.ndarray, np.ndarray] | None
     p_after, yaw_after = at(grid + dt)
     v_world = (p_after - p_before) / (2 * dt)
     heading = np.interp(grid, seg.pose_times, yaw)
-    c, s = np.cos(heading), np.sin(heading)
+    c, s = np.cos(heading), np.sin(heading)  # geometry.world_to_body, over arrays (that one takes scalars)
     forward = c * v_world[:, 0] + s * v_world[:, 1]
     left = -s * v_world[:, 0] + c * v_world[:, 1]
     yaw_rate = (yaw_after - yaw_before) / (2 * dt)
