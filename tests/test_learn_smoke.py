@@ -106,6 +106,17 @@ def test_evaluate_takes_an_arena_file(trained, tmp_path):
     assert apf["success_rate"] == 1.0  # the teacher solves simple layouts
 
 
+def test_the_teacher_alone_flies_at_the_max_speed_it_is_given():
+    # eval --method apf --max-speed: the teacher's outer levels at that speed (a policy flies its card's)
+    fast, _ = evaluate_mod.evaluate(None, "simple", episodes=1, seed=0, method="apf", max_steps=400)
+    slow, episodes = evaluate_mod.evaluate(None, "simple", episodes=1, seed=0, method="apf", max_steps=400,
+                                           max_speed=0.5)
+    assert fast["success_rate"] == slow["success_rate"] == 1.0
+    assert slow["mean_steps"] > 1.6 * fast["mean_steps"]
+    step_seconds = 0.3
+    assert episodes[0]["path_length"] / episodes[0]["steps"] <= 0.5 * step_seconds * 1.05
+
+
 def test_ctrl_c_keeps_the_weights_and_says_so(tmp_path, monkeypatch):
     """A run stopped with Ctrl-C saves its checkpoint and final weights and records why it stopped."""
     calls = {"n": 0}

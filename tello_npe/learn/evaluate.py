@@ -55,11 +55,13 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
              max_steps: int = EVAL_MAX_STEPS, image_size: int = 64, frame_stack: int = 1, frame_spacing: int = 1,
              teacher_view_deg: float | None = None, teacher_memory: bool = False,
              teacher_escape: str = "goal", teacher_repulsion_gain: float = 1.0, teacher_extra_margin: float = 0.0,
-             teacher_swirl: float = 1.0, forward_quantile: float | None = None) -> tuple[dict, list[dict]]:
+             teacher_swirl: float = 1.0, forward_quantile: float | None = None,
+             max_speed: float = 1.0) -> tuple[dict, list[dict]]:
     """Run the episodes; returns (summary, per-episode results).
 
     With method "apf" the teacher flies; `teacher_view_deg` limits it to obstacles within that angle of the
-    heading, and `teacher_memory` to those in view at the times of a `frame_stack` x `frame_spacing` stack.
+    heading, and `teacher_memory` to those in view at the times of a `frame_stack` x `frame_spacing` stack;
+    `max_speed` (m/s of the outer levels) is the teacher's only: a policy flies its card's.
     """
     from sim.envs import TelloNPEEnv
 
@@ -68,7 +70,7 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
                           frame_spacing=frame_spacing, teacher_view_deg=teacher_view_deg,
                           teacher_memory=teacher_memory, teacher_escape=teacher_escape,
                           teacher_repulsion_gain=teacher_repulsion_gain, teacher_extra_margin=teacher_extra_margin,
-                          teacher_swirl=teacher_swirl)
+                          teacher_swirl=teacher_swirl, max_speed=max_speed)
         act = None
     else:
         from tello_npe.policy.runtime import Policy
@@ -126,6 +128,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="repel only from obstacles within this angle of the heading (the camera: about 35)")
     apf.add_argument("--teacher-memory", action="store_true",
                      help="with --teacher-view-deg: also from those in view at the times of the frame stack below")
+    apf.add_argument("--max-speed", type=float, default=1.0,
+                     help="m/s of its outer action levels (a policy flies its card's max_speed)")
     apf.add_argument("--frame-stack", type=int, default=1, help="frames of that stack")
     apf.add_argument("--frame-spacing", type=int, default=1, help="steps between its frames")
     apf.add_argument("--teacher-escape", choices=list(ESCAPE_SIDES), default="goal",
@@ -156,7 +160,7 @@ def run(args: argparse.Namespace) -> int:
                               teacher_view_deg=args.teacher_view_deg, teacher_memory=args.teacher_memory,
                               teacher_escape=args.teacher_escape, teacher_repulsion_gain=args.teacher_repulsion_gain,
                               teacher_extra_margin=args.teacher_extra_margin, teacher_swirl=args.teacher_swirl,
-                              forward_quantile=args.forward_quantile)
+                              forward_quantile=args.forward_quantile, max_speed=args.max_speed)
         summary.update({"arena": arena, "seed": args.seed, "max_steps": args.max_steps, "method": args.method})
         rows.append((Path(arena).stem if arena.endswith(".toml") else arena, summary))
     if args.update_card and args.method == "policy":

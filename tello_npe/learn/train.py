@@ -387,6 +387,11 @@ def env_description(env, s: Settings) -> dict:
     }
 
 
+def _channels_last(images: torch.Tensor) -> torch.Tensor:
+    """A (N, C, S, S) batch laid out as the networks' weights are (see `Learner.__init__`)."""
+    return images.contiguous(memory_format=torch.channels_last)
+
+
 def newest_frame(image: np.ndarray) -> np.ndarray:
     """The newest RGB frame (3, S, S) of a stack (stack*3, S, S), oldest first."""
     return np.ascontiguousarray(image[-3:])
@@ -400,10 +405,13 @@ class Learner:
 
     def __init__(self, s: Settings):
         self.s = s
-        self.online = QNetwork(s.network_config())
+        # Channels-last weights and inputs halve the conv backward on this CPU (oneDNN), and the fused Adam
+        # is one kernel instead of a Python loop over the parameters: together about 40% off an update
+        # (docs/training.md, "Seventh round"). Neither changes what is computed; saved weights load anywhere.
+        self.online = QNetwork(s.network_config()).to(memory_format=torch.channels_last)
         self.target = copy.deepcopy(self.online)
         self.target.requires_grad_(False)
-        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=s.learning_rate)
+        self.optimizer = torch.optim.Adam(self.online.parameters(), lr=s.learning_rate, fused=True)
         self.alpha = s.alpha_schedule()
         self.grad_steps = 0
         self.teacher_counts = np.zeros((self.online.config.n_heads, self.online.config.n_levels))
@@ -442,7 +450,8 @@ class Learner:
 
     @torch.no_grad()
     def greedy(self, image: np.ndarray, goal: np.ndarray) -> np.ndarray:
-        qs = self.online(torch.from_numpy(image[None]), torch.from_numpy(np.asarray(goal, np.float32)[None]))
+        qs = self.online(_channels_last(torch.from_numpy(image[None])),
+                         torch.from_numpy(np.asarray(goal, np.float32)[None]))
         return np.array([int(q[0].argmax()) for q in qs], dtype=np.int64)
 
     def update(self, batch, rng: np.random.Generator | None = None) -> dict:
@@ -465,6 +474,7 @@ class Learner:
             x = augment_torch(x, s.frame_stack, lohi, s.noise_std)
             if need_td:
                 x2 = augment_torch(x2, s.frame_stack, lohi, s.noise_std)
+        x, x2 = _channels_last(x), _channels_last(x2) if need_td else x2
         g, g2 = torch.from_numpy(batch.obs_goal), torch.from_numpy(batch.next_goal)
         a = torch.from_numpy(batch.action)
         teacher = torch.from_numpy(batch.teacher)
@@ -509,7 +519,7 @@ class Learner:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if s.max_grad_norm > 0:
-            torch.nn.utils.clip_grad_norm_(self.online.parameters(), s.max_grad_norm)
+            torch.nn.utils.clip_grad_norm_(self.online.parameters(), s.max_grad_norm, foreach=True)
         self.optimizer.step()
         self.update_averages()
         self.grad_steps += 1
