@@ -534,6 +534,10 @@ class Learner:
 
 # -- curves -------------------------------------------------------------------------------------
 
+PLOT_EVERY_SECONDS = 300.0
+"""curves.png is redrawn at most this often while training (and at the end): a plot takes about 0.8 s, which
+every 25 episodes was 4% of a run's time"""
+
 CURVE_FIELDS = ["episode", "arena", "outcome", "return", "steps", "env_steps", "grad_steps", "wall_seconds",
                 "alpha", "epsilon", "loss", "td", "imitation", "success_recent", "validation_success"]
 
@@ -670,6 +674,7 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
     steps_since_start = 0
     t_start = time.monotonic() - state["wall_seconds"]
     t_log, steps_at_log = time.monotonic(), state["env_steps"]
+    t_plot = -math.inf
     next_snapshot = s.snapshot_minutes * (1 + int(state["wall_seconds"] / 60 / s.snapshot_minutes)) \
         if s.snapshot_minutes > 0 else math.inf
     rate = 0.0
@@ -757,7 +762,9 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
             if state["episodes"] % s.checkpoint_every == 0:
                 _save_checkpoint(out, learner, state, rng)
                 write_record("training")
-                plot_curves(curves_path, out / "curves.png", s.success_window)
+                if time.monotonic() - t_plot >= PLOT_EVERY_SECONDS:
+                    plot_curves(curves_path, out / "curves.png", s.success_window)
+                    t_plot = time.monotonic()
     except KeyboardInterrupt:  # Ctrl-C: keep what was learned, marked as stopped
         stop_reason = "interrupted"
     finally:
