@@ -234,3 +234,38 @@ def test_aux_targets_and_teacher_velocities_travel_with_their_state():
     assert b.next_image.size == 0 and b.obs_image.shape == (8, 6, 4, 4)
     with pytest.raises(ValueError, match="aux target"):
         r.add_step([4, 2], [4, 2], 0.0, np.zeros((3, 4, 4), np.uint8), np.zeros(2, np.float32), False)
+
+
+def test_brake_lookahead_takes_the_lowest_forward_label_of_the_next_states_of_the_episode():
+    from tello_npe.learn.network import HEADS
+    from tello_npe.learn.replay import FORWARD_HEAD
+
+    assert HEADS[FORWARD_HEAD] == "forward"
+    r = FrameReplay(100, (3, 4, 4), stack=2)
+    # episode 1 (positions 0-5): forward levels 4 4 4 3 1 0, ends in a collision (terminal);
+    # episode 2 (positions 7-10): 0 4 4 4, cut by a time limit (the state at 11 has no labels)
+    episodes = [([4, 4, 4, 3, 1, 0], True), ([0, 4, 4, 4], False)]
+    for levels, terminal in episodes:
+        r.start_episode(frame(0), np.zeros(2, np.float32))
+        for k, level in enumerate(levels):
+            last = k == len(levels) - 1
+            r.add_step([4, 2], [level, 2], 0.0, frame(k + 1), np.zeros(2, np.float32), terminal and last,
+                       teacher_velocity=np.array([level / 4, 0.1 * k], np.float32))
+    pos = np.array([0, 1, 2, 3, 4, 5, 7, 8, 9, 10])
+    assert r.valid(pos).all()
+    stored = r.teacher[pos].copy(), r.teacher_velocity[pos].copy()
+    teacher, velocity = r.teacher[pos].copy(), r.teacher_velocity[pos].copy()
+    r.look_ahead(pos, teacher, velocity, 2)
+    # two states ahead, never past the collision and never into the next episode
+    assert teacher[:, 0].tolist() == [4, 3, 1, 0, 0, 0, 0, 4, 4, 4]
+    np.testing.assert_allclose(velocity[:, 0], teacher[:, 0] / 4)
+    # the lateral head and what is stored are untouched
+    assert teacher[:, 1].tolist() == [2] * 10
+    np.testing.assert_allclose(velocity[:, 1], stored[1][:, 1])
+    np.testing.assert_array_equal(r.teacher[pos], stored[0])
+    # sampling applies it (and 0 leaves the labels as stored)
+    b = r.sample(32, np.random.default_rng(1), need_next=False, brake_lookahead=1)
+    expect = {p: min(r.teacher[p, 0], r.teacher[p + 1, 0]) if p not in (5, 10) else r.teacher[p, 0] for p in pos}
+    assert [int(t) for t in b.teacher[:, 0]] == [expect[int(p)] for p in b.positions]
+    plain = r.sample(32, np.random.default_rng(1), need_next=False)
+    np.testing.assert_array_equal(plain.teacher, r.teacher[plain.positions])

@@ -27,6 +27,10 @@ from dataclasses import dataclass
 import numpy as np
 
 
+FORWARD_HEAD = 0
+"""Column of the forward head in the stored actions (`tello_npe.learn.network.HEADS` order)."""
+
+
 @dataclass
 class Batch:
     """A sampled minibatch; images are uint8 (B, stack*3, S, S) unless augmented (then float32 in 0..255)."""
@@ -149,8 +153,13 @@ class FrameReplay:
         lo = max(self.next_pos - self.capacity, 0)
         return int(self.valid(np.arange(lo, self.next_pos)).sum())
 
-    def sample(self, batch_size: int, rng: np.random.Generator, need_next: bool = True) -> Batch:
-        """A minibatch of valid transitions; need_next=False leaves next_image empty (imitation alone reads no s')."""
+    def sample(self, batch_size: int, rng: np.random.Generator, need_next: bool = True,
+               brake_lookahead: int = 0) -> Batch:
+        """A minibatch of valid transitions; need_next=False leaves next_image empty (imitation alone reads no s').
+
+        `brake_lookahead` k > 0 replaces the teacher's forward level and velocity of each s by the most cautious
+        (lowest) of its own and those of the next k states of its episode (`look_ahead`).
+        """
         lo = max(self.next_pos - self.capacity, 0)
         hi = self.next_pos - 1  # the newest frame has no transition yet
         if hi <= lo:
@@ -166,19 +175,42 @@ class FrameReplay:
         pos = chosen[:batch_size]
         slots = pos % self.capacity
         nxt = pos + 1
+        teacher, teacher_velocity = self.teacher[slots].copy(), self.teacher_velocity[slots].copy()
+        if brake_lookahead > 0:
+            self.look_ahead(pos, teacher, teacher_velocity, brake_lookahead)
         return Batch(
             obs_image=self.stacks(pos),
             obs_goal=self.goals[slots].copy(),
             action=self.actions[slots].copy(),
-            teacher=self.teacher[slots].copy(),
+            teacher=teacher,
             reward=self.rewards[slots].copy(),
             next_image=self.stacks(nxt) if need_next else np.empty((0,), np.uint8),
             next_goal=self.goals[nxt % self.capacity].copy(),
             terminated=self.terminated[slots].astype(np.float32),
             positions=pos,
             aux=None if self.aux is None else self.aux[slots].copy(),
-            teacher_velocity=self.teacher_velocity[slots].copy(),
+            teacher_velocity=teacher_velocity,
         )
+
+    def look_ahead(self, positions: np.ndarray, teacher: np.ndarray, velocity: np.ndarray, steps: int) -> None:
+        """In place, forward head only: the teacher's level and velocity of each s at `positions` become the lowest
+        of its own and those of the next `steps` states of the same episode that have labels stored.
+
+        Why: the teacher brakes 1 to 2 steps before a collision at full speed, and the students' collisions are
+        the steps where they kept full speed through that signal; labelling a state with the braking that
+        follows it asks for the brake earlier. The chain stops at the episode's last state (a terminal step or
+        the state a time limit left without a step) and at the newest frame.
+        """
+        f = FORWARD_HEAD
+        alive = ~self.terminated[np.asarray(positions) % self.capacity]
+        cur = np.asarray(positions, dtype=np.int64)
+        for _ in range(int(steps)):
+            cur = cur + 1
+            slot = cur % self.capacity
+            alive &= (cur < self.next_pos) & self.has_next[slot]  # a step left that state: its labels are stored
+            teacher[alive, f] = np.minimum(teacher[alive, f], self.teacher[slot[alive], f])
+            velocity[alive, f] = np.fmin(velocity[alive, f], self.teacher_velocity[slot[alive], f])
+            alive &= ~self.terminated[slot]
 
 
 _NOISE_BANK_SIZE = 1 << 22

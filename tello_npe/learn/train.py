@@ -141,6 +141,11 @@ class Settings:
     """level: the imitation cross-entropy's target is the teacher's discretised level (the paper); fuzzy: the
     fuzzy memberships of its continuous velocity in every level (tello_npe.fuzzy.memberships), a soft target
     that already moves while the hard level still says full speed"""
+    brake_lookahead: int = 0
+    """imitate, on the forward head, the most cautious of the teacher's levels (and velocities) at s and at the
+    next this many states of its episode (0: the teacher's own at s). The teacher brakes 1-2 steps before a
+    collision at full speed; the students' collisions are where they flew on through that (docs/training.md,
+    seventh round)"""
     imitation_temperature: float = 1.0
     """the imitation cross-entropy takes Q / this as logits (the paper: 1). Below 1, a smaller Q margin for the
     teacher's level satisfies it, so TD (which wants the levels' Q close together) and imitation stop pulling
@@ -721,7 +726,8 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
                 if steps_since_start >= s.learning_starts and state["env_steps"] % s.train_frequency == 0:
                     for _ in range(s.gradient_steps):
                         need_next = learner.alpha(learner.grad_steps) > 0.0  # imitation alone reads no s'
-                        last = learner.update(replay.sample(s.batch_size, rng, need_next), rng)
+                        batch = replay.sample(s.batch_size, rng, need_next, s.brake_lookahead)
+                        last = learner.update(batch, rng)
                         losses.append((last["loss"], last["td"], last["imitation"]))
                 now = time.monotonic()
                 if now - t_start >= 60 * next_snapshot:
