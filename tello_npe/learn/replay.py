@@ -198,8 +198,9 @@ class FrameReplay:
 
         Why: the teacher brakes 1 to 2 steps before a collision at full speed, and the students' collisions are
         the steps where they kept full speed through that signal; labelling a state with the braking that
-        follows it asks for the brake earlier. The chain stops at the episode's last state (a terminal step or
-        the state a time limit left without a step) and at the newest frame.
+        follows it asks for the brake earlier (with 2 steps: worse in `complex` and `lab`, docs/training.md,
+        seventh round). The chain stops at the episode's last state (a terminal step or the state a time limit
+        left without a step) and at the newest frame.
         """
         f = FORWARD_HEAD
         alive = ~self.terminated[np.asarray(positions) % self.capacity]

@@ -144,8 +144,8 @@ class Settings:
     brake_lookahead: int = 0
     """imitate, on the forward head, the most cautious of the teacher's levels (and velocities) at s and at the
     next this many states of its episode (0: the teacher's own at s). The teacher brakes 1-2 steps before a
-    collision at full speed; the students' collisions are where they flew on through that (docs/training.md,
-    seventh round)"""
+    collision at full speed and the students' collisions are where they flew on through that; asking for the
+    brake 2 steps early was measured worse (docs/training.md, seventh round)"""
     imitation_temperature: float = 1.0
     """the imitation cross-entropy takes Q / this as logits (the paper: 1). Below 1, a smaller Q margin for the
     teacher's level satisfies it, so TD (which wants the levels' Q close together) and imitation stop pulling
@@ -479,7 +479,9 @@ class Learner:
             x = augment_torch(x, s.frame_stack, lohi, s.noise_std)
             if need_td:
                 x2 = augment_torch(x2, s.frame_stack, lohi, s.noise_std)
-        x, x2 = _channels_last(x), _channels_last(x2) if need_td else x2
+        x = _channels_last(x)
+        if need_td:
+            x2 = _channels_last(x2)
         g, g2 = torch.from_numpy(batch.obs_goal), torch.from_numpy(batch.next_goal)
         a = torch.from_numpy(batch.action)
         teacher = torch.from_numpy(batch.teacher)
