@@ -2,10 +2,11 @@
 
     python scripts/bench_update.py [--batch 32] [--image 48] [--updates 300]
 
-Prints milliseconds per update for forward, backward, gradient clipping and the Adam step, for three layouts:
+Prints milliseconds per update for forward, backward, gradient clipping and the Adam step, for four layouts:
 NCHW weights with the default Adam (the code before the seventh round), the fused Adam with foreach clipping,
-and channels-last weights and inputs on top (what `Learner` does now). One thread, like a training run; run it
-on an idle machine (docs/training.md, "Seventh round").
+channels-last weights and inputs on top (what `Learner` does by default), and that with the passes in
+bfloat16 (`Learner` with `--bf16`: torch.autocast on the CPU). One thread, like a training run; run it on an
+idle machine (docs/training.md, "Seventh round" and "Eighth round").
 """
 
 from __future__ import annotations
@@ -19,11 +20,14 @@ import torch.nn.functional as F
 from tello_npe.learn.network import NetworkConfig, QNetwork
 
 
-def time_updates(net, optimizer, image, goal, target, updates: int, foreach_clip: bool) -> dict[str, float]:
+def time_updates(net, optimizer, image, goal, target, updates: int, foreach_clip: bool,
+                 bf16: bool = False) -> dict[str, float]:
     totals = dict.fromkeys(("forward", "backward", "clip", "adam"), 0.0)
     for i in range(updates + 30):  # the first 30 warm the allocator and oneDNN's kernel choice
         t0 = time.perf_counter()
-        loss = sum(F.cross_entropy(q / 0.2, target) for q in net(image, goal))
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
+            qs = net(image, goal)
+        loss = sum(F.cross_entropy(q.float() / 0.2, target) for q in qs)
         t1 = time.perf_counter()
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -51,18 +55,20 @@ def main() -> None:
     image = torch.rand(args.batch, cfg.in_channels, args.image, args.image) * 255.0
     goal, target = torch.rand(args.batch, 2), torch.randint(0, cfg.n_levels, (args.batch,))
     rows = []
-    for name, fused, channels_last in (("NCHW, Adam default", False, False), ("NCHW, fused Adam", True, False),
-                                       ("channels-last, fused Adam (Learner)", True, True)):
+    for name, fused, channels_last, bf16 in (("NCHW, Adam default", False, False, False),
+                                             ("NCHW, fused Adam", True, False, False),
+                                             ("channels-last, fused Adam (Learner)", True, True, False),
+                                             ("same, bfloat16 passes (Learner --bf16)", True, True, True)):
         net = QNetwork(cfg)
         x = image
         if channels_last:
             net, x = net.to(memory_format=torch.channels_last), image.contiguous(memory_format=torch.channels_last)
         opt = torch.optim.Adam(net.parameters(), lr=1e-4, fused=fused)
-        rows.append((name, time_updates(net, opt, x, goal, target, args.updates, foreach_clip=fused)))
+        rows.append((name, time_updates(net, opt, x, goal, target, args.updates, foreach_clip=fused, bf16=bf16)))
     print(f"batch {args.batch}, {args.image} px x {args.stack} frames, 1 thread, ms per update")
-    print(f"{'':38s} forward backward   clip   adam    sum")
+    print(f"{'':40s} forward backward   clip   adam    sum")
     for name, t in rows:
-        print(f"{name:38s} {t['forward']:7.2f} {t['backward']:8.2f} {t['clip']:6.2f} {t['adam']:6.2f} "
+        print(f"{name:40s} {t['forward']:7.2f} {t['backward']:8.2f} {t['clip']:6.2f} {t['adam']:6.2f} "
               f"{sum(t.values()):6.2f}")
 
 

@@ -101,6 +101,31 @@ def test_imitation_only_learns_the_teacher():
         assert list(learner.greedy(b.obs_image[i], b.obs_goal[i])) == [4, 0]
 
 
+def test_bf16_passes_give_the_float32_losses_and_keep_float32_weights():
+    """`bf16` runs the passes in bfloat16 (autocast): the same losses to bfloat16's precision, from both the
+    imitation and the TD terms, float32 weights after the step, and the teacher is still learnt."""
+    torch.manual_seed(0)
+    s = Settings(image_size=32, frame_stack=2, alpha_start=0.5, alpha_increment=0.0, alpha_cap=0.5,
+                 learning_rate=0.0, batch_size=16, augment=False, max_grad_norm=0)
+    exact, fast = Learner(s), Learner(Settings(**{**s.__dict__, "bf16": True}))
+    fast.online.load_state_dict(exact.online.state_dict())
+    fast.target.load_state_dict(exact.target.state_dict())
+    replay, rng = _batch()
+    batch = replay.sample(16, rng)
+    a, b = exact.update(batch, rng), fast.update(batch, rng)
+    for key in ("td", "imitation", "loss"):
+        assert b[key] == pytest.approx(a[key], rel=0.03), key
+        assert b[key] != a[key], key  # really computed in bfloat16, not silently float32
+    assert all(p.dtype == torch.float32 for p in fast.online.parameters())
+    torch.manual_seed(0)
+    learner = Learner(Settings(image_size=32, frame_stack=2, alpha_start=0.0, alpha_increment=0.0, alpha_cap=0.0,
+                               learning_rate=1e-3, batch_size=16, bf16=True))
+    for _ in range(60):
+        learner.update(replay.sample(16, rng), rng)
+    b = replay.sample(8, rng)
+    assert all(list(learner.greedy(b.obs_image[i], b.obs_goal[i])) == [4, 0] for i in range(8))
+
+
 def test_td_loss_and_target_copies():
     torch.manual_seed(0)
     s = Settings(method="d3qn", image_size=32, frame_stack=2, batch_size=8, target_update_interval=3,

@@ -45,7 +45,7 @@ BEFORE_THEY_EXISTED = {"frame_spacing": 1, "imitation_temperature": 1.0, "imitat
                        "teacher_repulsion_gain": 1.0, "teacher_extra_margin": 0.0, "teacher_swirl": 1.0,
                        "aux_rays": 0, "aux_range": 4.0, "aux_weight": 10.0, "imitation_targets": "level",
                        "goal_stack": False, "mirror_augment": 0.0, "lr_decay_updates": 0, "lr_final": 1e-5,
-                       "shift_pixels": 0, "brake_lookahead": 0}
+                       "shift_pixels": 0, "brake_lookahead": 0, "bf16": False}
 """What the code did before these settings were added (a card written then does not list them)."""
 
 

@@ -209,6 +209,10 @@ class Settings:
 
     threads: int = 1
     """torch intra-op threads; 1 is as fast as 2 on the shared 2-core machine and never stalls under load"""
+    bf16: bool = False
+    """run the training passes of the networks in bfloat16 (torch.autocast on the CPU: this machine's AMX
+    units); the weights, Adam and the losses stay float32, and acting, validation and the export are float32.
+    About 20% off an update at 48 px and 30% at 64 px (scripts/bench_update.py)"""
     weight_averages: str = ""
     """decays of exponential moving averages of the online weights (Polyak averaging), comma-separated, each
     saved as average-DECAY.pt beside policy.pt (0.9998: about the last 5,000 updates); empty: none. They do not
@@ -497,11 +501,15 @@ class Learner:
         # then s with a graph (a single batched pass over s and s' is slower on this CPU). While alpha is 0
         # the loss is imitation alone and the passes over s' are skipped (the training loop ran at about 120
         # steps/s instead of 60 while alpha was 0).
-        if need_td:
-            with torch.no_grad():
-                q_online_next = self.online(x2, g2)
-                q_target_next = self.target(x2, g2)
-        q_all, aux_pred = self.online.forward_with_aux(x, g)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=s.bf16):
+            if need_td:
+                with torch.no_grad():
+                    q_online_next = [q.float() for q in self.online(x2, g2)]
+                    q_target_next = [q.float() for q in self.target(x2, g2)]
+            q_all, aux_pred = self.online.forward_with_aux(x, g)
+        q_all = [q.float() for q in q_all]  # the losses in float32 (a no-op without bf16)
+        if aux_pred is not None:
+            aux_pred = aux_pred.float()
         td = torch.zeros(())
         imitation = torch.zeros(())
         for h, q in enumerate(q_all):
