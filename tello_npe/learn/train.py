@@ -212,7 +212,8 @@ class Settings:
     bf16: bool = False
     """run the training passes of the networks in bfloat16 (torch.autocast on the CPU: this machine's AMX
     units); the weights, Adam and the losses stay float32, and acting, validation and the export are float32.
-    About 20% off an update at 48 px and 30% at 64 px (scripts/bench_update.py)"""
+    13% off an update at 48 px, 26% at 64 px (scripts/bench_update.py); students trained with it flew no
+    better (docs/training.md, eighth round), so no preset uses it"""
     weight_averages: str = ""
     """decays of exponential moving averages of the online weights (Polyak averaging), comma-separated, each
     saved as average-DECAY.pt beside policy.pt (0.9998: about the last 5,000 updates); empty: none. They do not
