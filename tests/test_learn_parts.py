@@ -1,5 +1,6 @@
 """The network, the alpha schedule and the loss, without the environment."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -107,7 +108,7 @@ def test_bf16_passes_give_the_float32_losses_and_keep_float32_weights():
     torch.manual_seed(0)
     s = Settings(image_size=32, frame_stack=2, alpha_start=0.5, alpha_increment=0.0, alpha_cap=0.5,
                  learning_rate=0.0, batch_size=16, augment=False, max_grad_norm=0)
-    exact, fast = Learner(s), Learner(Settings(**{**s.__dict__, "bf16": True}))
+    exact, fast = Learner(s), Learner(dataclasses.replace(s, bf16=True))
     fast.online.load_state_dict(exact.online.state_dict())
     fast.target.load_state_dict(exact.target.state_dict())
     replay, rng = _batch()
