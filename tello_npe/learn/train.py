@@ -324,7 +324,8 @@ def add_settings_arguments(parser: argparse.ArgumentParser, cls=Settings) -> Non
     docs = _field_docs(cls)
     for f in dataclasses.fields(cls):
         flag = "--" + f.name.replace("_", "-")
-        help_text = f"{docs.get(f.name, '')} (default {f.default})"
+        # argparse %-formats help strings: a literal "%" in a docstring must reach it as "%%".
+        help_text = f"{docs.get(f.name, '')} (default {f.default})".replace("%", "%%")
         if f.type in (bool, "bool"):
             parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=None,
                                 help=help_text)
