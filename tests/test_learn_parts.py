@@ -47,6 +47,36 @@ def test_paper_layout_has_20800_features():
     assert [t.shape for t in q] == [(2, 5), (2, 5)]
 
 
+def _columns_read(config: NetworkConfig) -> int:
+    """How many image columns, from the left, change the encoder's output (by autograd, all units kept active)."""
+    net = QNetwork(config)
+    with torch.no_grad():
+        for m in net.encoder:
+            if isinstance(m, torch.nn.Conv2d):
+                m.weight.fill_(1.0)
+                m.bias.fill_(1.0)
+    image = torch.zeros(1, config.in_channels, config.image_size, config.image_size, requires_grad=True)
+    net.encoder(image).sum().backward()
+    read = image.grad.abs().sum(dim=(0, 1, 2)) > 0  # per column
+    assert bool(read[0]) and bool(torch.all(read[: int(read.sum())]))  # a contiguous run from the left
+    return int(read.sum())
+
+
+@pytest.mark.parametrize("kernels, strides, unseen", [((8, 4), (4, 3), 4), ((8, 5), (4, 2), 0), ((8, 4), (4, 2), 4)])
+def test_unseen_edge_pixels_match_what_the_encoder_reads(kernels, strides, unseen):
+    config = NetworkConfig(image_size=48, conv_kernels=kernels, conv_strides=strides)
+    assert config.unseen_edge_pixels == unseen
+    assert _columns_read(config) == 48 - unseen
+
+
+def test_unseen_edge_pixels_of_the_paper_layout_and_64_px():
+    assert NetworkConfig.paper().unseen_edge_pixels == 0
+    # 64 px: 15 positions after the first layer, of which the second (kernel 4, stride 3) reads 0..12: the last two
+    # positions, 8 pixels, are dropped
+    config = NetworkConfig(image_size=64)
+    assert config.unseen_edge_pixels == 8 and _columns_read(config) == 56
+
+
 def test_network_scales_uint8_inside():
     torch.manual_seed(0)
     net = QNetwork(NetworkConfig(image_size=32, frame_stack=2))

@@ -71,6 +71,22 @@ class NetworkConfig:
     def in_channels(self) -> int:
         return 3 * self.frame_stack
 
+    @property
+    def unseen_edge_pixels(self) -> int:
+        """Columns at the right edge of the image (and rows at the bottom) that no output of the convolutions reads.
+
+        The layers have no padding, so each drops the last (size - kernel) % stride positions of its input. The
+        shipped 48 px encoder (kernels 8, 4; strides 4, 3) ends at pixel 43: the right 4 columns, 6 degrees of
+        the 70-degree view, are never seen (docs/training.md, ninth round). Kernels 8, 5 with strides 4, 2 see all.
+        """
+        size = self.image_size
+        for k, s in zip(self.conv_kernels, self.conv_strides):
+            size = (size - k) // s + 1
+        last = size - 1  # the last output position of the top layer, mapped back to the pixel it ends on
+        for k, s in reversed(list(zip(self.conv_kernels, self.conv_strides))):
+            last = last * s + k - 1
+        return self.image_size - 1 - last
+
     @classmethod
     def paper(cls, **overrides) -> "NetworkConfig":
         """The authors' configuration: 224x224, 4 frames (20,800 features)."""

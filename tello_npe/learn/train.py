@@ -635,6 +635,10 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
     envs = {a: make_env(a, s) for a in arenas}
     learner = Learner(s)
     cfg = learner.online.config
+    if cfg.unseen_edge_pixels and not quiet:
+        print(f"note: the convolutions never read the right {cfg.unseen_edge_pixels} columns and bottom "
+              f"{cfg.unseen_edge_pixels} rows of the {cfg.image_size} px image (kernels {cfg.conv_kernels}, strides "
+              f"{cfg.conv_strides}); --conv-kernels 8,5 --conv-strides 4,2 reads all of a 48 px image", flush=True)
     replay = FrameReplay(s.buffer_size, (3, cfg.image_size, cfg.image_size), cfg.frame_stack,
                          goal_dim=cfg.goal_dim, spacing=s.frame_spacing, aux_dim=s.aux_rays)
 
