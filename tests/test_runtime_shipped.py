@@ -49,7 +49,8 @@ BEFORE_THEY_EXISTED = {"frame_spacing": 1, "imitation_temperature": 1.0, "imitat
 """What the code did before these settings were added (a card written then does not list them)."""
 
 
-@pytest.mark.parametrize("model, preset", [("npe.onnx", "imitation-mirror"), ("npe_guided.onnx", "guided"),
+@pytest.mark.parametrize("model, preset", [("npe.onnx", "imitation-mirror-full"), ("npe_mirror.onnx", "imitation-mirror"),
+                                           ("npe_guided.onnx", "guided"),
                                            ("npe_v1.onnx", "cpu"), ("npe_imitation.onnx", "imitation")])
 def test_each_shipped_policy_is_reproduced_by_a_preset(model, preset):
     """`tello-npe train --method npe --preset P` with the card's run length, arenas and seed trains what ships:

@@ -277,10 +277,19 @@ PRESETS: dict[str, dict] = {
     # fourth round: level with hard targets for one network; two of them made the fourth round's ensemble).
     "imitation-fuzzy": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0, imitation_targets="fuzzy"),
     # `imitation-fuzzy` with every sampled transition mirrored left-right with probability 0.5 (fifth round):
-    # two runs side by side, exported as one mirrored ensemble, are models/npe.onnx, the default of `fly`
-    # (100% / 84% / 91%, 44 minutes).
+    # two runs side by side, exported as one mirrored ensemble, are models/npe_mirror.onnx, the default of `fly`
+    # from the fifth to the ninth round (100% / 84% / 91%, 44 minutes).
     "imitation-mirror": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0, imitation_targets="fuzzy",
                              mirror_augment=0.5),
+    # `imitation-mirror` keeping every transition of a 44-minute run (a 400,000-frame replay: with alpha at 0 no
+    # teacher label goes stale, so nothing need be thrown away), an encoder that reads the whole 48 px image
+    # (kernels 8, 5 and strides 4, 2; the 8, 4 / 4, 3 of the other presets never reads its right 4 columns:
+    # NetworkConfig.unseen_edge_pixels), one update every 3 steps instead of 2 (more layouts per update) and the
+    # training passes in bfloat16 (ninth round, docs/training.md). Two runs side by side, exported as one
+    # mirrored ensemble, are models/npe.onnx, the default of `fly` (100% / 85% / 96%, 44 minutes).
+    "imitation-mirror-full": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0, imitation_targets="fuzzy",
+                                  mirror_augment=0.5, buffer_size=400_000, conv_kernels="8,5", conv_strides="4,2",
+                                  train_frequency=3, bf16=True),
     # `guided` (alpha rising to 0.3: NPE-DRL's TD term) with fuzzy targets and the mirror (fifth round).
     "guided-mirror": dict(_GUIDED, imitation_targets="fuzzy", mirror_augment=0.5),
     # `guided` and `imitation` with the wide-berth teacher (_WIDE_BERTH).
@@ -824,8 +833,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "the replay memory refills)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     parser.add_argument("--preset", choices=sorted(PRESETS), default=None,
-                        help="imitation-mirror: two runs of it side by side make models/npe.onnx (the default of "
-                             "fly; export both with --mirror); guided: models/npe_guided.onnx; imitation: guided with "
+                        help="imitation-mirror-full: two runs of it side by side make models/npe.onnx (the default "
+                             "of fly; export both with --mirror); imitation-mirror: models/npe_mirror.onnx; guided: models/npe_guided.onnx; imitation: guided with "
                              "alpha 0 (models/npe_imitation.onnx); cpu: the defaults "
                              "(trained models/npe_v1.onnx, the first policy); memory: 4 frames 3 steps apart with the "
                              "memory teacher; paper: the authors' configuration (224x224, for a GPU)")
