@@ -76,7 +76,7 @@ class NetworkConfig:
         """Columns at the right edge of the image (and rows at the bottom) that no output of the convolutions reads.
 
         The layers have no padding, so each drops the last (size - kernel) % stride positions of its input. The
-        shipped 48 px encoder (kernels 8, 4; strides 4, 3) ends at pixel 43: the right 4 columns, 6 degrees of
+        48 px encoder of the presets before the ninth round (kernels 8, 4; strides 4, 3) ends at pixel 43: the right 4 columns, 6 degrees of
         the 70-degree view, are never seen (docs/training.md, ninth round). Kernels 8, 5 with strides 4, 2 see all.
         """
         size = self.image_size

@@ -212,8 +212,8 @@ class Settings:
     bf16: bool = False
     """run the training passes of the networks in bfloat16 (torch.autocast on the CPU: this machine's AMX
     units); the weights, Adam and the losses stay float32, and acting, validation and the export are float32.
-    13% off an update at 48 px, 26% at 64 px (scripts/bench_update.py); students trained with it flew no
-    better (docs/training.md, eighth round), so no preset uses it"""
+    13% off an update at 48 px, 26% at 64 px (scripts/bench_update.py); alone it made students no better
+    (docs/training.md, eighth round); `imitation-mirror-full` uses it for the speed"""
     weight_averages: str = ""
     """decays of exponential moving averages of the online weights (Polyak averaging), comma-separated, each
     saved as average-DECAY.pt beside policy.pt (0.9998: about the last 5,000 updates); empty: none. They do not
@@ -263,6 +263,8 @@ _GUIDED = dict(frame_stack=4, frame_spacing=3, imitation_temperature=0.2, teache
 _WIDE_BERTH = dict(teacher_repulsion_gain=3.0, teacher_extra_margin=0.2, teacher_swirl=3.0)
 """A teacher that reacts about 0.5 m earlier and slides round an obstacle more than it brakes in front of it."""
 
+_IMITATION_MIRROR = dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0, imitation_targets="fuzzy", mirror_augment=0.5)
+
 PRESETS: dict[str, dict] = {
     # What trained models/npe_guided.onnx (the default of `fly` until the fifth round): 4 frames 3 steps apart
     # (2.7 s of memory); the teacher flies first (probability 1 falling to 0 over 30k steps) and is imitated
@@ -279,16 +281,14 @@ PRESETS: dict[str, dict] = {
     # `imitation-fuzzy` with every sampled transition mirrored left-right with probability 0.5 (fifth round):
     # two runs side by side, exported as one mirrored ensemble, are models/npe_mirror.onnx, the default of `fly`
     # from the fifth to the ninth round (100% / 84% / 91%, 44 minutes).
-    "imitation-mirror": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0, imitation_targets="fuzzy",
-                             mirror_augment=0.5),
+    "imitation-mirror": _IMITATION_MIRROR,
     # `imitation-mirror` keeping every transition of a 44-minute run (a 400,000-frame replay: with alpha at 0 no
     # teacher label goes stale, so nothing need be thrown away), an encoder that reads the whole 48 px image
     # (kernels 8, 5 and strides 4, 2; the 8, 4 / 4, 3 of the other presets never reads its right 4 columns:
     # NetworkConfig.unseen_edge_pixels), one update every 3 steps instead of 2 (more layouts per update) and the
     # training passes in bfloat16 (ninth round, docs/training.md). Two runs side by side, exported as one
     # mirrored ensemble, are models/npe.onnx, the default of `fly` (100% / 85% / 96%, 44 minutes).
-    "imitation-mirror-full": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0, imitation_targets="fuzzy",
-                                  mirror_augment=0.5, buffer_size=400_000, conv_kernels="8,5", conv_strides="4,2",
+    "imitation-mirror-full": dict(_IMITATION_MIRROR, buffer_size=400_000, conv_kernels="8,5", conv_strides="4,2",
                                   train_frequency=3, bf16=True),
     # `guided` (alpha rising to 0.3: NPE-DRL's TD term) with fuzzy targets and the mirror (fifth round).
     "guided-mirror": dict(_GUIDED, imitation_targets="fuzzy", mirror_augment=0.5),
@@ -834,7 +834,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
     parser.add_argument("--preset", choices=sorted(PRESETS), default=None,
                         help="imitation-mirror-full: two runs of it side by side make models/npe.onnx (the default "
-                             "of fly; export both with --mirror); imitation-mirror: models/npe_mirror.onnx; guided: models/npe_guided.onnx; imitation: guided with "
+                             "of fly; export both with --mirror); imitation-mirror: models/npe_mirror.onnx; guided: "
+                             "models/npe_guided.onnx; imitation: guided with "
                              "alpha 0 (models/npe_imitation.onnx); cpu: the defaults "
                              "(trained models/npe_v1.onnx, the first policy); memory: 4 frames 3 steps apart with the "
                              "memory teacher; paper: the authors' configuration (224x224, for a GPU)")
