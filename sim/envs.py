@@ -38,7 +38,9 @@ from tello_npe.actions import N_LEVELS, action_to_velocity, hold_altitude_and_he
 from tello_npe.apf import APFParams, apf_velocity, in_view, remembered, velocity_levels
 from tello_npe.arena import DEFAULT_ALTITUDE, Arena, load_arena
 from tello_npe.geometry import goal_vector, ray_distances
+from tello_npe.camera import CameraParams
 from tello_npe.observation import DEFAULT_DISTANCE_SCALE, FrameStack, StepStack, goal_features
+from sim.randomize import NOMINAL, Conditions, Randomization, apply_picture, light_direction, palette_colors
 from sim.twin import MotionParams, Twin
 
 
@@ -56,7 +58,8 @@ class TelloNPEEnv(gym.Env):
                  teacher_escape: str = "goal", teacher_repulsion_gain: float = 1.0,
                  teacher_extra_margin: float = 0.0, teacher_swirl: float = 1.0,
                  aux_rays: int = 0, aux_range: float = 4.0, goal_stack: bool = False,
-                 render_mode: str | None = None, seed: int | None = None):
+                 camera: CameraParams | None = None, randomization: Randomization | None = None,
+                 surprise: int = 0, render_mode: str | None = None, seed: int | None = None):
         self.arena = arena if isinstance(arena, Arena) else load_arena(arena)
         self.image_size, self.frame_stack = image_size, frame_stack
         self.max_steps, self.step_seconds, self.max_speed = max_steps, step_seconds, max_speed
@@ -85,8 +88,16 @@ class TelloNPEEnv(gym.Env):
         self.aux_angles = np.radians(np.linspace(-90.0, 90.0, aux_rays)) if aux_rays else None
         self.aux_range = float(aux_range)
         self.render_mode = render_mode
+        # The world each episode is flown in (sim/randomize.py): the camera (this one, or drawn around it), the
+        # picture, colours, light, video latency, the drone's response and the altitude it holds.
+        self.camera = camera or CameraParams()
+        self.randomization = randomization or NOMINAL
+        self.conditions = Conditions(diagonal_fov_deg=self.camera.diagonal_fov_deg, pitch_deg=self.camera.pitch_deg,
+                                     altitude=altitude)
+        self._world_rng = np.random.default_rng(seed)
         self.twin = Twin(self.arena, seed=0 if seed is None else seed, motion=motion, physics_hz=physics_hz,
-                         randomize_appearance=randomize_appearance)
+                         randomize_appearance=randomize_appearance, camera=self.camera)
+        self._motion = self.twin.motion
         self.frame_spacing = frame_spacing  # steps between stacked frames (see observation.FrameStack)
         self.frames = FrameStack(frame_stack, image_size, frame_spacing)
         # goal_stack: the goal vector at the times of every stacked frame, oldest first, instead of the newest
@@ -157,16 +168,53 @@ class TelloNPEEnv(gym.Env):
 
     # ------------------------------------------------------------ gym API
 
+    def _draw_conditions(self) -> Conditions:
+        r = self.randomization
+        c = r.draw(self._world_rng)
+        # A range left at the nominal default keeps what this environment was built with (camera, altitude, lag).
+        keep = {}
+        if r.diagonal_fov_deg == NOMINAL.diagonal_fov_deg:
+            keep["diagonal_fov_deg"] = self.camera.diagonal_fov_deg
+        if r.pitch_deg == NOMINAL.pitch_deg:
+            keep["pitch_deg"] = self.camera.pitch_deg
+        if r.altitude == NOMINAL.altitude:
+            keep["altitude"] = self.altitude
+        if r.tau_horizontal == NOMINAL.tau_horizontal:
+            keep["tau_horizontal"] = self._motion.tau_horizontal
+        return dataclasses.replace(c, **keep)
+
+    def _apply_conditions(self) -> None:
+        c = self.conditions
+        if (c.diagonal_fov_deg, c.pitch_deg) != (self.twin.camera.diagonal_fov_deg, self.twin.camera.pitch_deg):
+            self.twin.set_camera(self.camera.with_fov(c.diagonal_fov_deg, c.pitch_deg))
+        if c.tau_horizontal != self.twin.motion.tau_horizontal:
+            self.twin.motion = dataclasses.replace(self._motion, tau_horizontal=c.tau_horizontal)
+        light = light_direction(c) if self.randomization.light else None
+        if c.palette in ("muted", "vivid"):
+            a = self.arena
+            floor, wall, colors = palette_colors(c, a.floor_color, a.wall_color,
+                                                 [o.color or a.obstacle_color for o in self.twin.layout.obstacles])
+            self.twin.paint(floor, wall, colors, light)
+        elif light is not None:
+            self.twin.paint(light=light)
+
+    def _picture(self) -> np.ndarray:
+        return apply_picture(self.twin.render(self.image_size, self.image_size), self.conditions, self._world_rng)
+
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         if seed is not None:
             self.twin.rng = np.random.default_rng(seed)
+            self._world_rng = np.random.default_rng((seed, 0x5EED))
+        self.conditions = self._draw_conditions()
+        self.altitude = self.conditions.altitude
         self.twin.reset(layout=(options or {}).get("layout"), flying=True, altitude=self.altitude)
+        self._apply_conditions()
         self._steps, self._path_length, self._energy = 0, 0.0, 0.0
         self._distance = self._goal()[0]
         self._clearance = self.twin.clearance()
         self._min_clearance = self._clearance
-        self._last_frame = self.twin.render(self.image_size, self.image_size)
+        self._last_frame = self._picture()
         self.frames.reset(self._last_frame)
         self.goals.reset(self._goal_features())
         self._look()
@@ -179,8 +227,15 @@ class TelloNPEEnv(gym.Env):
         # Hold altitude and heading as the flight does; the twin's lag does the rest.
         vz, yaw_rate = hold_altitude_and_heading(before[2], self.twin.yaw, self.altitude,
                                                  self.twin.layout.start_yaw)
-        self.twin.set_velocity_target(vx, vy, vz, yaw_rate)
-        self.twin.step(self.step_seconds)
+        k = self.conditions.rc_scale  # the drone's real speed per command
+        self.twin.set_velocity_target(k * vx, k * vy, k * vz, yaw_rate)
+        # Video latency: the frame this step ends with was taken `latency` before the step's end.
+        latency = min(self.conditions.latency_s, self.step_seconds)
+        if self.step_seconds - latency > 1e-9:
+            self.twin.step(self.step_seconds - latency)
+        if latency > 0:
+            frame = self._picture()
+            self.twin.step(latency)
         self._steps += 1
         after = self.twin.position
         self._path_length += float(np.linalg.norm(after - before))
@@ -204,7 +259,7 @@ class TelloNPEEnv(gym.Env):
         truncated = not terminated and self._steps >= self.max_steps
         if truncated:
             outcome = "timeout"
-        self._last_frame = self.twin.render(self.image_size, self.image_size)
+        self._last_frame = frame if latency > 0 else self._picture()
         self.frames.push(self._last_frame)
         self.goals.push(self._goal_features())
         self._look()

@@ -23,6 +23,7 @@ import pybullet as p
 
 from tello_npe.actions import RcScale, rc_to_velocity
 from tello_npe.arena import DEFAULT_ALTITUDE, Arena, Layout
+from tello_npe.camera import CameraParams
 from tello_npe.geometry import ObstacleField, body_to_world, distance_to_bounds, quaternion_from_yaw, wrap_angle
 
 GRAVITY = 9.81
@@ -70,30 +71,6 @@ class MotionParams:
         return replace(self, rc_scale=replace(self.rc_scale, **scale), **rest)
 
 
-@dataclass(frozen=True)
-class CameraParams:
-    """The Tello's forward camera.
-
-    Assumption: 82.6 deg diagonal field of view on a 4:3 sensor (DJI's figure
-    for the Tello), i.e. 70.2 deg horizontal and 55.6 deg vertical; fixed,
-    looking straight ahead, 3 cm in front of the body centre. The 4:3 optics
-    are rendered into whatever pixel size is asked for, so a square training
-    image equals a real 960x720 frame squashed to a square.
-    """
-
-    diagonal_fov_deg: float = 82.6
-    aspect: float = 4.0 / 3.0
-    forward_offset: float = 0.03 + 0.1  # m: lens ahead of the body centre, outside the body sphere
-    near: float = 0.05
-    far: float = 40.0
-    pitch_deg: float = 0.0
-
-    @property
-    def vertical_fov_deg(self) -> float:
-        half_diag = math.tan(math.radians(self.diagonal_fov_deg) / 2)
-        return math.degrees(2 * math.atan(half_diag / math.hypot(self.aspect, 1.0)))
-
-
 @dataclass
 class DroneState:
     position: np.ndarray  # world, m
@@ -135,15 +112,22 @@ class Twin:
         self.randomize_appearance = randomize_appearance
         self.rng = np.random.default_rng(seed)
         self.time = 0.0
+        self.light = self.LIGHT / np.linalg.norm(self.LIGHT)  # towards the scene's light; paint() moves it
+        self._body_light: dict = {}
         self._client = p.connect(p.DIRECT)
         self._pool: dict[tuple, list[int]] = {}  # shape key -> parked body ids
         self._obstacle_bodies: list[tuple[tuple, int]] = []
         self._build_world()
-        self._projection = p.computeProjectionMatrixFOV(
-            self.camera.vertical_fov_deg, self.camera.aspect, self.camera.near, self.camera.far,
-            physicsClientId=self._client)
+        self.set_camera(self.camera)
         self.layout: Layout | None = None
         self.reset()
+
+    def set_camera(self, camera: CameraParams) -> None:
+        """Render with this camera from now on (field of view, aspect, pitch; a reset keeps it)."""
+        self.camera = camera
+        self._projection = p.computeProjectionMatrixFOV(
+            camera.vertical_fov_deg, camera.aspect, camera.near, camera.far, physicsClientId=self._client)
+        self.__dict__.pop("_ray_cache", None)
 
     # ------------------------------------------------------------ world
 
@@ -204,6 +188,18 @@ class Twin:
                 p.removeBody(body, physicsClientId=c)
         if self.randomize_appearance:
             self._randomize_colors()
+
+    def paint(self, floor=None, wall=None, obstacle_colors=None, light=None) -> None:
+        """Recolour this layout's room and obstacles (RGB 0..1; one colour per obstacle, in layout order) and
+        move the light (a vector towards it); None keeps each as it is. Colours last until the next reset."""
+        if light is not None:
+            self.light = np.asarray(light, dtype=float) / np.linalg.norm(light)
+            self._body_light = {"lightDirection": self.light.tolist()}  # TinyRenderer's own default otherwise
+        base_floor, base_wall = self._shell_base
+        self._shell_table = self._default_shell_colors(base_floor if floor is None else floor,
+                                                        base_wall if wall is None else wall)
+        for (key, body), color in zip(self._obstacle_bodies, obstacle_colors or ()):
+            p.changeVisualShape(body, -1, rgbaColor=[*color, 1], physicsClientId=self._client)
 
     def _randomize_colors(self) -> None:
         c, rng = self._client, self.rng
@@ -420,7 +416,8 @@ class Twin:
         """RGB 0..255 per shell face: x walls, y walls, floor, sky (flat-shaded by the face normal)."""
         floor = np.asarray(self.arena.floor_color if floor is None else floor, dtype=float)
         wall = np.asarray(self.arena.wall_color if wall is None else wall, dtype=float)
-        shade = lambda n: 0.65 + 0.35 * max(0.0, float(np.dot(n, self.LIGHT / np.linalg.norm(self.LIGHT))))  # noqa: E731
+        self._shell_base = (floor, wall)
+        shade = lambda n: 0.65 + 0.35 * max(0.0, float(np.dot(n, self.light)))  # noqa: E731
         floor = floor * shade([0, 0, 1])
         faces = [wall * shade([1, 0, 0]), wall * shade([0, 1, 0]), floor, np.asarray(self.SKY), floor * 0.9]
         return np.clip(np.array(faces) * 255.0, 0, 255).astype(np.uint8)
@@ -490,7 +487,7 @@ class Twin:
         view = p.computeViewMatrix(eye.tolist(), (eye + forward).tolist(), up.tolist(), physicsClientId=self._client)
         _, _, rgba, depth_buffer, _ = p.getCameraImage(
             width, height, view, self._projection, renderer=p.ER_TINY_RENDERER,
-            flags=p.ER_NO_SEGMENTATION_MASK, shadow=0, physicsClientId=self._client)
+            flags=p.ER_NO_SEGMENTATION_MASK, shadow=0, physicsClientId=self._client, **self._body_light)
         rgba = np.asarray(rgba, dtype=np.uint8).reshape(height, width, 4)
         depth_buffer = np.asarray(depth_buffer, dtype=np.float32).reshape(height, width)
         shell_rgb, shell_depth = self._render_shell(width, height, eye, forward, right, up)

@@ -89,7 +89,25 @@ class Generator:
     keep_clear: float  # around the start and every goal, m
     radius: float = 0.5  # cylinders
     height: float = 2.0  # cylinders
-    pieces: tuple[dict, ...] = ()  # furniture catalogue: name, weight, size_min, size_max, color
+    pieces: tuple[dict, ...] = ()  # furniture catalogue: name, shape, weight, size_min, size_max, color
+    count_max: int | None = None  # furniture: the count is drawn from count..count_max (clutter of random density)
+    walls: "WallSpec | None" = None  # interior walls with a gap each, placed before the pieces
+
+
+@dataclass(frozen=True)
+class WallSpec:
+    """Interior walls across the room (along y), each with one gap to fly through (`[layout.walls]`)."""
+
+    count: int
+    x_min: float  # walls stand at x drawn in x_min..x_max, at least `spacing` apart
+    x_max: float
+    spacing: float
+    gap_min: float  # m, the opening's width
+    gap_max: float
+    thickness: float = 0.2
+    height: float = 2.5
+    yaw_max: float = 0.0  # rad: each wall turned by up to this either way
+    gap_margin: float = 0.0  # m: the gap's edges keep at least this far from the region's sides
 
 
 @dataclass(frozen=True)
@@ -169,14 +187,42 @@ def _footprint_radius(o: Obstacle) -> float:
     return o.radius if o.shape == "cylinder" else 0.5 * math.hypot(o.size[0], o.size[1])
 
 
-def _generate(gen: Generator, rng: np.random.Generator, keep_clear_points) -> tuple[Obstacle, ...]:
-    """Rejection-sample `count` obstacles in the region, spaced and away from start/goals.
+def _walls(spec: WallSpec, gen: Generator, rng: np.random.Generator) -> list[Obstacle]:
+    """Walls across the region's y extent at random x, each split by one gap at a random place."""
+    xs: list[float] = []
+    for _ in range(50 * max(1, spec.count)):
+        if len(xs) == spec.count:
+            break
+        x = rng.uniform(spec.x_min, spec.x_max)
+        if all(abs(x - q) >= spec.spacing for q in xs):
+            xs.append(x)
+    y0, y1 = gen.region_min[1], gen.region_max[1]
+    walls: list[Obstacle] = []
+    for x in sorted(xs):
+        gap = rng.uniform(spec.gap_min, spec.gap_max)
+        edge = gap / 2 + spec.gap_margin
+        centre = rng.uniform(y0 + edge, y1 - edge) if y1 - y0 > 2 * edge else (y0 + y1) / 2
+        yaw = rng.uniform(-spec.yaw_max, spec.yaw_max) if spec.yaw_max else 0.0
+        c, s = math.cos(yaw), math.sin(yaw)
+        for a, b in ((y0, centre - gap / 2), (centre + gap / 2, y1)):
+            if b - a < 0.05:
+                continue
+            mid = (a + b) / 2  # along the wall's own axis, measured from x at y = 0 of the turned wall
+            walls.append(Box(x - s * mid, c * mid, (spec.thickness, b - a, spec.height), yaw=yaw, kind="wall"))
+    return walls
 
-    Spacing is checked on bounding circles, which is conservative for boxes.
+
+def _generate(gen: Generator, rng: np.random.Generator, keep_clear_points) -> tuple[Obstacle, ...]:
+    """Rejection-sample the obstacles in the region, spaced and away from start/goals.
+
+    Spacing between pieces is checked on bounding circles, which is
+    conservative for boxes; against walls it is checked on the wall's footprint.
     """
+    walls = _walls(gen.walls, gen, rng) if gen.walls is not None else []
+    count = gen.count if gen.count_max is None else int(rng.integers(gen.count, gen.count_max + 1))
     placed: list[Obstacle] = []
     attempts = 0
-    while len(placed) < gen.count and attempts < 100 * gen.count:
+    while len(placed) < count and attempts < 100 * count:
         attempts += 1
         x = rng.uniform(gen.region_min[0], gen.region_max[0])
         y = rng.uniform(gen.region_min[1], gen.region_max[1])
@@ -187,15 +233,20 @@ def _generate(gen: Generator, rng: np.random.Generator, keep_clear_points) -> tu
             piece = gen.pieces[int(rng.choice(len(gen.pieces), p=weights / weights.sum()))]
             lo, hi = np.array(piece["size_min"]), np.array(piece["size_max"])
             size = tuple(float(v) for v in rng.uniform(lo, hi))
-            o = Box(x, y, size, yaw=float(rng.uniform(-math.pi, math.pi)),
-                    color=piece.get("color"), kind=piece["name"])
+            if piece.get("shape", "box") == "cylinder":  # size: diameter, (unused), height
+                o = Cylinder(x, y, size[0] / 2, size[2], color=piece.get("color"))
+            else:
+                o = Box(x, y, size, yaw=float(rng.uniform(-math.pi, math.pi)),
+                        color=piece.get("color"), kind=piece["name"])
         r = _footprint_radius(o)
         if any(math.hypot(x - px, y - py) < r + gen.keep_clear for px, py in keep_clear_points):
             continue
         if any(math.hypot(x - p.x, y - p.y) < r + _footprint_radius(p) + gen.min_spacing for p in placed):
             continue
+        if any(horizontal_nearest_point(x, y, w)[2] < r + gen.min_spacing for w in walls):
+            continue
         placed.append(o)
-    return tuple(placed)
+    return tuple(walls + placed)
 
 
 def free_space_grid(arena: Arena, obstacles, altitude: float, resolution: float = 0.2):
@@ -377,20 +428,43 @@ def _generator(t: _Table) -> Generator:
         gen["radius"] = t.number("radius", positive=True)
         gen["height"] = t.number("height", positive=True)
     else:
+        count_max = t.get("count_max", None, int)
+        if count_max is not None and count_max < gen["count"]:
+            raise t.fail("count_max", f"must be at least count ({gen['count']}), got {count_max}")
+        gen["count_max"] = count_max
         pieces_table = t.table("pieces")
         pieces = []
         for name in pieces_table.data:
             p = pieces_table.table(name)
+            shape = p.get("shape", "box", str)
+            if shape not in ("box", "cylinder"):
+                raise p.fail("shape", f"unknown shape {shape!r} (known: box, cylinder)")
             lo = p.vector("size_min", 3, positive=True)
             hi = p.vector("size_max", 3, positive=True)
             if any(a > b for a, b in zip(lo, hi)):
                 raise p.fail("size_max", "must be at least size_min on each axis")
-            pieces.append(dict(name=name, weight=p.number("weight", 1.0, positive=True),
+            pieces.append(dict(name=name, shape=shape, weight=p.number("weight", 1.0, positive=True),
                                size_min=lo, size_max=hi, color=_color(p, "color", None)))
             p.done()
         if not pieces:
             raise t.fail("pieces", "a furniture generator needs at least one piece")
         gen["pieces"] = tuple(pieces)
+        w = t.table("walls", required=False)
+        if w is not None:
+            spec = dict(count=w.get("count", kind=int), x_min=w.number("x_min"), x_max=w.number("x_max"),
+                        spacing=w.number("spacing", 2.0, minimum=0.0), gap_min=w.number("gap_min", positive=True),
+                        gap_max=w.number("gap_max", positive=True), thickness=w.number("thickness", 0.2, positive=True),
+                        height=w.number("height", 2.5, positive=True),
+                        yaw_max=math.radians(w.number("yaw_max_deg", 0.0, minimum=0.0)),
+                        gap_margin=w.number("gap_margin", 0.0, minimum=0.0))
+            if spec["count"] < 0:
+                raise w.fail("count", f"must not be negative, got {spec['count']}")
+            if spec["x_min"] > spec["x_max"]:
+                raise w.fail("x_max", "must be at least x_min")
+            if spec["gap_min"] > spec["gap_max"]:
+                raise w.fail("gap_max", "must be at least gap_min")
+            w.done()
+            gen["walls"] = WallSpec(**spec)
     t.done()
     return Generator(**gen)
 

@@ -24,6 +24,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "replay": ("tello_npe.flight.replay", "replay a flight log: what happened, what another policy would do"),
     "calibrate": ("tello_npe.flight.calibrate", "measure the drone's rc scale and response from flight logs"),
     "bench": ("tello_npe.bench", "run the speed benchmarks and print their figures"),
+    "camera": ("tello_npe.camera_cli", "calibrate the drone's camera (writes camera.toml)"),
 }
 
 

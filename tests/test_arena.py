@@ -121,3 +121,68 @@ def test_unreachable_goal_is_refused():
     arena = parse_arena(data, "wall.toml")
     with pytest.raises(ArenaError, match="wall.toml: no feasible layout"):
         arena.sample_layout(np.random.default_rng(0))
+
+
+def _walled(**walls):
+    spec = {"count": 2, "x_min": -4.0, "x_max": 4.0, "spacing": 4.0, "gap_min": 1.5, "gap_max": 2.0, **walls}
+    return parse_arena({
+        "name": "walled", "bounds": {"min": [-8, -3, 0], "max": [8, 3, 3]},
+        "start": {"position": [-7, 0]}, "goals": {"g": {"position": [7, 0, 0.5], "radius": 0.8}},
+        "layout": {"generator": "furniture", "count": 1, "count_max": 4, "region_min": [-5, -3],
+                   "region_max": [5, 3], "min_spacing": 0.8, "keep_clear": 1.5,
+                   "walls": spec,
+                   "pieces": {"crate": {"size_min": [0.4, 0.4, 1], "size_max": [0.8, 0.8, 2]},
+                              "post": {"shape": "cylinder", "size_min": [0.3, 0.3, 2], "size_max": [0.6, 0.6, 2]}}},
+    }, "walled")
+
+
+def test_walls_with_one_gap_each_and_clutter_of_random_density():
+    import numpy as np
+
+    arena = _walled(gap_margin=0.5)
+    counts, shapes = set(), set()
+    for seed in range(12):
+        layout = arena.sample_layout(np.random.default_rng(seed))
+        walls = [o for o in layout.obstacles if getattr(o, "kind", "") == "wall"]
+        pieces = [o for o in layout.obstacles if getattr(o, "kind", "") != "wall"]
+        xs = sorted({round(w.x, 6) for w in walls})
+        assert len(xs) == 2 and xs[1] - xs[0] >= 4.0
+        for x in xs:  # two segments per wall; what they leave open is the gap, away from the sides
+            segs = sorted((w.y - w.size[1] / 2, w.y + w.size[1] / 2) for w in walls if round(w.x, 6) == x)
+            assert len(segs) == 2 and segs[0][0] == pytest.approx(-3) and segs[1][1] == pytest.approx(3)
+            gap = segs[1][0] - segs[0][1]
+            assert 1.5 - 1e-9 <= gap <= 2.0 + 1e-9
+            assert segs[0][1] >= -3 + 0.5 - 1e-9 and segs[1][0] <= 3 - 0.5 + 1e-9
+        counts.add(len(pieces))
+        shapes |= {o.shape for o in pieces}
+        assert arena.is_feasible(layout)
+    assert len(counts) > 1 and shapes == {"box", "cylinder"}
+
+
+@pytest.mark.parametrize("change, key, problem", [
+    ({"count_max": 0}, "layout.count_max", "must be at least count"),
+    ({"walls": {"count": 1, "x_min": 0, "x_max": 1, "gap_min": 2, "gap_max": 1}}, "layout.walls.gap_max",
+     "must be at least gap_min"),
+    ({"pieces": {"crate": {"shape": "cone", "size_min": [1, 1, 1], "size_max": [1, 1, 1]}}},
+     "layout.pieces.crate.shape", "unknown shape"),
+])
+def test_generator_extensions_name_the_bad_key(change, key, problem):
+    data = {"name": "w", "bounds": {"min": [-8, -3, 0], "max": [8, 3, 3]}, "start": {"position": [-7, 0]},
+            "goals": {"g": {"position": [7, 0, 0.5], "radius": 0.8}},
+            "layout": {"generator": "furniture", "count": 1, "region_min": [-5, -3], "region_max": [5, 3],
+                       "pieces": {"crate": {"size_min": [0.4, 0.4, 1], "size_max": [0.8, 0.8, 2]}}}}
+    data["layout"].update(change)
+    with pytest.raises(ArenaError, match=f"key '{key}': {problem}"):
+        parse_arena(data, "w.toml")
+
+
+@pytest.mark.parametrize("name", ["rooms", "corridor", "columns", "heldout/office", "heldout/warehouse",
+                                  "heldout/storeroom"])
+def test_room_families_load_and_lay_out(name):
+    import numpy as np
+
+    from tello_npe.arena import ARENA_DIR, load_arena
+
+    arena = load_arena(ARENA_DIR / f"{name}.toml")
+    for seed in range(3):
+        assert arena.is_feasible(arena.sample_layout(np.random.default_rng(seed)))

@@ -203,6 +203,13 @@ class Settings:
     goal_stack: bool = False
     """feed the goal vector at the times of every stacked frame, oldest first (2 x frame_stack features), not
     only the newest: with the heading held, how the drone moved since each frame it remembers"""
+    randomization: str = "nominal"
+    """the world each training episode is drawn in (sim/randomize.py): nominal (the twin's one camera and the
+    arena's colours) or training (camera field of view and pitch, exposure, white balance, blur, noise, JPEG,
+    colours, light, video latency, the drone's rc scale and lag, altitude: the ranges go in the card)"""
+    camera: str = ""
+    """camera.toml the twin renders with (tello-npe camera calibrate); empty: the twin's default camera. With
+    randomization training, the field of view and pitch are drawn around nothing: the ranges replace them"""
     mirror_augment: float = 0.0
     """probability that a sampled transition is replaced by its left-right mirror image (image flipped, goal
     bearing, lateral levels and the teacher's lateral velocity negated: tello_npe.learn.mirror); 0: never"""
@@ -290,6 +297,11 @@ PRESETS: dict[str, dict] = {
     # mirrored ensemble, are models/npe.onnx, the default of `fly` (100% / 85% / 96%, 44 minutes).
     "imitation-mirror-full": dict(_IMITATION_MIRROR, buffer_size=400_000, conv_kernels="8,5", conv_strides="4,2",
                                   train_frequency=3, bf16=True),
+    # `imitation-mirror-full` in a randomised world (sim/randomize.py TRAINING: camera, picture, colours, light,
+    # latency, drone) over the three home arenas and the three training families (rooms, corridor, columns).
+    "robust": dict(_IMITATION_MIRROR, buffer_size=400_000, conv_kernels="8,5", conv_strides="4,2",
+                   train_frequency=3, randomization="training",
+                   arena="simple,complex,complex,lab,rooms,rooms,corridor,columns"),
     # `guided` (alpha rising to 0.3: NPE-DRL's TD term) with fuzzy targets and the mirror (fifth round).
     "guided-mirror": dict(_GUIDED, imitation_targets="fuzzy", mirror_augment=0.5),
     # `guided` and `imitation` with the wide-berth teacher (_WIDE_BERTH).
@@ -314,7 +326,7 @@ PRESETS: dict[str, dict] = {
 """Named starting points; flags given on the command line override them."""
 
 
-CHOICES = {"method": ["npe", "d3qn"], "td_loss": ["mse", "huber"], "teacher_escape": list(ESCAPE_SIDES),
+CHOICES = {"method": ["npe", "d3qn"], "randomization": ["nominal", "training", "stress"], "td_loss": ["mse", "huber"], "teacher_escape": list(ESCAPE_SIDES),
            "imitation_targets": ["level", "fuzzy"]}
 """The values a text setting may take."""
 
@@ -364,7 +376,13 @@ def settings_from_args(args: argparse.Namespace, base: Settings | None = None) -
 def make_env(arena: str, s: Settings, max_steps: int | None = None):
     from sim.envs import TelloNPEEnv  # PyBullet and the twin load only for training and evaluation
 
+    from sim.randomize import PRESETS as WORLDS
+    from tello_npe.camera import load_camera
+
+    if s.randomization not in WORLDS:
+        raise ValueError(f"randomization: {s.randomization!r} is none of {', '.join(WORLDS)}")
     return TelloNPEEnv(arena=arena, image_size=s.image_size, frame_stack=s.frame_stack,
+                       camera=load_camera(s.camera) if s.camera else None, randomization=WORLDS[s.randomization],
                        max_steps=max_steps or s.max_steps, step_seconds=s.step_seconds, max_speed=s.max_speed,
                        teacher_view_deg=s.teacher_view_deg or None,
                        teacher_memory=s.teacher_memory and bool(s.teacher_view_deg),  # view 0: the authors' teacher
@@ -396,7 +414,11 @@ def env_description(env, s: Settings) -> dict:
         goal["stack"] = s.frame_stack
         goal["stacking"] = ("the features at the times of the stacked frames, oldest first, frame_interval apart "
                             "(tello_npe.observation.StepStack, TimedStack); the first of an episode fills the stack")
+    u = env.unwrapped
+    world = {"randomization": s.randomization, "ranges": u.randomization.to_dict(),
+             "camera": dataclasses.asdict(u.camera)}
     return {
+        "world": world,
         "action_levels": list(actions.LEVELS),
         "max_speed": s.max_speed,
         "step_seconds": s.step_seconds,
