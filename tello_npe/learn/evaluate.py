@@ -56,12 +56,15 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
              teacher_view_deg: float | None = None, teacher_memory: bool = False,
              teacher_escape: str = "goal", teacher_repulsion_gain: float = 1.0, teacher_extra_margin: float = 0.0,
              teacher_swirl: float = 1.0, forward_quantile: float | None = None,
-             max_speed: float = 1.0) -> tuple[dict, list[dict]]:
+             max_speed: float = 1.0, world=None, camera=None) -> tuple[dict, list[dict]]:
     """Run the episodes; returns (summary, per-episode results).
 
     With method "apf" the teacher flies; `teacher_view_deg` limits it to obstacles within that angle of the
     heading, and `teacher_memory` to those in view at the times of a `frame_stack` x `frame_spacing` stack;
-    `max_speed` (m/s of the outer levels) is the teacher's only: a policy flies its card's.
+    `max_speed` (m/s of the outer levels) is the teacher's only: a policy flies its card's. `world` (a
+    sim.randomize.Randomization) draws each episode's camera, picture, colours and drone, seeded by its layout
+    seed, so the teacher and every policy meet the same worlds; `camera` (tello_npe.camera.CameraParams) is the
+    camera of a nominal world.
     """
     from sim.envs import TelloNPEEnv
 
@@ -70,7 +73,7 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
                           frame_spacing=frame_spacing, teacher_view_deg=teacher_view_deg,
                           teacher_memory=teacher_memory, teacher_escape=teacher_escape,
                           teacher_repulsion_gain=teacher_repulsion_gain, teacher_extra_margin=teacher_extra_margin,
-                          teacher_swirl=teacher_swirl, max_speed=max_speed)
+                          teacher_swirl=teacher_swirl, max_speed=max_speed, randomization=world, camera=camera)
         act = None
     else:
         from tello_npe.policy.runtime import Policy
@@ -83,7 +86,8 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
             policy = policy.with_decision(DecisionRule.cautious_for(settings, forward_quantile))
         env = TelloNPEEnv(arena=arena, image_size=policy.image_size, frame_stack=policy.frame_stack,
                           max_steps=max_steps, step_seconds=policy.step_seconds, frame_spacing=policy.frame_spacing,
-                          max_speed=policy.max_speed, goal_stack=policy.goal_stack > 1)
+                          max_speed=policy.max_speed, goal_stack=policy.goal_stack > 1, randomization=world,
+                          camera=camera)
 
         def act(image, goal):
             a = policy.act(image, goal)
@@ -139,15 +143,71 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="m: it repels from obstacles inflated by the collision clearance plus this")
     apf.add_argument("--teacher-swirl", type=float, default=1.0,
                      help="its tangential term as a fraction of the repulsion (0: the authors')")
+    parser.add_argument("--world", choices=["nominal", "training", "stress"], default="nominal",
+                        help="the world each episode is drawn in (sim/randomize.py): nominal (the twin's camera, the "
+                             "arena's colours), training (the shipped policy's training ranges), stress (everything "
+                             "at once, beyond training where the real world may be)")
+    parser.add_argument("--camera", help="camera.toml the twin renders with (tello-npe camera calibrate)")
+    parser.add_argument("--suite", choices=["robustness"], default=None,
+                        help="robustness: the policy and its teacher on the home arenas, the held-out room families, "
+                             "each perturbation alone and everything at once (tello_npe/learn/suite.py); --arena, "
+                             "--world and --method are then ignored")
+    parser.add_argument("--jobs", type=int, default=2, help="--suite: processes running cells side by side")
+    parser.add_argument("--plot", help="--suite: write a PNG heat map of the table here")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.add_argument("--update-card", action="store_true",
                         help="record the results in the model card (models/NAME.json) under evaluation.ARENA")
 
 
+def _json_safe(value):
+    """NaN and infinities as null: strict JSON readers reject them."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
+
+
+def run_suite_command(args: argparse.Namespace, camera) -> int:
+    from tello_npe.learn import suite
+    from tello_npe.policy.runtime import Policy
+
+    settings = Policy(args.model).card.get("training", {}).get("settings", {})
+    escape = settings.get("teacher_escape", "goal")  # the teacher the policy learnt from
+    cells = suite.robustness_cells()
+    progress = (lambda line: print(line, file=sys.stderr, flush=True))  # noqa: E731
+    rows = suite.run_suite(args.model, cells, args.episodes, args.seed, args.jobs, escape, camera, progress)
+    if args.plot:
+        suite.heat_map(rows, Path(args.plot), f"{args.model}: {args.episodes} layouts a cell, seed {args.seed}")
+    if args.json:
+        print(json.dumps(_json_safe({"model": args.model, "episodes": args.episodes, "seed": args.seed,
+                                     "teacher_escape": escape, "cells": rows}), indent=2))
+    else:
+        print(f"{args.model} and its teacher (APF, escape {escape}): {args.episodes} layouts a cell, seed {args.seed}")
+        print(suite.format_suite(rows))
+    return 0
+
+
 def run(args: argparse.Namespace) -> int:
-    if args.method == "policy" and not args.model:
+    if (args.method == "policy" or args.suite) and not args.model:
         print("error: --model is required (or --method apf)", file=sys.stderr)
         return 2
+    camera = None
+    if args.camera:
+        from tello_npe.camera import CameraError, load_camera
+
+        try:
+            camera = load_camera(args.camera)
+        except CameraError as e:
+            print(f"error: {e}", file=sys.stderr)
+            return 2
+    if args.suite:
+        return run_suite_command(args, camera)
+    from sim.randomize import PRESETS as WORLDS
+
+    world = WORLDS[args.world]
     if args.update_card and args.method == "policy" and args.forward_quantile is not None:
         print("error: --update-card records the card's own decision rule; drop --forward-quantile "
               "(export --forward-quantile writes it)", file=sys.stderr)
@@ -160,8 +220,10 @@ def run(args: argparse.Namespace) -> int:
                               teacher_view_deg=args.teacher_view_deg, teacher_memory=args.teacher_memory,
                               teacher_escape=args.teacher_escape, teacher_repulsion_gain=args.teacher_repulsion_gain,
                               teacher_extra_margin=args.teacher_extra_margin, teacher_swirl=args.teacher_swirl,
-                              forward_quantile=args.forward_quantile, max_speed=args.max_speed)
-        summary.update({"arena": arena, "seed": args.seed, "max_steps": args.max_steps, "method": args.method})
+                              forward_quantile=args.forward_quantile, max_speed=args.max_speed, world=world,
+                              camera=camera)
+        summary.update({"arena": arena, "seed": args.seed, "max_steps": args.max_steps, "method": args.method,
+                        "world": args.world})
         rows.append((Path(arena).stem if arena.endswith(".toml") else arena, summary))
     if args.update_card and args.method == "policy":
         from tello_npe.policy.runtime import card_path_for, load_card
@@ -174,7 +236,7 @@ def run(args: argparse.Namespace) -> int:
                 summary, command=cmd, date=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"))
         card_path.write_text(json.dumps(card, indent=2) + "\n")
     if args.json:
-        print(json.dumps({name: s for name, s in rows}, indent=2))
+        print(json.dumps(_json_safe({name: s for name, s in rows}), indent=2))
     else:
         title = "APF teacher" if args.method == "apf" else args.model
         if args.method == "apf" and args.teacher_view_deg:

@@ -160,6 +160,7 @@ def make_card(record: dict, net: QNetwork, onnx_path: Path, sha256: str, weights
         "step_seconds": env["step_seconds"],
         "frame_interval": round(float(env.get("frame_interval", env["step_seconds"])), 6),
         "goal_features": env["goal_features"],
+        **({"world": env["world"]} if "world" in env else {}),  # the camera and world ranges it trained in
         "method": record["method"],
         "arena": record["arena"],
         "network": cfg.to_dict(),

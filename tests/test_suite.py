@@ -1,0 +1,69 @@
+"""The robustness suite: its cells, its verdicts, and a small run through the real evaluation."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from sim.randomize import NOMINAL, STRESS
+from tello_npe.arena import load_arena
+from tello_npe.learn import suite
+
+MODEL = Path(__file__).resolve().parents[1] / "models" / "npe.onnx"
+
+
+def test_cells_cover_the_issue_and_load():
+    cells = suite.robustness_cells()
+    groups = {c.group for c in cells}
+    assert groups == {"home", "held-out", "perturbation", "everything"}
+    assert {c.name for c in cells if c.group == "held-out"} == {"office", "storeroom", "warehouse"}
+    names = " ".join(c.name for c in cells if c.group == "perturbation")
+    for edge in ("pitch -15", "pitch +5", "fov 60", "fov 85", "latency 0.3", "x0.5", "x1.5", "dim", "bright",
+                 "vivid"):
+        assert edge in names
+    for c in cells:
+        load_arena(c.arena)
+    pitch = next(c for c in cells if c.name.startswith("pitch -15"))
+    assert pitch.world == NOMINAL.fixed(pitch_deg=-15.0)
+    assert all(c.world == STRESS for c in cells if c.group == "everything")
+
+
+@pytest.mark.parametrize("group, policy, teacher, met", [
+    ("held-out", 0.64, 0.70, True),    # 90% of a 70% teacher is 63%
+    ("held-out", 0.62, 0.70, False),
+    ("perturbation", 0.87, 0.96, True),  # where the teacher reaches 95%: 85% and 90% of it (86.4%)
+    ("perturbation", 0.86, 0.96, False),
+    ("everything", 0.80, 0.99, True),
+    ("everything", 0.79, 0.10, False),
+])
+def test_verdicts(group, policy, teacher, met):
+    assert suite.verdict(group, policy, teacher)["met"] is met
+
+
+def test_home_cells_have_no_suite_target():
+    assert suite.verdict("home", 0.5, 1.0)["met"] is None
+
+
+def test_a_small_suite_runs_policy_and_teacher_on_the_same_worlds(tmp_path):
+    cells = [c for c in suite.robustness_cells() if c.name in ("lab", "pitch -15 deg, lab")]
+    rows = suite.run_suite(str(MODEL), cells, episodes=2, seed=3, jobs=1, progress=lambda line: None)
+    assert [r["cell"] for r in rows] == ["lab", "pitch -15 deg, lab"]
+    for r in rows:
+        assert r["policy"]["episodes"] == 2 and r["teacher"]["episodes"] == 2
+        assert r["world"]["pitch_deg"] == ([-15.0, -15.0] if "pitch" in r["cell"] else [0.0, 0.0])
+    table = suite.format_suite(rows)
+    assert "pitch -15 deg, lab" in table and "targets met in" in table
+    suite.heat_map(rows, tmp_path / "suite.png", "test")
+    assert (tmp_path / "suite.png").stat().st_size > 2000
+
+
+def test_eval_json_is_strict(tmp_path):
+    """NaN (no successful episode has a path length) is written as null."""
+    out = subprocess.run([sys.executable, "-m", "tello_npe", "eval", "--model", str(MODEL), "--arena", "lab",
+                          "--episodes", "1", "--world", "stress", "--seed", "4", "--json"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    text = out.stdout[out.stdout.index("{"):]
+    json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard JSON constant {c}"))
