@@ -11,6 +11,7 @@ is wrong, before anything flies. The schema is documented in docs/arenas.md.
 
 from __future__ import annotations
 
+import difflib
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -328,6 +329,11 @@ class _Table:
         self.used.add(name)
         if name not in self.data:
             if default is ...:
+                # A misspelt key is the likelier mistake: name it before calling the real one missing.
+                unused = [k for k in self.data if k not in self.used]
+                close = difflib.get_close_matches(name, unused, n=1, cutoff=0.6)
+                if close:
+                    raise self.fail(close[0], f"unknown key (did you mean '{name}'?)")
                 raise self.fail(name, "missing")
             return default
         value = self.data[name]
@@ -525,6 +531,11 @@ def parse_arena(data: dict, source: str = "<memory>") -> Arena:
 
     lay = root.table("layout", required=False)
     generator = _generator(lay) if lay is not None else None
+    if generator is not None and not (_inside(generator.region_min, lo[:2], hi[:2]) and
+                                      _inside(generator.region_max, lo[:2], hi[:2])):
+        raise lay.fail("region_max" if _inside(generator.region_min, lo[:2], hi[:2]) else "region_min",
+                       f"the region {list(generator.region_min)} .. {list(generator.region_max)} is not inside the "
+                       f"bounds {list(lo[:2])} .. {list(hi[:2])}")
 
     sa = root.table("safety", required=False)
     collision_clearance, geofence_margin = 0.5, 0.3
@@ -544,6 +555,10 @@ def parse_arena(data: dict, source: str = "<memory>") -> Arena:
     root.done()
 
     for i, o in enumerate(obstacles):
+        if not (lo[0] < o.x < hi[0] and lo[1] < o.y < hi[1]):  # a wall may touch the room's sides; its centre is in
+            raise ArenaError(f"{source}: key 'obstacles[{i}].position': the obstacle at {[o.x, o.y]} is not inside "
+                             f"the bounds {list(lo[:2])} .. {list(hi[:2])}: the map would lose it and the supervisor "
+                             "would not keep the drone off it")
         for what, point in (("start", (*start_xy, 0.0)), *((f"goal '{k}'", v.position) for k, v in goals.items())):
             if horizontal_nearest_point(point[0], point[1], o)[2] < 0 and point[2] <= o.height:
                 raise ArenaError(f"{source}: key 'obstacles[{i}]': {what} at {list(point)} is inside this obstacle")

@@ -186,3 +186,34 @@ def test_room_families_load_and_lay_out(name):
     arena = load_arena(ARENA_DIR / f"{name}.toml")
     for seed in range(3):
         assert arena.is_feasible(arena.sample_layout(np.random.default_rng(seed)))
+
+
+def _lab_like(**obstacle):
+    return {"name": "r", "bounds": {"min": [-4, -3.5, 0], "max": [4, 3.5, 4]}, "start": {"position": [-3, 0]},
+            "goals": {"box": {"position": [3, 0, 0.5], "radius": 1.0}},
+            "obstacles": [{"shape": "box", "position": [0.8, 1.4], "size": [0.6, 0.6, 1.8], **obstacle}]}
+
+
+def test_an_obstacle_outside_the_bounds_is_refused():
+    with pytest.raises(ArenaError, match=r"key 'obstacles\[0\].position': .* not inside the bounds"):
+        parse_arena(_lab_like(position=[0.9, 9.2]), "room.toml")
+    with pytest.raises(ArenaError, match="not inside the bounds"):
+        parse_arena(_lab_like(position=[-4.2, 0.0]), "room.toml")
+    parse_arena(_lab_like(position=[0.0, 0.0], size=[0.2, 7.0, 2.0]), "room.toml")  # a wall across the room is fine
+
+
+def test_a_misspelt_required_key_is_named_before_the_missing_one():
+    data = {"name": "r", "bounds": {"min": [-4, -3.5, 0], "max": [4, 3.5, 4]}, "start": {"position": [-3, 0]},
+            "goals": {"box": {"position": [3, 0, 0.5], "radius": 1.0}},
+            "obstacles": [{"shape": "cylinder", "position": [0, 1], "raduis": 0.3, "height": 1.0}]}
+    with pytest.raises(ArenaError, match=r"key 'obstacles\[0\].raduis': unknown key \(did you mean 'radius'\?\)"):
+        parse_arena(data, "room.toml")
+
+
+def test_a_generator_region_outside_the_bounds_is_refused():
+    data = {"name": "r", "bounds": {"min": [-4, -3.5, 0], "max": [4, 3.5, 4]}, "start": {"position": [-3, 0]},
+            "goals": {"box": {"position": [3, 0, 0.5], "radius": 1.0}},
+            "layout": {"generator": "cylinders", "count": 2, "region_min": [-2, -2], "region_max": [2, 9],
+                       "radius": 0.3, "height": 1.0}}
+    with pytest.raises(ArenaError, match="key 'layout.region_max': the region"):
+        parse_arena(data, "room.toml")
