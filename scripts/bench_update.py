@@ -6,7 +6,11 @@ Prints milliseconds per update for forward, backward, gradient clipping and the 
 NCHW weights with the default Adam (the code before the seventh round), the fused Adam with foreach clipping,
 channels-last weights and inputs on top (what `Learner` does by default), and that with the passes in
 bfloat16 (`Learner` with `--bf16`: torch.autocast on the CPU). One thread, like a training run; run it on an
-idle machine (docs/training.md, "Seventh round" and "Eighth round").
+idle machine (docs/lab-notes/training-rounds.md, "Seventh round" and "Eighth round").
+
+bfloat16 pays only on a CPU with AMX (or AVX-512 BF16): there it was 13% faster at 48 px. On an AVX2 CPU
+without them (the AMD EPYC this project trains on now) it is emulated: 62 ms per update against 10.1 ms in
+float32, 6x slower. Hence `bf16 = false` in the shipped recipe.
 """
 
 from __future__ import annotations

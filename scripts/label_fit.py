@@ -2,7 +2,7 @@
 
 Training mixes imitation with RL and the student's own trajectories; this takes RL out. It collects
 frames and teacher labels along perturbed teacher trajectories once, then fits the network's imitation
-loss (cross-entropy of Q / 0.2, as `--preset memory` trains) for a fixed wall time and prints, on
+loss (cross-entropy of Q / 0.2, as every recipe since the memory teacher's trains) for a fixed wall time and prints, on
 held-out episodes, the recall of each teacher level per head. That answers "is the label predictable
 from 4 frames 0.9 s apart and the goal vector?" for an encoder, an image size or a label, at equal compute.
 
@@ -25,7 +25,7 @@ import numpy as np
 
 from tello_npe.apf import ESCAPE_SIDES
 
-STACK, SPACING = 4, 3  # the memory preset's observation: t, t-3, t-6, t-9 steps
+STACK, SPACING = 4, 3  # the shipped recipe's observation: t, t-3, t-6, t-9 steps
 
 
 def collect(args: argparse.Namespace) -> None:

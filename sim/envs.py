@@ -37,10 +37,11 @@ from gymnasium import spaces
 from tello_npe.actions import N_LEVELS, action_to_velocity, hold_altitude_and_heading
 from tello_npe.apf import APFParams, apf_velocity, in_view, remembered, velocity_levels
 from tello_npe.arena import DEFAULT_ALTITUDE, Arena, load_arena
-from tello_npe.geometry import goal_vector, ray_distances
+from tello_npe.geometry import goal_vector
 from tello_npe.camera import CameraParams
-from tello_npe.observation import DEFAULT_DISTANCE_SCALE, FrameStack, StepStack, goal_features
+from tello_npe.observation import DEFAULT_DISTANCE_SCALE, FrameStack, goal_features
 from sim.randomize import NOMINAL, Conditions, Randomization, apply_picture, light_direction, palette_colors
+from sim.surprise import surprise_layout
 from sim.twin import MotionParams, Twin
 
 
@@ -55,10 +56,8 @@ class TelloNPEEnv(gym.Env):
                  randomize_appearance: bool = True, physics_hz: float = 50.0,
                  motion: MotionParams | None = None, apf: APFParams | None = None,
                  teacher_view_deg: float | None = None, teacher_memory: bool = False, frame_spacing: int = 1,
-                 teacher_escape: str = "goal", teacher_repulsion_gain: float = 1.0,
-                 teacher_extra_margin: float = 0.0, teacher_swirl: float = 1.0,
-                 aux_rays: int = 0, aux_range: float = 4.0, goal_stack: bool = False,
-                 camera: CameraParams | None = None, randomization: Randomization | None = None,
+                 teacher_escape: str = "goal", camera: CameraParams | None = None,
+                 randomization: Randomization | None = None,
                  surprise: int = 0, render_mode: str | None = None, seed: int | None = None):
         self.arena = arena if isinstance(arena, Arena) else load_arena(arena)
         self.image_size, self.frame_stack = image_size, frame_stack
@@ -77,19 +76,15 @@ class TelloNPEEnv(gym.Env):
         self.teacher_memory = bool(teacher_memory)
         self._seen: list[frozenset[int]] = []  # per step: indices of the obstacles in the teacher's view
         # teacher_escape picks which way the teacher slides round an obstacle (apf.escape_sign): "drone"
-        # ends its stall in front of a flat face (the lab's first box). The gain, extra margin and swirl shape
-        # how early and which way it reacts: a stronger, wider field that slides round things more than it
-        # brakes reacts while the obstacle is still ahead in the camera's view (docs/training.md).
-        self.apf_params = apf or APFParams(safety_margin=self.arena.collision_clearance + teacher_extra_margin,
-                                           tangential_gain=teacher_swirl, repulsion_gain=teacher_repulsion_gain,
-                                           view_half_angle=view, escape_side=teacher_escape)
-        # aux_rays > 0: info["rays"] holds the distances (/ aux_range, clipped to 1) to the nearest obstacle or wall
-        # along that many directions from -90 to +90 degrees of the heading: a training-only depth target.
-        self.aux_angles = np.radians(np.linspace(-90.0, 90.0, aux_rays)) if aux_rays else None
-        self.aux_range = float(aux_range)
+        # ends its stall in front of a flat face (the lab's first box). Its repulsion gain is the authors' (1)
+        # and its swirl one repulsion's worth (tangential gain 1); a stronger, wider field ("wide berth") was
+        # measured no better for the students (docs/lab-notes/training-rounds.md) and is apf=APFParams(...) now.
+        self.apf_params = apf or APFParams(safety_margin=self.arena.collision_clearance, tangential_gain=1.0,
+                                           repulsion_gain=1.0, view_half_angle=view, escape_side=teacher_escape)
         self.render_mode = render_mode
         # The world each episode is flown in (sim/randomize.py): the camera (this one, or drawn around it), the
         # picture, colours, light, video latency, the drone's response and the altitude it holds.
+        self.surprise = int(surprise)  # at most this many unmapped boxes per episode (0 to this, drawn)
         self.camera = camera or CameraParams()
         self.randomization = randomization or NOMINAL
         self.conditions = Conditions(diagonal_fov_deg=self.camera.diagonal_fov_deg, pitch_deg=self.camera.pitch_deg,
@@ -100,14 +95,11 @@ class TelloNPEEnv(gym.Env):
         self._motion = self.twin.motion
         self.frame_spacing = frame_spacing  # steps between stacked frames (see observation.FrameStack)
         self.frames = FrameStack(frame_stack, image_size, frame_spacing)
-        # goal_stack: the goal vector at the times of every stacked frame, oldest first, instead of the newest
-        # only: how the drone moved since each frame (its heading is held), i.e. where what it saw then is now.
-        self.goals = StepStack(frame_stack if goal_stack else 1, frame_spacing)
-        goal_low = np.tile(np.array([0.0, -1.0], np.float32), self.goals.depth)
-        goal_high = np.tile(np.array([100.0, 1.0], np.float32), self.goals.depth)
+        self._goal_now = np.zeros(2, np.float32)  # the newest goal features (the observation's goal vector)
         self.observation_space = spaces.Dict({
             "image": spaces.Box(0, 255, (frame_stack * 3, image_size, image_size), np.uint8),
-            "goal": spaces.Box(goal_low, goal_high, dtype=np.float32),
+            "goal": spaces.Box(np.array([0.0, -1.0], np.float32), np.array([100.0, 1.0], np.float32),
+                               dtype=np.float32),
         })
         self.action_space = spaces.MultiDiscrete([N_LEVELS, N_LEVELS])
         self._last_frame: np.ndarray | None = None
@@ -119,7 +111,7 @@ class TelloNPEEnv(gym.Env):
         return goal_vector(self.twin.position[:2], self.twin.yaw, g[:2])
 
     def _observation(self) -> dict[str, np.ndarray]:
-        return {"image": self.frames.stacked(), "goal": self.goals.stacked()}
+        return {"image": self.frames.stacked(), "goal": self._goal_now.copy()}
 
     def _goal_features(self) -> np.ndarray:
         return goal_features(*self._goal(), self.distance_scale)
@@ -148,22 +140,12 @@ class TelloNPEEnv(gym.Env):
         obstacles = self.twin.layout.obstacles
         self._seen.append(in_view(self.twin.position[:2], self.twin.yaw, obstacles, self.apf_params.view_half_angle))
 
-    def rays(self) -> np.ndarray:
-        """The aux depth target now: distances along `aux_angles` / aux_range, float32 in [0, 1]."""
-        lowest = self.altitude - self.arena.collision_clearance  # lower pieces are flown over
-        tall = [o for o in self.twin.layout.obstacles if o.height > lowest]
-        b = self.arena.bounds_min, self.arena.bounds_max
-        d = ray_distances(self.twin.position[:2], self.twin.yaw, self.aux_angles, tall, b[0], b[1], self.aux_range)
-        return (d / self.aux_range).astype(np.float32)
-
     def _info(self, outcome: str | None) -> dict[str, Any]:
         velocity = self.teacher_velocity()
         info = {"outcome": outcome, "clearance": self._clearance, "distance": self._distance,
                 "teacher_action": self.teacher_action(velocity),
                 "teacher_velocity": (velocity / self.max_speed).astype(np.float32), "path_length": self._path_length,
                 "energy": self._energy, "steps": self._steps, "min_clearance": self._min_clearance}
-        if self.aux_angles is not None:
-            info["rays"] = self.rays()
         return info
 
     # ------------------------------------------------------------ gym API
@@ -208,7 +190,20 @@ class TelloNPEEnv(gym.Env):
             self._world_rng = np.random.default_rng((seed, 0x5EED))
         self.conditions = self._draw_conditions()
         self.altitude = self.conditions.altitude
-        self.twin.reset(layout=(options or {}).get("layout"), flying=True, altitude=self.altitude)
+        layout = (options or {}).get("layout")
+        if layout is None and self.surprise:
+            # Up to `surprise` boxes the arena does not have, mostly in the way (sim/surprise.py): the policy
+            # must see obstacles, not remember where a room's boxes stand.
+            layout = self.arena.sample_layout(self.twin.rng, None, self.altitude)
+            count = int(self._world_rng.integers(0, self.surprise + 1))
+            for k in range(count, 0, -1):  # as many as fit
+                try:
+                    layout = surprise_layout(self.arena, layout, k, int(self._world_rng.integers(2**31)),
+                                             altitude=self.altitude)[0]
+                    break
+                except ValueError:
+                    continue
+        self.twin.reset(layout=layout, flying=True, altitude=self.altitude)
         self._apply_conditions()
         self._steps, self._path_length, self._energy = 0, 0.0, 0.0
         self._distance = self._goal()[0]
@@ -216,7 +211,7 @@ class TelloNPEEnv(gym.Env):
         self._min_clearance = self._clearance
         self._last_frame = self._picture()
         self.frames.reset(self._last_frame)
-        self.goals.reset(self._goal_features())
+        self._goal_now = np.asarray(self._goal_features(), np.float32)
         self._look()
         return self._observation(), self._info(None)
 
@@ -261,7 +256,7 @@ class TelloNPEEnv(gym.Env):
             outcome = "timeout"
         self._last_frame = frame if latency > 0 else self._picture()
         self.frames.push(self._last_frame)
-        self.goals.push(self._goal_features())
+        self._goal_now = np.asarray(self._goal_features(), np.float32)
         self._look()
         return self._observation(), reward, terminated, truncated, self._info(outcome)
 

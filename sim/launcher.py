@@ -1,10 +1,14 @@
 """`tello-npe twin`: the PyBullet twin of an arena with a mock Tello (and a simulated Motive).
 
     tello-npe twin --arena lab [--tello 127.0.0.2:9889] [--faults PROFILE] [--motive]
+                   [--surprise N] [--camera camera.toml] [--video-latency S] [--video-jitter S]
 
 runs until Ctrl-C (or ``--duration``) and prints how to point djitellopy at
 the mock. A user's own djitellopy script then flies the twin unchanged, apart
-from the two lines that say where the drone is.
+from the two lines that say where the drone is. ``--surprise N`` adds N boxes
+the arena file does not have (sim.surprise.surprise_layout), ``--camera`` renders
+with a measured camera, ``--video-latency``/``--video-jitter`` delay the
+picture as the real Tello's link does (docs/mock_tello.md).
 """
 
 from __future__ import annotations
@@ -16,7 +20,7 @@ import sys
 import threading
 import time
 
-from sim.mock_tello import DEFAULT_HOST, DEFAULT_PORT
+from sim.mock_tello import DEFAULT_HOST, DEFAULT_PORT, RIG_VIDEO_JITTER_S, RIG_VIDEO_LATENCY_S
 
 
 def _address(text: str) -> tuple[str, int]:
@@ -45,6 +49,36 @@ def _size(text: str) -> tuple[int, int]:
     return w, h
 
 
+def _seconds(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected seconds, e.g. 0.16") from None
+    if not 0.0 <= v <= 10.0:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be within 0..10 s")
+    return v
+
+
+def _count(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected a whole number") from None
+    if v < 0:
+        raise argparse.ArgumentTypeError(f"{text!r}: must be >= 0")
+    return v
+
+
+def add_video_delay_arguments(parser: argparse.ArgumentParser, prefix: str = "") -> None:
+    """--video-latency and --video-jitter (also `fly --sim`'s)."""
+    parser.add_argument("--video-latency", type=_seconds, default=RIG_VIDEO_LATENCY_S, metavar="S",
+                        help=f"{prefix}the picture reaches the client this late (default {RIG_VIDEO_LATENCY_S:g} s: "
+                             "the real Tello's reported ~0.17 s less the ~0.01 s of the mock's own path; "
+                             "docs/mock_tello.md)")
+    parser.add_argument("--video-jitter", type=_seconds, default=RIG_VIDEO_JITTER_S, metavar="S",
+                        help=f"{prefix}plus a uniform 0..S per frame (default {RIG_VIDEO_JITTER_S:g} s)")
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--arena", default="lab", help="arena name (simple, complex, lab) or a .toml path")
     parser.add_argument("--seed", type=int, default=0, help="seed for the layout and the faults")
@@ -62,6 +96,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="land after this long without a command (0: never)")
     parser.add_argument("--duration", type=float, default=0.0, metavar="S", help="stop after S seconds (0: Ctrl-C)")
     parser.add_argument("--verbose", "-v", action="store_true", help="log every mock event")
+    parser.add_argument("--surprise", type=_count, default=0, metavar="N",
+                        help="add N boxes the arena file does not have, near the line from start to goal")
+    parser.add_argument("--camera", default=None, metavar="FILE",
+                        help="camera.toml the twin renders with (tello-npe camera calibrate); default the twin's")
+    add_video_delay_arguments(parser)
     # --- simulated Motive (sim/motive.py) -------------------------------------------------
     try:
         from sim.motive import add_motive_arguments
@@ -85,8 +124,10 @@ def usage_text(host: str, port: int) -> str:
 def run(args: argparse.Namespace) -> int:
     from sim.faults import FaultProfileError, load_profile
     from sim.mock_tello import MockConfig, MockTello
+    from sim.surprise import surprise_layout
     from sim.twin import MotionParams, Twin
     from tello_npe.arena import ArenaError, load_arena
+    from tello_npe.camera import CameraError, load_camera
 
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s: %(message)s")
@@ -94,16 +135,27 @@ def run(args: argparse.Namespace) -> int:
     try:
         arena = load_arena(args.arena)
         profile = load_profile(args.faults, seed=args.seed if args.faults else None)
-    except (ArenaError, FaultProfileError, OSError) as e:
+        camera = load_camera(args.camera) if args.camera else None
+    except (ArenaError, FaultProfileError, CameraError, OSError) as e:
         print(f"tello-npe twin: {e}", file=sys.stderr)
         return 2
     host, port = args.tello
-    twin = Twin(arena, seed=args.seed, motion=MotionParams().varied(profile.drone))
+    twin = Twin(arena, seed=args.seed, motion=MotionParams().varied(profile.drone), camera=camera)
     if args.goal:
         twin.reset(goal=args.goal)
+    surprise = ()
+    if args.surprise:
+        try:
+            layout, surprise = surprise_layout(arena, twin.layout, args.surprise, args.seed)
+        except (ArenaError, ValueError) as e:
+            twin.close()
+            print(f"tello-npe twin: {e}", file=sys.stderr)
+            return 2
+        twin.reset(layout=layout)
     lock = threading.RLock()
     config = MockConfig(host=host, port=port, video_size=tuple(args.video_size), render_size=tuple(args.render_size),
-                        fps=args.fps, auto_land_s=args.auto_land)
+                        fps=args.fps, auto_land_s=args.auto_land, video_latency_s=args.video_latency,
+                        video_jitter_s=args.video_jitter, video_seed=args.seed)
     mock = MockTello(twin, config, faults=profile.tello, lock=lock)
     stoppers = []
     try:
@@ -142,8 +194,15 @@ def run(args: argparse.Namespace) -> int:
         previous = {sig: signal.signal(sig, lambda *_: done.set()) for sig in (signal.SIGTERM, signal.SIGINT)}
         print(f"Twin of {arena.name!r} (seed {args.seed}); mock Tello on {host}:{port}; "
               f"video {config.video_size[0]}x{config.video_size[1]} at {config.fps} fps, rendered at "
-              f"{config.render_size[0]}x{config.render_size[1]}; faults: {profile.name}"
+              f"{config.render_size[0]}x{config.render_size[1]}, {config.video_latency_s:g} s late "
+              f"(+0..{config.video_jitter_s:g} s); faults: {profile.name}"
               + (f" ({profile.description})" if profile.description else "") + ".")
+        if camera is not None:
+            print(f"Camera {args.camera}: {camera.diagonal_fov_deg:g} deg diagonal, pitch {camera.pitch_deg:g} deg.")
+        if surprise:
+            print(f"{len(surprise)} surprise obstacle(s) not in the arena file: "
+                  + ", ".join(f"({o.x:.2f}, {o.y:.2f}) {o.size[0]:.2f}x{o.size[1]:.2f}x{o.size[2]:.2f} m"
+                              for o in surprise) + ".")
         if motive is not None:
             ca = motive.command_address
             print(f"Simulated Motive: NatNet command port {ca[0]}:{ca[1]}, {motive.rate_hz:g} Hz, "

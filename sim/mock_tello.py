@@ -30,6 +30,10 @@ follows the drone or djitellopy's quirks (REFERENCE.md §3):
   ECONNREFUSED, so the mock sees when djitellopy's reader opens it) the mock
   sends an IDR and then ``burst_frames`` copies of it unpaced, so that the
   reader's ~50-frame probe finishes in a fraction of a second instead of ~2 s.
+  ``video_latency_s`` / ``video_jitter_s`` hold the pictures back
+  (``sim.video.VideoDelay``): a frame shows the scene of that long ago, as
+  the real drone's late video does; 0 in ``MockConfig``, the real Tello's
+  reported figure in the rig (``RIG_VIDEO_LATENCY_S``).
 
 Threads: one receives commands, one steps the twin in real time (wall-clock
 paced at ``control_hz``; it also runs moves, the auto-land timer, delayed
@@ -57,7 +61,7 @@ from typing import Any, Callable
 import numpy as np
 
 from sim.faults import TelloFaultInjector, TelloFaults
-from sim.video import H264Encoder, packetise
+from sim.video import H264Encoder, VideoDelay, packetise
 
 log = logging.getLogger("sim.mock_tello")
 
@@ -72,6 +76,19 @@ READ_COMMANDS = ("battery?", "speed?", "time?", "height?", "temp?", "attitude?",
 ACCEPTED_SETTINGS = ("port", "setfps", "setresolution", "setbitrate", "wifi", "ap", "keepalive",
                      "motoron", "motoroff", "mon", "moff", "mdirection", "downvision")
 UNSUPPORTED = ("flip", "curve", "jump", "throwfly", "reboot", "EXT")
+
+# The video link's latency in the simulated rig (`tello-npe twin`, `fly --sim`); docs/mock_tello.md says where
+# the figure comes from. MockConfig itself defaults to none, so that the mock's own transport stays measurable
+# (`tello-npe bench tello`) and a test that sets nothing gets nothing.
+REAL_TELLO_VIDEO_LATENCY_S = 0.17
+"""s, camera to decoded frame, reported for the real Tello (a clock filmed through it; an estimate, not ours)."""
+MOCK_PATH_LATENCY_S = 0.01
+"""s, what the mock's own render, encode, UDP and decode path already adds on loopback (measured here)."""
+RIG_VIDEO_LATENCY_S = round(REAL_TELLO_VIDEO_LATENCY_S - MOCK_PATH_LATENCY_S, 3)
+"""s, the delay the rig adds so that a frame arrives about as late as the real Tello's. On by default: the lab
+bench flights still succeed with it (5/5; docs/mock_tello.md)."""
+RIG_VIDEO_JITTER_S = 0.0
+"""s, extra uniform delay per frame in the rig: no published figure to take one from, so none by default."""
 
 FPS_SETTINGS = {"low": 5, "middle": 15, "high": 30}
 RESOLUTION_SETTINGS = {"low": (640, 480), "high": (960, 720)}
@@ -311,6 +328,9 @@ class MockConfig:
     answer_emergency: bool = False
     serial: str | None = None
     frame_hook: Callable[[np.ndarray, int], None] | None = None  # called on each upscaled RGB frame (bench stamps)
+    video_latency_s: float = 0.0  # s: a frame shows the scene this long before it is sent (sim.video.VideoDelay)
+    video_jitter_s: float = 0.0  # s: plus uniform 0..jitter, drawn per frame (seeded by video_seed)
+    video_seed: int = 0
 
 
 @dataclass
@@ -846,6 +866,8 @@ class MockTello:
         present = False  # the receiver's port answers
         clean_frames = 0  # consecutive frames sent without ECONNREFUSED
         last_rgb: np.ndarray | None = None
+        c = self.config
+        delay = VideoDelay(c.video_latency_s, c.video_jitter_s, seed=c.video_seed)
         next_t = self.clock()
         try:
             while not self._stop.is_set():
@@ -856,6 +878,7 @@ class MockTello:
                     if enc is not None and not streaming:
                         enc.close()
                         enc, present, clean_frames = None, False, 0
+                    delay.clear()  # pictures in flight when the stream stops are lost
                     self._video_wake.wait(0.05)
                     self._video_wake.clear()
                     next_t = self.clock()
@@ -867,8 +890,11 @@ class MockTello:
                                       threads=self.config.encoder_threads)
                     generation, present, clean_frames = gen, False, 0
                     last_rgb = None  # the size may have changed
+                    delay.clear()
                     next_t = self.clock()
                 frozen = self.faults.video_freeze(self._since(self._t_streamon))
+                if frozen:
+                    delay.clear()  # the pipeline stopped: what was in flight is lost, the next picture comes late
                 if frozen == "stall":
                     self.stats.video_frozen_frames += 1
                 else:
@@ -877,25 +903,31 @@ class MockTello:
                         self.stats.video_frozen_frames += 1
                     else:
                         rgb = self._frame(size)
-                        last_rgb = rgb
-                    t0 = time.perf_counter()
-                    au = enc.encode(rgb)
-                    self.stats.encode_s += time.perf_counter() - t0
-                    ok = self._send_video(au, (ip, vport))
-                    self.stats.video_frames += 1
-                    clean_frames = clean_frames + 1 if ok else 0
-                    if not ok:
-                        present = False
-                    elif clean_frames >= 2 and not present:
-                        present = True
-                        self._burst(enc, rgb, (ip, vport))
-                        next_t = self.clock()
+                        if delay.active:  # send the scene of `latency` ago (None: nothing due yet)
+                            now = self.clock()
+                            delay.push(now, rgb)
+                            rgb = delay.take(now)
+                        if rgb is not None:
+                            last_rgb = rgb
+                    if rgb is not None:
+                        t0 = time.perf_counter()
+                        au = enc.encode(rgb)
+                        self.stats.encode_s += time.perf_counter() - t0
+                        ok = self._send_video(au, (ip, vport))
+                        self.stats.video_frames += 1
+                        clean_frames = clean_frames + 1 if ok else 0
+                        if not ok:
+                            present = False
+                        elif clean_frames >= 2 and not present:
+                            present = True
+                            self._burst(enc, rgb, (ip, vport))
+                            next_t = self.clock()
                 next_t += 1.0 / fps
-                delay = next_t - self.clock()
-                if delay < -1.0 / fps:  # fell behind: skip rather than catch up
+                wait = next_t - self.clock()
+                if wait < -1.0 / fps:  # fell behind: skip rather than catch up
                     next_t = self.clock()
-                elif delay > 0:
-                    self._stop.wait(delay)
+                elif wait > 0:
+                    self._stop.wait(wait)
         finally:
             if enc is not None:
                 enc.close()

@@ -10,9 +10,16 @@ rendering and H.264 encoding then never hold the flight loop's GIL.
 Protocol with the parent (`SimStack`), one JSON object per line: the child
 prints `{"ready": ...}` with the addresses and the layout once everything
 listens; afterwards a `report` line on its stdin answers with the twin's
-ground truth (phase, crash, position, minimum clearance and bounds
-distance over the flight, what the mock saw); closing stdin or SIGTERM
-stops it.
+ground truth (phase, crash, what it hit, position, minimum clearance and
+bounds distance over the flight, what the mock saw); closing stdin or
+SIGTERM stops it.
+
+Surprise obstacles (`surprise`, `fly --sim --surprise N`): N boxes the
+arena file does not have, added to the twin's layout (`surprise_layout`,
+seeded by the flight's seed) so that the flight meets what its map lacks,
+as a real lab does when someone leaves a box in the room. The parent hands
+the flight's supervisor only the mapped obstacles (`mapped_obstacles`) and
+judges clearance against everything the twin holds (`obstacles`).
 
 The parent side (`SimStack`) imports nothing heavy; only the child imports the twin (and PyBullet).
 """
@@ -29,6 +36,9 @@ import time
 from pathlib import Path
 
 
+from sim.surprise import surprise_layout
+
+
 def _free_tcp_port(host: str) -> int:
     s = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     try:
@@ -42,9 +52,16 @@ class SimStack:
     """Parent side: starts the child and waits until it is ready."""
 
     def __init__(self, arena: str, seed: int, faults: str | None, host: str = "127.0.0.20",
-                 goal: str | None = None, tello_port: int = 9889, ready_timeout: float = 60.0):
+                 goal: str | None = None, tello_port: int = 9889, ready_timeout: float = 60.0,
+                 surprise: int = 0, target: tuple[float, float] | None = None, camera: str | None = None,
+                 video_latency_s: float | None = None, video_jitter_s: float | None = None):
+        """`surprise`: that many unmapped boxes in the twin, near the line from the start to `target` (the
+        flight's goal; default the layout's). `camera`: a camera.toml the twin renders with. `video_latency_s`,
+        `video_jitter_s`: the mock Tello's video delay (None: the rig's, sim.mock_tello.RIG_VIDEO_LATENCY_S, ...)."""
         self.arena, self.seed, self.faults, self.host, self.goal = arena, seed, faults, host, goal
         self.tello_port, self.ready_timeout = tello_port, ready_timeout
+        self.surprise, self.target, self.camera = int(surprise), target, camera
+        self.video_latency_s, self.video_jitter_s = video_latency_s, video_jitter_s
         self.proc: subprocess.Popen | None = None
         self.info: dict = {}
         self.final: dict | None = None
@@ -56,6 +73,16 @@ class SimStack:
             cmd += ["--faults", self.faults]
         if self.goal:
             cmd += ["--goal", self.goal]
+        if self.surprise:
+            cmd += ["--surprise", str(self.surprise)]
+        if self.target is not None:
+            cmd += [f"--target={float(self.target[0])!r},{float(self.target[1])!r}"]
+        if self.camera:
+            cmd += ["--camera", str(self.camera)]
+        if self.video_latency_s is not None:
+            cmd += ["--video-latency", repr(float(self.video_latency_s))]
+        if self.video_jitter_s is not None:
+            cmd += ["--video-jitter", repr(float(self.video_jitter_s))]
         root = str(Path(__file__).resolve().parents[1])
         env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]).rstrip(os.pathsep))
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True, env=env,
@@ -104,16 +131,30 @@ class SimStack:
 
     @property
     def obstacles(self):
+        """Everything the twin holds (what clearance and collisions are judged against)."""
         from tello_npe.flight.summary import obstacles_from_json
 
         return obstacles_from_json(self.info["obstacles"])
 
     @property
+    def surprise_obstacles(self):
+        """The twin's obstacles that the arena file does not have (the last of `obstacles`)."""
+        from tello_npe.flight.summary import obstacles_from_json
+
+        return obstacles_from_json(self.info.get("surprise", []))
+
+    @property
+    def mapped_obstacles(self):
+        """The twin's obstacles the arena file has (at their drawn positions): what the supervisor may know."""
+        everything = self.obstacles
+        return everything[: len(everything) - len(self.info.get("surprise", []))]
+
+    @property
     def body_radius(self) -> float:
         return float(self.info["body_radius"])
 
-    def report(self, flight=None) -> dict | None:
-        """The twin's ground truth now (also kept in `final`)."""
+    def report(self, announce: bool = False) -> dict | None:
+        """The twin's ground truth now (also kept in `final`); `announce` prints it on stderr as `twin: {...}`."""
         if self.proc is None or self.proc.poll() is not None:
             return None
         time.sleep(0.5)  # let the devices take in the last datagrams sent (an emergency just before exit)
@@ -125,7 +166,7 @@ class SimStack:
         line = self._read_line(10.0)
         if line and "report" in line:
             self.final = line["report"]
-            if flight is not None:
+            if announce:
                 print("twin: " + json.dumps(self.final, sort_keys=True), file=sys.stderr, flush=True)
         return self.final
 
@@ -151,8 +192,26 @@ class SimStack:
 # -- the child --------------------------------------------------------------------------------------
 
 
+def mock_config(host: str, port: int, camera=None, video_latency_s: float | None = None,
+                video_jitter_s: float | None = None, seed: int = 0):
+    """The mock Tello's settings for the rig: its video at the camera's resolution (the render keeps the default
+    width and the camera's aspect), the video delay given or else the rig's (`RIG_VIDEO_LATENCY_S`, ...)."""
+    from dataclasses import replace
+
+    from sim.mock_tello import RIG_VIDEO_JITTER_S, RIG_VIDEO_LATENCY_S, MockConfig
+
+    config = MockConfig(host=host, port=port, video_seed=seed)
+    if camera is not None:
+        w, h = int(camera.width) // 2 * 2, int(camera.height) // 2 * 2  # H.264 4:2:0 needs even sizes
+        rw = config.render_size[0]
+        config = replace(config, video_size=(w, h), render_size=(rw, max(2, int(round(rw * h / w / 2)) * 2)))
+    return replace(config, video_latency_s=float(RIG_VIDEO_LATENCY_S if video_latency_s is None else video_latency_s),
+                   video_jitter_s=float(RIG_VIDEO_JITTER_S if video_jitter_s is None else video_jitter_s))
+
+
 def _child(argv: list[str]) -> int:
     import argparse
+    import dataclasses
     import signal
 
     import numpy as np
@@ -164,6 +223,11 @@ def _child(argv: list[str]) -> int:
     parser.add_argument("--host", default="127.0.0.20")
     parser.add_argument("--tello-port", type=int, default=9889)
     parser.add_argument("--goal", default=None)
+    parser.add_argument("--surprise", type=int, default=0)
+    parser.add_argument("--target", default=None, help="X,Y: where the surprises' line ends (the flight's goal)")
+    parser.add_argument("--camera", default=None)
+    parser.add_argument("--video-latency", type=float, default=None)
+    parser.add_argument("--video-jitter", type=float, default=None)
     args = parser.parse_args(argv)
 
     def say(obj) -> None:
@@ -173,19 +237,29 @@ def _child(argv: list[str]) -> int:
     try:
         from mocap.bridge import Bridge
         from sim.faults import load_profile
-        from sim.mock_tello import MockConfig, MockTello
+        from sim.mock_tello import MockTello
         from sim.motive import MotiveFaults, SimulatedMotive
         from sim.twin import MotionParams, Twin
         from tello_npe.arena import load_arena
+        from tello_npe.camera import load_camera
         from tello_npe.flight.summary import obstacles_to_json
 
         arena = load_arena(args.arena)
         profile = load_profile(args.faults, seed=args.seed) if args.faults else None
-        twin = Twin(arena, seed=args.seed, motion=MotionParams().varied(profile.drone) if profile else None)
+        camera = load_camera(args.camera) if args.camera else None
+        twin = Twin(arena, seed=args.seed, motion=MotionParams().varied(profile.drone) if profile else None,
+                    camera=camera)
         goal = args.goal if args.goal in arena.goals else None
         layout = twin.reset(seed=args.seed, goal=goal)
+        surprise = ()
+        if args.surprise:
+            target = tuple(float(v) for v in args.target.split(",")) if args.target else None
+            layout, surprise = surprise_layout(arena, layout, args.surprise, args.seed, target)
+            layout = twin.reset(layout=layout)
+        mapped = len(layout.obstacles) - len(surprise)
         lock = threading.RLock()
-        mock = MockTello(twin, MockConfig(host=args.host, port=args.tello_port),
+        mock = MockTello(twin, mock_config(args.host, args.tello_port, camera, args.video_latency,
+                                           args.video_jitter, seed=args.seed),
                          faults=profile.tello if profile else None, lock=lock).start()
 
         def poses():
@@ -203,7 +277,7 @@ def _child(argv: list[str]) -> int:
         return 1
 
     truth = {"min_clearance": float("inf"), "min_wall_distance": float("inf"), "max_altitude": 0.0,
-             "flew": False}
+             "flew": False, "crash_position": None}
     stop = threading.Event()
 
     def watch() -> None:  # ground truth while flying, sampled at 50 Hz
@@ -218,13 +292,18 @@ def _child(argv: list[str]) -> int:
                     wall = min(px - lo[0], hi[0] - px, py - lo[1], hi[1] - py)
                     truth["min_wall_distance"] = min(truth["min_wall_distance"], float(wall))
                     truth["max_altitude"] = max(truth["max_altitude"], float(st.position[2]))
+                if st.crashed and truth["crash_position"] is None:  # where it touched (it then falls straight down)
+                    truth["crash_position"] = [round(float(v), 3) for v in st.position]
 
     threading.Thread(target=watch, daemon=True).start()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     g = layout.goal
     say({"ready": {"tello": [args.host, args.tello_port], "zenoh_connect": [endpoint],
-                   "obstacles": obstacles_to_json(layout.obstacles), "body_radius": twin.motion.body_radius,
+                   "obstacles": obstacles_to_json(layout.obstacles), "surprise": obstacles_to_json(surprise),
+                   "body_radius": twin.motion.body_radius, "camera": dataclasses.asdict(twin.camera),
+                   "video_size": list(mock.config.video_size), "render_size": list(mock.config.render_size),
+                   "video_latency_s": mock.config.video_latency_s, "video_jitter_s": mock.config.video_jitter_s,
                    "goal": {"name": g.name, "position": list(g.position), "radius": g.radius},
                    "start": {"xy": list(layout.start_xy), "yaw": layout.start_yaw}, "seed": args.seed,
                    "faults": args.faults or "none", "motive": list(motive.command_address)}})
@@ -237,6 +316,14 @@ def _child(argv: list[str]) -> int:
                    "position": [round(float(v), 3) for v in st.position], "battery": round(float(st.battery), 1),
                    "goal_distance": round(float(np.hypot(st.position[0] - gx, st.position[1] - gy)), 3)}
         out.update({k: (round(v, 3) if isinstance(v, float) else v) for k, v in truth.items()})
+        out["collided_with"] = None
+        if st.crashed and st.crash_reason == "hit an obstacle" and truth["crash_position"] is not None:
+            from tello_npe.geometry import nearest_obstacle
+
+            hit, _, _ = nearest_obstacle(truth["crash_position"][:2], layout.obstacles)
+            k = next(i for i, o in enumerate(layout.obstacles) if o is hit)
+            out["collided_with"] = {"index": k, "surprise": k >= mapped, "kind": getattr(hit, "kind", hit.shape),
+                                    "x": round(hit.x, 3), "y": round(hit.y, 3)}
         out["mock"] = {"rc": mock.stats.rc, "commands": mock.stats.commands, "auto_lands": mock.stats.auto_lands,
                        "video_frames": mock.stats.video_frames, "events": [e for _, e in mock.stats.events][-20:]}
         return out

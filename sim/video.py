@@ -12,8 +12,15 @@ client (djitellopy -> PyAV -> FFmpeg's raw h264 demuxer) needs from us:
   wait for the next one (one frame period, 33 ms at 30 fps, of latency).
 
 Pure parts (``split_nals``, ``nal_type``, ``packetise``, ``embed_stamp``,
-``read_stamp``) have no I/O and are unit-tested; ``H264Encoder`` wraps PyAV's
+``read_stamp``, ``VideoDelay``) have no I/O and are unit-tested; ``H264Encoder`` wraps PyAV's
 libx264 (ultrafast + zerolatency, no B-frames, no lookahead).
+
+The real Tello's picture reaches the client late (camera, encoder, Wi-Fi,
+decoder: docs/mock_tello.md); the mock's own path adds only ~10 ms on
+loopback. ``VideoDelay`` holds rendered pictures back so that the frame sent
+at a tick shows the scene of about ``latency`` (+ jitter) earlier: the
+latency is in what a frame shows, while frames keep leaving at the video
+rate in stream order (an H.264 stream cannot be reordered).
 """
 
 from __future__ import annotations
@@ -129,6 +136,60 @@ def read_stamp(rgb: np.ndarray) -> int | None:
         bits.append(1 if rgb[y - 2 : y + 2, x - 2 : x + 2].mean() > 127 else 0)
     value = sum(b << k for k, b in enumerate(bits[:STAMP_BITS]))
     return value if _stamp_bits(value)[STAMP_BITS:] == bits[STAMP_BITS:] else None
+
+
+# --- the link's latency --------------------------------------------------------
+
+
+class VideoDelay:
+    """Rendered pictures, held back by the video link's latency and jitter. Pure: times are passed in.
+
+    ``push(t, picture)`` each picture with the time it was rendered (the camera's "glass"); ``take(now)``
+    gives the picture a frame sent at ``now`` shows: the one rendered nearest to ``now - delay``, where
+    ``delay = latency_s + uniform(0, jitter_s)`` is drawn per call (seeded), never one older than or the
+    same as the picture taken before (a stream does not go back in time, so jitter skips or repeats no
+    scene: it makes gaps). None while no picture is old enough yet, or nothing newer is due. Meant for
+    pictures rendered at a steady rate: `clear()` when the rendering stops (the mock does on streamoff and
+    on a video freeze), or the nearest picture after a long gap could be younger than the delay.
+    """
+
+    def __init__(self, latency_s: float = 0.0, jitter_s: float = 0.0, seed: int = 0):
+        import random
+
+        if not (latency_s >= 0 and jitter_s >= 0):
+            raise ValueError(f"video latency {latency_s!r} and jitter {jitter_s!r} must be >= 0 seconds")
+        self.latency_s, self.jitter_s = float(latency_s), float(jitter_s)
+        self._rng = random.Random(seed)
+        self._items: list[tuple[float, object]] = []
+        self._last_t: float | None = None
+
+    @property
+    def active(self) -> bool:
+        return self.latency_s > 0 or self.jitter_s > 0
+
+    def clear(self) -> None:
+        self._items.clear()
+        self._last_t = None
+
+    def push(self, t: float, picture) -> None:
+        self._items.append((float(t), picture))
+
+    def take(self, now: float):
+        delay = self.latency_s + (self._rng.uniform(0.0, self.jitter_s) if self.jitter_s > 0 else 0.0)
+        target = now - delay
+        items = self._items
+        # the newest at or before the target, or the one just after it if that is nearer
+        k = max((i for i, (t, _) in enumerate(items) if t <= target + 1e-9), default=None)
+        if k is None:
+            return None  # nothing rendered that long ago yet: the first frame is still on its way
+        if k + 1 < len(items) and items[k + 1][0] - target < target - items[k][0]:
+            k += 1
+        t, picture = items[k]
+        if self._last_t is not None and t <= self._last_t:
+            return None  # nothing newer due: a gap in the stream
+        self._last_t = t
+        del items[:k]  # keep the one taken (and everything newer); older pictures are never shown
+        return picture
 
 
 # --- encoder ------------------------------------------------------------------

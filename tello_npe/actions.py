@@ -76,13 +76,34 @@ def rc_to_velocity(a: int, b: int, c: int, d: int, scale: RcScale = RcScale()) -
     )
 
 
-# Altitude and heading are not the policy's: both training and flight hold
-# them with the same proportional controllers, so the policy sees in flight
-# the vertical and yaw behaviour it saw in training.
+# Altitude and heading are not the policy's: training (sim/envs.py) and flight (tello_npe/flight/fly.py) both
+# hold them with this one pair of proportional controllers, so the policy sees in flight the vertical and yaw
+# behaviour it saw in training. The gains are not flight settings: a flight with other gains would fly a loop
+# the policy was never trained in.
 ALTITUDE_GAIN = 1.5  # 1/s: vz = gain * (altitude - z)
 HEADING_GAIN = 2.0  # 1/s: yaw rate = gain * wrapped(heading - yaw)
 
 
-def hold_altitude_and_heading(z: float, yaw: float, altitude: float, heading: float) -> tuple[float, float]:
-    """(vz, yaw rate) that hold `altitude` (m) and `heading` (rad), from the measured z and yaw."""
-    return ALTITUDE_GAIN * (altitude - z), HEADING_GAIN * math.remainder(heading - yaw, 2 * math.pi)
+def limit(value: float, bound: float) -> float:
+    """`value` clipped to [-bound, bound] (bound >= 0; math.inf: unchanged). A NaN stays NaN, for the supervisor
+    to see (min/max would turn it into a bound)."""
+    if value > bound:
+        return bound
+    if value < -bound:
+        return -bound
+    return value
+
+
+def hold_altitude_and_heading(z: float, yaw: float, altitude: float, heading: float,
+                              max_vertical_speed: float = math.inf,
+                              max_yaw_rate: float = math.inf) -> tuple[float, float]:
+    """(vz, yaw rate) that hold `altitude` (m) and `heading` (rad), from the measured z and yaw.
+
+    vz = ALTITUDE_GAIN * (altitude - z), yaw rate = HEADING_GAIN * (heading - yaw wrapped to [-pi, pi]), each
+    clipped to its limit (m/s, rad/s; none by default: the twin applies its own in training, the flight passes
+    the supervisor's caps so that the hold's own commands are not counted as clamped).
+    """
+    vz = ALTITUDE_GAIN * (altitude - z)
+    # math.remainder is exact for small angles (no rounding through +pi and back), so training's values are kept
+    yaw_rate = HEADING_GAIN * math.remainder(heading - yaw, 2 * math.pi)
+    return limit(vz, max_vertical_speed), limit(yaw_rate, max_yaw_rate)

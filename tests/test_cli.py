@@ -31,4 +31,27 @@ def test_every_command_help_renders_and_lists_its_options(command):
 def test_train_help_shows_a_percent_from_a_settings_docstring():
     text = dict(_all_helps(cli.build_parser("train"), "tello-npe"))["tello-npe train"]
     text = " ".join(text.split())  # argparse wraps lines
-    assert "--bf16" in text and "13% off an update" in text
+    assert "--bf16" in text and "it was 13% faster" in text
+
+
+DELETED_TRAIN_FLAGS = ("--preset", "--brake-lookahead", "--lr-decay-updates", "--lr-final", "--shift-pixels",
+                       "--imitation-balance", "--aux-rays", "--aux-range", "--aux-weight", "--goal-stack",
+                       "--weight-averages", "--snapshot-minutes", "--teacher-repulsion-gain", "--teacher-extra-margin",
+                       "--teacher-swirl", "--teacher-view-deg", "--teacher-memory")
+"""Training settings measured as no gain or worse, deleted (docs/lab-notes/training-rounds.md keeps them), and
+the presets that became tello_npe/configs/train/*.toml."""
+
+
+def test_train_help_lists_no_deleted_setting_and_names_the_recipes():
+    text = dict(_all_helps(cli.build_parser("train"), "tello-npe"))["tello-npe train"]
+    flags = {word.strip("[],") for word in text.split() if word.startswith(("--", "[--"))}
+    assert not [f for f in DELETED_TRAIN_FLAGS if f in flags or f"[{f}" in text or f"{f} " in text]
+    text = " ".join(text.split())
+    assert "--config NAME_OR_PATH" in text and "(d3qn, guided, nominal, paper, shipped)" in text
+    assert "--method {imitation,npe,d3qn}" in text
+
+
+def test_eval_help_keeps_the_teachers_view_but_not_the_wide_berth():
+    text = dict(_all_helps(cli.build_parser("eval"), "tello-npe"))["tello-npe eval"]
+    assert "--teacher-view-deg" in text and "--teacher-memory" in text and "--teacher-escape" in text
+    assert not any(f in text for f in ("--teacher-repulsion-gain", "--teacher-extra-margin", "--teacher-swirl"))

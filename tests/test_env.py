@@ -125,26 +125,35 @@ def test_frame_stack_shifts_oldest_first():
     assert np.array_equal(obs["image"][3:6], first)  # the previous newest moved one slot older
 
 
-def test_goal_stack_holds_the_goal_vector_at_each_stacked_frames_time():
-    """goal_stack: 2 x frame_stack features, oldest first, at the same steps as the frames (spacing 3)."""
+def test_the_goal_vector_is_the_newest_one():
+    """The observation's goal features are those of the state it ends at (the twin gives no goal history)."""
     from tello_npe.geometry import goal_vector
     from tello_npe.observation import goal_features
 
-    env = TelloNPEEnv(OPEN, image_size=16, frame_stack=3, frame_spacing=3, goal_stack=True)
-    assert env.observation_space["goal"].shape == (6,)
+    env = TelloNPEEnv(OPEN, image_size=16, frame_stack=3, frame_spacing=3)
+    assert env.observation_space["goal"].shape == (2,)
     obs, _ = env.reset(seed=0)
-    history = [obs["goal"][-2:].copy()]
-    assert np.allclose(obs["goal"], np.tile(history[0], 3))  # the first goal vector fills the stack
-    for _ in range(7):
-        obs, *_ = env.step([4, 3])
+    for _ in range(4):
         d, b = goal_vector(env.twin.position[:2], env.twin.yaw, env.twin.layout.goal.position[:2])
-        assert np.allclose(obs["goal"][-2:], goal_features(d, b, env.distance_scale))
-        history.append(obs["goal"][-2:].copy())
-        assert env.observation_space["goal"].contains(obs["goal"])
-    # step 7: the frames of steps 1, 4 and 7
-    assert np.allclose(obs["goal"], np.concatenate([history[1], history[4], history[7]]))
-    assert not np.allclose(history[1], history[7])  # it moved: the slots differ
+        assert np.allclose(obs["goal"], goal_features(d, b, env.distance_scale))
+        assert obs["goal"].dtype == np.float32 and env.observation_space["goal"].contains(obs["goal"])
+        obs, *_ = env.step([4, 3])
     env.close()
+
+
+def test_the_teacher_is_the_shipped_apf():
+    """The field repels from the obstacles inflated by the collision clearance, with the authors' gain and one
+    repulsion's worth of swirl, sliding the way `teacher_escape` says; `apf` replaces it whole."""
+    from tello_npe.apf import APFParams
+
+    env = TelloNPEEnv("complex", image_size=16, frame_stack=1, teacher_escape="drone")
+    p = env.apf_params
+    assert (p.safety_margin, p.repulsion_gain, p.tangential_gain, p.escape_side, p.view_half_angle) == (
+        env.arena.collision_clearance, 1.0, 1.0, "drone", None)
+    env.close()
+    authors = TelloNPEEnv("complex", image_size=16, frame_stack=1, apf=APFParams())
+    assert authors.apf_params == APFParams()
+    authors.close()
 
 
 def test_stable_baselines3_ppo_trains_on_it():
@@ -156,19 +165,3 @@ def test_stable_baselines3_ppo_trains_on_it():
     action, _ = model.predict(env.reset(seed=0)[0], deterministic=True)
     assert env.action_space.contains(action)
     env.close()
-
-
-def test_wide_berth_teacher_passes_farther_from_the_furniture():
-    """Four `complex` layouts: both teachers reach the goal; the wide-berth one keeps more clearance."""
-    from tello_npe.learn.episodes import run_episodes
-
-    results = {}
-    for name, shape in (("shipped", {}), ("wide", dict(teacher_repulsion_gain=3.0, teacher_extra_margin=0.2,
-                                                        teacher_swirl=3.0))):
-        env = TelloNPEEnv("complex", image_size=16, frame_stack=1, max_steps=300, teacher_escape="drone", **shape)
-        results[name] = run_episodes(None, env, [0, 1, 2, 3], use_teacher=True)
-        env.close()
-    assert all(r["outcome"] == "success" for rs in results.values() for r in rs)
-    shipped = [r["min_clearance"] for r in results["shipped"]]
-    wide = [r["min_clearance"] for r in results["wide"]]
-    assert sum(wide) / 4 > sum(shipped) / 4 + 0.05, (shipped, wide)  # 100 layouts: 0.86 against 1.07 m

@@ -51,11 +51,11 @@ def test_tello_address():
 
 def test_config_file_has_both_tables(tmp_path):
     p = tmp_path / "flight.toml"
-    p.write_text("[supervisor]\nvideo_hold_age = 0.5\n[flight]\nrate_hz = 10\nheading_deg = 90\nkp_altitude = 2\n"
+    p.write_text("[supervisor]\nvideo_hold_age = 0.5\n[flight]\nrate_hz = 10\nheading_deg = 90\naltitude = 1.2\n"
                  "yaw_offset_deg = -4.5\nrc_speed_per_unit = 0.03\nrc_yaw_rate_per_unit_deg = 1.2\n")
     sup, flight = load_config(str(p), LAB)
     assert sup.video_hold_age == 0.5 and sup.geofence_margin == LAB.geofence_margin
-    assert flight.rate_hz == 10 and flight.heading == pytest.approx(math.pi / 2) and flight.kp_altitude == 2
+    assert flight.rate_hz == 10 and flight.heading == pytest.approx(math.pi / 2) and flight.altitude == 1.2
     assert flight.yaw_offset == pytest.approx(math.radians(-4.5))
     # a calibrated rc scale replaces the default one (vertical: not set, so the default)
     assert flight.rc_scale == RcScale(0.03, RcScale().vertical_per_unit, math.radians(1.2))
@@ -70,7 +70,7 @@ def test_config_file_has_both_tables(tmp_path):
     ("[flight]\nyaw_offset = 1\n", "write 'yaw_offset_deg'"),
     ("[flight]\nrc_yaw_rate_per_unit = 0.02\n", "write 'rc_yaw_rate_per_unit_deg'"),
     ("[flight]\nrc_speed_per_unit = 0\n", "[flight] key 'rc_speed_per_unit' must be > 0"),
-    ("[flight]\nkp_heading = 'x'\n", "must be a number"),
+    ("[flight]\naltitude = 'x'\n", "must be a number"),
     ("[fly]\nx = 1\n", "unknown table(s) ['fly']"),
     ("[supervisor]\nvideo_land_age = 0.1\n", "must not exceed 'video_land_age'"),
 ])

@@ -13,6 +13,11 @@ from tello_npe.learn.schedule import AlphaSchedule, linear
 from tello_npe.learn.train import Learner, Settings, _field_docs
 
 
+def small(**kw) -> Settings:
+    """A small network with the paper's hard level targets and no mirror: what the by-hand checks compute."""
+    return Settings(**{"image_size": 32, "frame_stack": 2, "imitation_targets": "level", "mirror_augment": 0.0, **kw})
+
+
 def test_alpha_schedule_paper_defaults():
     a = AlphaSchedule()
     assert a(0) == pytest.approx(0.1)
@@ -24,10 +29,11 @@ def test_alpha_schedule_paper_defaults():
     assert a(10**6) == pytest.approx(0.9)
 
 
-def test_alpha_schedule_d3qn_and_settings():
+def test_alpha_schedule_of_each_method():
     assert Settings(method="d3qn").alpha_schedule()(0) == 1.0
     assert Settings(method="d3qn").alpha_schedule()(10**5) == 1.0
-    s = Settings(alpha_start=0.2, alpha_increment=0.1, alpha_interval=100, alpha_cap=0.5)
+    assert Settings().method == "imitation" and Settings().alpha_schedule()(10**6) == 0.0
+    s = Settings(method="npe", alpha_start=0.2, alpha_increment=0.1, alpha_interval=100, alpha_cap=0.5)
     assert [s.alpha_schedule()(t) for t in (0, 100, 250, 1000)] == pytest.approx([0.2, 0.3, 0.4, 0.5])
     with pytest.raises(ValueError):
         AlphaSchedule(start=1.5)
@@ -103,6 +109,8 @@ def test_config_round_trip_and_errors():
         NetworkConfig(conv_channels=(1, 2, 3))
     with pytest.raises(ValueError, match="unknown"):
         NetworkConfig.from_dict({"image_sise": 3})
+    # an older run's record names the deleted depth head's size: read as today's network
+    assert NetworkConfig.from_dict({**cfg.to_dict(), "aux_outputs": 0}) == cfg
 
 
 def _batch(stack=2, size=32, n=40, seed=0):
@@ -119,8 +127,7 @@ def _batch(stack=2, size=32, n=40, seed=0):
 def test_imitation_only_learns_the_teacher():
     """With alpha = 0 the loss is pure imitation: the greedy action becomes the teacher's (4, 0)."""
     torch.manual_seed(0)
-    s = Settings(image_size=32, frame_stack=2, alpha_start=0.0, alpha_increment=0.0, alpha_cap=0.0,
-                 learning_rate=1e-3, batch_size=16, augment=True)
+    s = small(learning_rate=1e-3, batch_size=16, augment=True)
     learner = Learner(s)
     replay, rng = _batch()
     first = learner.update(replay.sample(16, rng), rng)
@@ -136,8 +143,8 @@ def test_bf16_passes_give_the_float32_losses_and_keep_float32_weights():
     """`bf16` runs the passes in bfloat16 (autocast): the same losses to bfloat16's precision, from both the
     imitation and the TD terms, float32 weights after the step, and the teacher is still learnt."""
     torch.manual_seed(0)
-    s = Settings(image_size=32, frame_stack=2, alpha_start=0.5, alpha_increment=0.0, alpha_cap=0.5,
-                 learning_rate=0.0, batch_size=16, augment=False, max_grad_norm=0)
+    s = small(method="npe", alpha_start=0.5, alpha_increment=0.0, alpha_cap=0.5, learning_rate=0.0, batch_size=16,
+              augment=False, max_grad_norm=0)
     exact, fast = Learner(s), Learner(dataclasses.replace(s, bf16=True))
     fast.online.load_state_dict(exact.online.state_dict())
     fast.target.load_state_dict(exact.target.state_dict())
@@ -149,8 +156,7 @@ def test_bf16_passes_give_the_float32_losses_and_keep_float32_weights():
         assert b[key] != a[key], key  # really computed in bfloat16, not silently float32
     assert all(p.dtype == torch.float32 for p in fast.online.parameters())
     torch.manual_seed(0)
-    learner = Learner(Settings(image_size=32, frame_stack=2, alpha_start=0.0, alpha_increment=0.0, alpha_cap=0.0,
-                               learning_rate=1e-3, batch_size=16, bf16=True))
+    learner = Learner(small(learning_rate=1e-3, batch_size=16, bf16=True))
     for _ in range(60):
         learner.update(replay.sample(16, rng), rng)
     b = replay.sample(8, rng)
@@ -159,8 +165,7 @@ def test_bf16_passes_give_the_float32_losses_and_keep_float32_weights():
 
 def test_td_loss_and_target_copies():
     torch.manual_seed(0)
-    s = Settings(method="d3qn", image_size=32, frame_stack=2, batch_size=8, target_update_interval=3,
-                 augment=False)
+    s = small(method="d3qn", batch_size=8, target_update_interval=3, augment=False)
     learner = Learner(s)
     replay, rng = _batch()
     out = learner.update(replay.sample(8, rng), rng)
@@ -176,8 +181,7 @@ def test_td_loss_and_target_copies():
 def test_double_dqn_target_by_hand():
     """TD on one transition equals (Q(s,a) - (r + g Q_target(s', argmax Q_online(s'))))^2 summed over heads."""
     torch.manual_seed(0)
-    s = Settings(method="d3qn", image_size=32, frame_stack=2, batch_size=1, augment=False, max_grad_norm=0,
-                 learning_rate=0.0)
+    s = small(method="d3qn", batch_size=1, augment=False, max_grad_norm=0, learning_rate=0.0)
     learner = Learner(s)
     for p in learner.target.parameters():
         p.data.add_(0.01 * torch.randn_like(p))  # make target differ from online
@@ -199,8 +203,7 @@ def test_double_dqn_target_by_hand():
 def test_imitation_loss_by_hand(temperature):
     """Imitation = sum over heads of CE(Q / temperature, teacher level); the paper's is temperature 1."""
     torch.manual_seed(0)
-    s = Settings(image_size=32, frame_stack=2, batch_size=4, augment=False, learning_rate=0.0,
-                 alpha_start=0.0, alpha_increment=0.0, alpha_cap=0.0, imitation_temperature=temperature)
+    s = small(batch_size=4, augment=False, learning_rate=0.0, imitation_temperature=temperature)
     learner = Learner(s)
     replay, rng = _batch()
     b = replay.sample(4, rng)
@@ -223,8 +226,7 @@ def test_fuzzy_imitation_targets_by_hand():
     from tello_npe.fuzzy import memberships
 
     torch.manual_seed(0)
-    s = Settings(image_size=32, frame_stack=2, batch_size=4, augment=False, learning_rate=0.0, alpha_start=0.0,
-                 alpha_increment=0.0, alpha_cap=0.0, imitation_temperature=0.2, imitation_targets="fuzzy")
+    s = small(batch_size=4, augment=False, learning_rate=0.0, imitation_temperature=0.2, imitation_targets="fuzzy")
     learner = Learner(s)
     replay, rng = _batch()
     b = replay.sample(4, rng)
@@ -242,7 +244,7 @@ def test_fuzzy_imitation_targets_by_hand():
     out = learner.update(b, rng)
     assert out["imitation"] == pytest.approx(expected, rel=1e-4)
     with pytest.raises(ValueError, match="imitation_targets: 'soft' is none of"):
-        Learner(Settings(image_size=32, frame_stack=2, imitation_targets="soft"))
+        Learner(small(imitation_targets="soft"))
 
 
 def test_every_setting_has_a_docstring():
@@ -251,104 +253,45 @@ def test_every_setting_has_a_docstring():
     assert not missing
 
 
-def test_paper_preset_and_flags():
+def _parse(argv):
     import argparse
 
     from tello_npe.learn import train as train_mod
 
     parser = argparse.ArgumentParser()
     train_mod.add_arguments(parser)
-    s = train_mod.settings_from_args(parser.parse_args(["--out", "x", "--preset", "paper", "--seed", "4"]))
+    return train_mod.settings_from_args(parser.parse_args(["--out", "x"] + argv))
+
+
+def test_the_paper_and_guided_recipes_and_flags():
+    from tello_npe.learn import train as train_mod
+
+    s = _parse(["--config", "paper", "--seed", "4"])
     assert (s.image_size, s.frame_stack, s.batch_size, s.target_update_interval, s.seed) == (224, 4, 64, 4, 4)
-    assert s.alpha_schedule()(8000) == pytest.approx(0.9) and s.teacher_act_start == 0.0
+    assert s.method == "npe" and s.alpha_schedule()(8000) == pytest.approx(0.9) and s.teacher_act_start == 0.0
     assert QNetwork(s.network_config()).concat_features == 20_800
-    # the paper: the latest frames, plain Q-logit imitation, the all-seeing teacher
-    assert (s.frame_spacing, s.imitation_temperature, s.teacher_view_deg, s.teacher_memory) == (1, 1.0, 0.0, False)
-    memory = train_mod.settings_from_args(parser.parse_args(["--out", "x", "--preset", "memory"]))
-    assert (memory.frame_stack, memory.frame_spacing, memory.imitation_temperature, memory.teacher_view_deg,
-            memory.teacher_memory) == (4, 3, 0.2, 35.0, True)
-    guided = train_mod.settings_from_args(parser.parse_args(["--out", "x", "--preset", "guided"]))
-    assert (guided.frame_stack, guided.frame_spacing, guided.teacher_escape, guided.teacher_view_deg) == (4, 3, "drone", 0.0)
+    # the paper: the latest frames, plain Q-logit imitation of the levels, no mirror
+    assert (s.frame_spacing, s.imitation_temperature, s.imitation_targets, s.mirror_augment) == (1, 1.0, "level", 0.0)
+    guided = _parse(["--config", "guided"])
+    assert (guided.frame_stack, guided.frame_spacing, guided.teacher_escape) == (4, 3, "drone")
     # the teacher flies first; imitation alone for 3,000 updates, then alpha up to 0.3
     assert [guided.alpha_schedule()(k) for k in (0, 2_999, 3_000, 20_000)] == pytest.approx([0.0, 0.0, 0.05, 0.3])
     assert (guided.teacher_act_start, guided.teacher_act_end, guided.teacher_act_steps) == (1.0, 0.0, 30_000)
-    wide = train_mod.settings_from_args(parser.parse_args(["--out", "x", "--preset", "imitation-wide"]))
-    assert (wide.alpha_cap, wide.teacher_repulsion_gain, wide.teacher_extra_margin, wide.teacher_swirl) == (0.0, 3.0, 0.2, 3.0)
-    wide_env = train_mod.make_env("lab", wide)
-    assert (wide_env.apf_params.repulsion_gain, wide_env.apf_params.tangential_gain) == (3.0, 3.0)
-    assert wide_env.apf_params.safety_margin == pytest.approx(wide_env.arena.collision_clearance + 0.2)
-    wide_env.close()
-    authors_teacher = train_mod.settings_from_args(parser.parse_args(["--out", "x", "--teacher-view-deg", "0"]))
-    assert train_mod.make_env("lab", authors_teacher).teacher_memory is False
-    d = train_mod.settings_from_args(parser.parse_args(["--out", "x", "--method", "d3qn", "--no-augment"]))
+    env = train_mod.make_env("lab", guided)  # the teacher: the all-seeing one, one repulsion's worth of swirl
+    assert env.teacher_memory is False and env.apf_params.view_half_angle is None
+    assert (env.apf_params.repulsion_gain, env.apf_params.tangential_gain) == (1.0, 1.0)
+    assert env.apf_params.safety_margin == pytest.approx(env.arena.collision_clearance)
+    env.close()
+    d = _parse(["--method", "d3qn", "--no-augment"])
     assert d.method == "d3qn" and d.augment is False and d.alpha_schedule()(0) == 1.0
 
 
 def test_d3qn_never_lets_the_teacher_act_unless_told():
-    import argparse
-
-    from tello_npe.learn import train as train_mod
-
-    parser = argparse.ArgumentParser()
-    train_mod.add_arguments(parser)
-    d = train_mod.settings_from_args(parser.parse_args(["--out", "x", "--method", "d3qn"]))
+    d = _parse(["--method", "d3qn"])
     assert d.teacher_act_start == 0.0 and d.teacher_act_end == 0.0 and d.eps_start == 1.0
-    n = train_mod.settings_from_args(parser.parse_args(["--out", "x"]))
-    assert n.method == "npe" and n.teacher_act_start > 0.0
-
-
-def test_imitation_balance_weighs_rare_teacher_levels_up():
-    s = Settings(image_size=32, frame_stack=2, imitation_balance=0.5)
-    learner = Learner(s)
-    assert learner.level_weights(0) is None  # nothing counted yet
-    for _ in range(88):
-        learner.count_teacher([4, 2])
-    for level in range(4):
-        for _ in range(3):
-            learner.count_teacher([level, 2])
-    w = learner.level_weights(0).numpy()
-    freq = (learner.teacher_counts[0] + 1) / (learner.teacher_counts[0] + 1).sum()
-    assert (freq * w).sum() == pytest.approx(1.0)  # the data's average weight stays 1
-    assert w[0] / w[4] == pytest.approx((freq[4] / freq[0]) ** 0.5)
-    assert w[:4].min() > 4 * w[4]
-    assert Learner(Settings(image_size=32, frame_stack=2)).level_weights(0) is None  # the paper: unweighted
-
-
-def test_weight_averages_follow_the_online_weights_by_their_decay():
-    """average-DECAY.pt is the exponential moving average of the online weights, one lerp per update."""
-    torch.manual_seed(0)
-    s = Settings(image_size=32, frame_stack=2, alpha_start=0.0, alpha_increment=0.0, alpha_cap=0.0,
-                 learning_rate=1e-3, batch_size=8, weight_averages="0.5,0.9")
-    learner = Learner(s)
-    replay, rng = _batch()
-    name = "encoder.0.weight"
-    expected = {d: learner.online.state_dict()[name].clone() for d in (0.5, 0.9)}
-    for _ in range(5):
-        learner.update(replay.sample(8, rng), rng)
-        w = learner.online.state_dict()[name]
-        for d in expected:
-            expected[d] = d * expected[d] + (1 - d) * w
-    for d, avg in learner.averages.items():
-        torch.testing.assert_close(avg.state_dict()[name], expected[d])
-        assert not torch.equal(avg.state_dict()[name], learner.online.state_dict()[name])
-    with pytest.raises(ValueError, match="weight_averages: decay 1.0"):
-        Learner(Settings(image_size=32, frame_stack=2, weight_averages="1.0"))
-
-
-
-def test_the_learning_rate_decays_by_a_cosine_to_its_final_value():
-    s = Settings(image_size=32, frame_stack=2, alpha_start=0.0, alpha_increment=0.0, alpha_cap=0.0,
-                 learning_rate=1e-3, lr_final=1e-4, lr_decay_updates=4, batch_size=8)
-    learner = Learner(s)
-    # by hand: 1e-4 + 9e-4 * (1 + cos(pi * k / 4)) / 2
-    want = [1e-3, 1e-4 + 9e-4 * (1 + math.cos(math.pi / 4)) / 2, 5.5e-4,
-            1e-4 + 9e-4 * (1 + math.cos(3 * math.pi / 4)) / 2, 1e-4, 1e-4]
-    assert [learner.learning_rate(k) for k in range(6)] == pytest.approx(want)
-    replay, rng = _batch()
-    used = [learner.update(replay.sample(8, rng), rng)["lr"] for _ in range(6)]
-    assert used == pytest.approx(want)  # update k steps with the rate of k, the optimiser's own
-    constant = Learner(Settings(image_size=32, frame_stack=2, learning_rate=3e-4))
-    assert constant.learning_rate(10 ** 6) == 3e-4
+    assert _parse(["--method", "d3qn", "--teacher-act-start", "0.5"]).teacher_act_start == 0.5
+    n = _parse([])
+    assert n.method == "imitation" and n.teacher_act_start > 0.0
 
 
 def test_mirror_augment_trains_on_the_mirrored_batch():
@@ -356,17 +299,17 @@ def test_mirror_augment_trains_on_the_mirrored_batch():
     mirror_augment 0.5 mirrors some samples and not others."""
     from tello_npe.learn.mirror import mirror_batch
 
-    kw = dict(image_size=32, frame_stack=2, alpha_start=0.3, alpha_increment=0.0, alpha_cap=0.3,
-              learning_rate=1e-3, batch_size=16, augment=False)
+    kw = dict(method="npe", alpha_start=0.3, alpha_increment=0.0, alpha_cap=0.3, learning_rate=1e-3, batch_size=16,
+              augment=False)
     torch.manual_seed(0)
-    mirrored = Learner(Settings(**kw, mirror_augment=1.0))
+    mirrored = Learner(small(**kw, mirror_augment=1.0))
     torch.manual_seed(0)
-    by_hand = Learner(Settings(**kw))
+    by_hand = Learner(small(**kw))
     replay, rng = _batch()
     batch = replay.sample(16, rng, True)
     a = mirrored.update(batch, np.random.default_rng(1))
     b = by_hand.update(mirror_batch(batch, np.ones(16, bool)), np.random.default_rng(1))
-    c = Learner(Settings(**kw)).update(batch, np.random.default_rng(1))
+    c = Learner(small(**kw)).update(batch, np.random.default_rng(1))
     assert a["td"] == pytest.approx(b["td"]) and a["imitation"] == pytest.approx(b["imitation"])
     assert a["imitation"] != pytest.approx(c["imitation"])  # the mirror changed what was learned
     for p, q in zip(mirrored.online.parameters(), by_hand.online.parameters()):
@@ -375,39 +318,161 @@ def test_mirror_augment_trains_on_the_mirrored_batch():
         mirrored.update(batch)
 
 
-def test_shift_pixels_trains_on_shifted_images():
-    """shift_pixels: the update sees the batch's images through shift_torch (same torch draws), and with
-    shift_pixels 0 it sees them unshifted."""
-    from dataclasses import replace
-
-    from tello_npe.learn.replay import shift_torch
-
-    kw = dict(image_size=32, frame_stack=2, alpha_start=0.3, alpha_increment=0.0, alpha_cap=0.3,
-              learning_rate=1e-3, batch_size=16, augment=False)
-    replay, rng = _batch()
-    batch = replay.sample(16, rng, True)
-    torch.manual_seed(0)
-    shifted = Learner(Settings(**kw, shift_pixels=3))
-    torch.manual_seed(0)
-    by_hand = Learner(Settings(**kw))
-    torch.manual_seed(0)
-    plain = Learner(Settings(**kw))  # the same weights, shown the unshifted batch
-    torch.manual_seed(7)
-    a = shifted.update(batch)
-    torch.manual_seed(7)
-    x = shift_torch(torch.from_numpy(batch.obs_image), 3).numpy()
-    x2 = shift_torch(torch.from_numpy(batch.next_image), 3).numpy()
-    b = by_hand.update(replace(batch, obs_image=x, next_image=x2))
-    assert a["imitation"] == pytest.approx(b["imitation"]) and a["td"] == pytest.approx(b["td"])
-    assert plain.update(batch)["imitation"] != pytest.approx(a["imitation"])
+# -- recipes (tello_npe/configs/train) ----------------------------------------------------------
 
 
-def test_mirrored_lateral_labels_get_symmetric_level_weights():
-    s = Settings(image_size=32, frame_stack=2, imitation_balance=1.0, mirror_augment=0.5)
-    learner = Learner(s)
-    for _ in range(30):
-        learner.count_teacher([4, 0])  # forward full speed, lateral always hard right
-    lateral = learner.level_weights(1).numpy()
-    assert lateral == pytest.approx(lateral[::-1])  # half the labels trained on are mirrored: hard left too
-    assert lateral[0] < lateral[2]  # and the common levels still weigh less than the rare ones
-    assert learner.level_weights(0).numpy()[4] < learner.level_weights(0).numpy()[0]  # forward: unmirrored
+def test_the_default_recipe_is_shipped_and_the_settings_defaults_are_it():
+    from tello_npe.learn import train as train_mod
+
+    s, record = train_mod.resolve_settings()
+    assert record["name"] == "shipped" and record["builtin"] and record["overrides"] == {}
+    assert s == Settings()  # the dataclass says what ships
+    assert _parse([]) == Settings()
+    # shipped.toml spells out every setting but the seed (given per run)
+    _, values = train_mod.load_config("shipped")
+    assert set(values) == {f.name for f in dataclasses.fields(Settings)} - {"seed"}
+
+
+@pytest.mark.parametrize("name", ["shipped", "nominal", "guided", "d3qn", "paper"])
+def test_every_recipe_loads_and_says_what_it_trains(name):
+    """Each file loads and checks, says in its header what it trains, its method and what it reproduces, and
+    comments every key whose value differs from the default (the shipped recipe's)."""
+    from tello_npe.learn import train as train_mod
+    from tello_npe.tomlfile import tomllib
+
+    assert name in train_mod.config_names()
+    s, record = train_mod.resolve_settings(name)
+    assert record["name"] == name and record["path"] == f"tello_npe/configs/train/{name}.toml"
+    path = train_mod.config_path(name)
+    text = path.read_text()
+    header = text.split("\n\n")[0]
+    assert header.startswith(f"# {name}:") and "Method: " in header and "Reproduces" in header
+    assert f"Method: {s.method}" in header
+    defaults = Settings()
+    for line in text.splitlines():
+        if "=" in line and not line.startswith("#"):
+            key = line.split("=")[0].strip()
+            value = tomllib.loads(line.split("#")[0])[key]
+            if value != getattr(defaults, key):
+                assert "#" in line, f"{path}: {key} differs from the default without a comment"
+
+
+def test_recipes_train_what_their_methods_say():
+    from tello_npe.learn import train as train_mod
+
+    settings = {n: train_mod.resolve_settings(n)[0] for n in ("shipped", "nominal", "guided", "d3qn", "paper")}
+    assert {n: s.method for n, s in settings.items()} == {"shipped": "imitation", "nominal": "imitation",
+                                                         "guided": "npe", "d3qn": "d3qn", "paper": "npe"}
+    assert settings["nominal"].bf16 and not settings["shipped"].bf16
+    assert (settings["shipped"].randomization, settings["nominal"].randomization) == ("training", "nominal")
+    d3qn = settings["d3qn"]
+    assert (d3qn.teacher_act_start, d3qn.teacher_act_end, d3qn.eps_start, d3qn.mirror_augment) == (0.0, 0.0, 1.0, 0.0)
+    assert settings["paper"].image_size == 224
+
+
+def test_a_recipe_file_with_flags_over_it(tmp_path):
+    from tello_npe.learn import train as train_mod
+
+    recipe = tmp_path / "mine.toml"
+    recipe.write_text('# mine\nmethod = "npe"\nalpha_increment = 0.05\nalpha_cap = 0.2\nbatch_size = 16\n')
+    s = _parse(["--config", str(recipe), "--batch-size", "8", "--seed", "5"])
+    assert (s.method, s.alpha_cap, s.batch_size, s.seed) == ("npe", 0.2, 8, 5)
+    assert s.buffer_size == Settings().buffer_size  # what the file leaves out is the default
+    _, record = train_mod.resolve_settings(str(recipe), {"batch_size": 8})
+    assert record == {"name": "mine", "path": str(recipe), "builtin": False, "overrides": {"batch_size": 8}}
+    # a named recipe with a flag over it
+    g = _parse(["--config", "guided", "--alpha-cap", "0.5"])
+    assert g.alpha_cap == 0.5 and g.buffer_size == 100_000
+
+
+@pytest.mark.parametrize("body, message", [
+    ("learning_rat = 1e-3\n", "unknown key 'learning_rat' (did you mean 'learning_rate'?)"),
+    ("batch_size = 3.5\n", "key 'batch_size' must be a whole number, got 3.5"),
+    ("batch_size = \"32\"\n", "key 'batch_size' must be a whole number, got '32'"),
+    ("bf16 = 1\n", "key 'bf16' must be true or false, got 1"),
+    ("learning_rate = nan\n", "key 'learning_rate' must be a finite number, got nan"),
+    ("augment = \"yes\"\n", "key 'augment' must be true or false"),
+    ("arena = 3\n", "key 'arena' must be a string, got 3"),
+    ("gamma = 1.5\n", "key 'gamma' must lie in [0, 1], got 1.5"),
+    ("batch_size = 0\n", "key 'batch_size' must be >= 1, got 0"),
+    ("method = \"dqn\"\n", "key 'method' must be one of imitation, npe, d3qn, got 'dqn'"),
+    ("method = \"npe\"\n", "key 'method': method npe, but alpha never rises above 0 (alpha_start 0, "
+                           "alpha_increment 0, alpha_cap 0): that is method imitation"),
+    ("alpha_increment = 0.05\nalpha_cap = 0.3\n", "key 'alpha_increment': method imitation holds alpha at 0, but "
+                                                 "the alpha schedule rises to 0.3"),
+    ("method = \"d3qn\"\nalpha_cap = 0.3\n", "key 'alpha_cap': alpha_cap 0.3, but the alpha schedule is method "
+                                             "npe's: d3qn holds alpha at 1"),
+    ("image_size = 8\n", "key 'image_size': a 8 px image is too small for conv kernels 8,5"),
+    ("shift_pixels = 2\n", "unknown key 'shift_pixels'"),
+    ("batch_size = \n", "not valid TOML"),
+])
+def test_a_bad_recipe_is_refused_in_one_line_naming_file_and_key(tmp_path, capsys, body, message):
+    from tello_npe import cli
+
+    recipe = tmp_path / "bad.toml"
+    recipe.write_text(body)
+    assert cli.main(["train", "--out", str(tmp_path / "run"), "--config", str(recipe)]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert err.startswith(f"error: {recipe}: ") and message in err, err
+    assert not (tmp_path / "run").exists()  # refused before training
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--config", "nope"], "--config nope: no such recipe (named: d3qn, guided, nominal, paper, shipped"),
+    (["--method", "npe"], "--method: method npe, but alpha never rises above 0 (alpha_start 0, alpha_increment 0, "
+                          "alpha_cap 0): that is method imitation"),
+    (["--alpha-cap", "0.3"], "--alpha-cap: alpha_cap 0.3, but the alpha schedule is method npe's: imitation holds "
+                             "alpha at 0"),
+    (["--config", "guided", "--alpha-increment", "0"], "--alpha-increment: method npe, but alpha never rises above 0"),
+    (["--learning-rate", "-1"], "--learning-rate must be > 0, got -1.0"),
+    (["--conv-kernels", "8,x"], "--conv-kernels must be comma-separated whole numbers > 0, got '8,x'"),
+])
+def test_a_bad_flag_is_refused_in_one_line_naming_it(tmp_path, capsys, argv, message):
+    from tello_npe import cli
+
+    assert cli.main(["train", "--out", str(tmp_path / "run")] + argv) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1 and message in err, err
+
+
+def test_an_older_record_reads_as_todays_settings():
+    """A run record of the previous version (method npe with alpha held at 0, deleted settings at their
+    do-nothing values) resumes as method imitation; one that used a deleted setting is refused."""
+    from tello_npe.learn import train as train_mod
+
+    record = {**dataclasses.asdict(Settings()), **train_mod.DELETED_SETTINGS, "method": "npe"}
+    s = train_mod.from_record(record, "runs/old/run.json")
+    assert s == Settings()
+    with pytest.raises(train_mod.ConfigError, match=r"runs/old/run.json: brake_lookahead = 2: that setting was "):
+        train_mod.from_record({**record, "brake_lookahead": 2}, "runs/old/run.json")
+    # inert alone: lr_final without a decay, the aux range without rays
+    assert train_mod.from_record({**record, "lr_final": 3e-5, "aux_range": 2.0}, "x") == Settings()
+    d3qn = train_mod.from_record({**record, "method": "d3qn", "alpha_start": 0.1, "alpha_cap": 0.5}, "x")
+    assert d3qn.method == "d3qn" and d3qn.alpha_start == Settings().alpha_start  # unread by d3qn
+    guided = train_mod.from_record({**record, "alpha_increment": 0.05, "alpha_cap": 0.3}, "x")
+    assert guided.method == "npe"
+    with pytest.raises(train_mod.ConfigError, match="no camera: written by an older version"):
+        train_mod.from_record({k: v for k, v in record.items() if k != "camera"}, "x")
+
+
+def test_table_values_checks_any_dataclass():
+    from dataclasses import dataclass
+
+    from tello_npe.tomlfile import dataclass_from_table
+
+    @dataclass
+    class Thing:
+        count: int = 1
+        size: float = 2.0
+        on: bool = False
+        name: str = "a"
+
+    assert dataclass_from_table(Thing, {"count": 3, "size": 4}, "t.toml") == Thing(3, 4.0)
+    assert isinstance(dataclass_from_table(Thing, {"size": 4}, "t.toml").size, float)
+    with pytest.raises(KeyError, match=r"t.toml: \[thing\] unknown key 'cont' \(did you mean 'count'\?\)"):
+        dataclass_from_table(Thing, {"cont": 3}, "t.toml", "[thing] ", KeyError)
+    with pytest.raises(ValueError, match="t.toml: key 'size' must be a finite number, got inf"):
+        dataclass_from_table(Thing, {"size": math.inf}, "t.toml")
+    with pytest.raises(ValueError, match="t.toml: key 'count' must be a whole number, got True"):
+        dataclass_from_table(Thing, {"count": True}, "t.toml")

@@ -1,6 +1,7 @@
 """End to end in the twin: train a few hundred steps, export, reload through the runtime, evaluate, resume."""
 
 import argparse
+import dataclasses
 import json
 
 import numpy as np
@@ -27,11 +28,24 @@ def parse(argv):
     return parser.parse_args(argv)
 
 
+RECIPE = """# tiny: NPE-DRL with alpha from 0.1, so that the TD term trains too
+method = "npe"
+alpha_start = 0.1
+alpha_increment = 0.05
+alpha_interval = 100
+alpha_cap = 0.5
+randomization = "nominal"
+"""
+
+
 @pytest.fixture(scope="module")
 def trained(tmp_path_factory):
-    out = tmp_path_factory.mktemp("runs") / "smoke"
-    args = parse(["--method", "npe", "--arena", "simple", "--episodes", "5", "--seed", "3", "--out", str(out),
-                  "--quiet"] + TINY)
+    """`tello-npe train --config FILE` with flags over it."""
+    root = tmp_path_factory.mktemp("runs")
+    (root / "tiny.toml").write_text(RECIPE)
+    out = root / "smoke"
+    args = parse(["--config", str(root / "tiny.toml"), "--arena", "simple", "--episodes", "5", "--seed", "3",
+                  "--out", str(out), "--quiet"] + TINY)
     assert train_mod.run(args) == 0
     return out
 
@@ -39,6 +53,12 @@ def trained(tmp_path_factory):
 def test_training_leaves_a_complete_run(trained):
     record = json.loads((trained / "run.json").read_text())
     assert record["status"] == "finished" and record["method"] == "npe" and record["seed"] == 3
+    # the recipe's name and path, the flags over it, and every resolved setting
+    assert record["config"]["name"] == "tiny" and record["config"]["path"].endswith("tiny.toml")
+    assert record["config"]["builtin"] is False and record["config"]["overrides"]["image_size"] == 32
+    assert record["settings"]["alpha_cap"] == 0.5 and record["settings"]["image_size"] == 32
+    assert record["settings"]["buffer_size"] == 2000 and record["settings"]["mirror_augment"] == 0.5  # shipped's
+    assert record["settings"] == dataclasses.asdict(train_mod.from_record(record["settings"], "run.json"))
     assert record["progress"]["episodes"] == 5
     assert record["progress"]["grad_steps"] > 0  # a few hundred steps, updates every 2 after 100
     assert record["env"]["goal_features"]["distance_scale"] > 0
@@ -54,7 +74,7 @@ def test_export_reload_matches_torch(trained, tmp_path):
     _, net = export_mod.load_run(trained)
     policy = Policy(onnx_path)
     card = json.loads(card_path.read_text())
-    assert card["training"]["seed"] == 3 and card["method"] == "npe"
+    assert card["training"]["seed"] == 3 and card["method"] == "npe" and card["training"]["config"]["name"] == "tiny"
     assert card["inputs"]["image"]["shape"] == [None, 6, 32, 32]
     # real observations from the environment, not only random tensors
     env = train_mod.make_env("simple", train_mod.Settings(image_size=32, frame_stack=2))
@@ -130,7 +150,7 @@ def test_ctrl_c_keeps_the_weights_and_says_so(tmp_path, monkeypatch):
 
     monkeypatch.setattr(train_mod.Learner, "update", interrupted_update)
     out = tmp_path / "stopped"
-    args = parse(["--method", "npe", "--arena", "simple", "--episodes", "50", "--seed", "4", "--out", str(out),
+    args = parse(["--arena", "simple", "--episodes", "50", "--seed", "4", "--out", str(out),
                   "--quiet", "--frame-spacing", "2"] + TINY)
     assert train_mod.run(args) == 0
     record = json.loads((out / "run.json").read_text())
@@ -139,25 +159,27 @@ def test_ctrl_c_keeps_the_weights_and_says_so(tmp_path, monkeypatch):
     assert (out / "policy.pt").exists() and (out / "checkpoint.pt").exists()
 
 
-def test_the_aux_depth_head_trains_and_stays_out_of_the_export(tmp_path):
-    out = tmp_path / "aux"
-    args = parse(["--method", "npe", "--preset", "imitation", "--arena", "simple", "--episodes", "4", "--seed", "4",
-                  "--out", str(out), "--quiet", "--aux-rays", "5"] + TINY)
-    assert train_mod.run(args) == 0
-    record = json.loads((out / "run.json").read_text())
-    assert record["network"]["aux_outputs"] == 5 and record["progress"]["grad_steps"] > 0
-    onnx_path, _ = export_mod.export(out, tmp_path / "aux.onnx")
-    policy = Policy(onnx_path)  # two outputs, as the runtime requires
-    assert [o.name for o in policy.session.get_outputs()] == ["q_forward", "q_lateral"]
-    _, net = export_mod.load_run(out)
-    env = train_mod.make_env("lab", train_mod.Settings(image_size=32, frame_stack=2, aux_rays=5))
-    obs, info = env.reset(seed=EVAL_SEED_BASE)
-    assert info["rays"].shape == (5,) and 0.0 <= info["rays"].min() and info["rays"].max() <= 1.0
-    with torch.no_grad():
-        q, aux = net.forward_with_aux(torch.from_numpy(obs["image"][None]), torch.from_numpy(obs["goal"][None]))
-    assert aux.shape == (1, 5)
-    np.testing.assert_allclose(policy.q_values(obs["image"], obs["goal"])[0], q[0][0].numpy(), rtol=1e-4, atol=1e-5)
-    env.close()
+def test_a_run_of_the_previous_version_exports_and_resumes(trained, tmp_path):
+    """A run of the version before recipes (method npe with alpha held at 0, the deleted settings at their
+    do-nothing values, the depth head's size 0 in its network) exports as it is and resumes as method imitation."""
+    import shutil
+
+    old = tmp_path / "old"
+    shutil.copytree(trained, old)
+    record = json.loads((old / "run.json").read_text())
+    record["settings"] = {**record["settings"], **train_mod.DELETED_SETTINGS, "alpha_start": 0.0,
+                          "alpha_increment": 0.0, "alpha_cap": 0.0, "alpha_interval": 3000}
+    record["network"]["aux_outputs"] = 0
+    del record["config"]
+    (old / "run.json").write_text(json.dumps(record))
+    _, card_path = export_mod.export(old, tmp_path / "old.onnx")
+    card = json.loads(card_path.read_text())
+    assert card["training"]["settings"]["brake_lookahead"] == 0 and "config" not in card["training"]
+    more = record["progress"]["episodes"] + 1
+    assert train_mod.run(parse(["--out", str(old), "--resume", "--episodes", str(more), "--quiet"])) == 0
+    resumed = json.loads((old / "run.json").read_text())
+    assert resumed["method"] == "imitation" and "brake_lookahead" not in resumed["settings"]
+    assert resumed["progress"]["episodes"] == more
 
 
 def test_an_ensemble_exports_as_one_graph_of_the_mean_q(trained, tmp_path):
@@ -194,8 +216,7 @@ def test_mirror_augmented_training_and_a_mirrored_export(tmp_path):
     """--mirror-augment trains (imitation alone, so no s' is sampled), and --mirror exports one graph that the
     runtime reads as the mean of the network on the observation and on its mirror."""
     out = tmp_path / "mirror"
-    args = parse(["--method", "npe", "--preset", "imitation-mirror", "--arena", "simple", "--episodes", "3",
-                  "--seed", "4", "--out", str(out), "--quiet"] + TINY)
+    args = parse(["--arena", "simple", "--episodes", "3", "--seed", "4", "--out", str(out), "--quiet"] + TINY)
     assert train_mod.run(args) == 0
     record = json.loads((out / "run.json").read_text())
     assert record["settings"]["mirror_augment"] == 0.5 and record["progress"]["grad_steps"] > 0
@@ -211,20 +232,3 @@ def test_mirror_augmented_training_and_a_mirrored_export(tmp_path):
     np.testing.assert_allclose(fwd, ((direct[0] + mirrored[0]) / 2).numpy(), rtol=1e-4, atol=1e-5)
     np.testing.assert_allclose(lat, ((direct[1] + torch.flip(mirrored[1], dims=[-1])) / 2).numpy(),
                                rtol=1e-4, atol=1e-5)
-
-
-def test_a_goal_stacking_policy_trains_exports_and_evaluates(tmp_path):
-    """--goal-stack: 2 x frame_stack goal features from the env through the replay, the card and the runtime
-    into the evaluation, mirrored at export too."""
-    out = tmp_path / "goals"
-    args = parse(["--method", "npe", "--preset", "imitation-mirror", "--goal-stack", "--arena", "simple",
-                  "--episodes", "3", "--seed", "6", "--out", str(out), "--quiet"] + TINY)
-    assert train_mod.run(args) == 0
-    record = json.loads((out / "run.json").read_text())
-    assert record["network"]["goal_dim"] == 4 and record["env"]["goal_features"]["stack"] == 2
-    assert record["progress"]["grad_steps"] > 0
-    onnx_path, card_path = export_mod.export(out, tmp_path / "g.onnx", mirror=True)
-    policy = Policy(onnx_path)
-    assert policy.goal_stack == 2 and policy.goal_shape == (4,)
-    summary, results = evaluate_mod.evaluate(str(onnx_path), "simple", episodes=2, seed=0, max_steps=30)
-    assert summary["episodes"] == 2 and len(results) == 2

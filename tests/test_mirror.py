@@ -58,7 +58,6 @@ def _batch(n=4, channels=6, size=5, seed=0):
                  next_image=rng.integers(0, 256, (n, channels, size, size), dtype=np.uint8),
                  next_goal=rng.normal(size=(n, 2)).astype(np.float32),
                  terminated=np.zeros(n, np.float32), positions=np.arange(n),
-                 aux=rng.random((n, 3)).astype(np.float32),
                  teacher_velocity=rng.uniform(-1, 1, (n, 2)).astype(np.float32))
 
 
@@ -75,16 +74,14 @@ def test_mirror_batch_by_hand():
             assert m.action[i].tolist() == [b.action[i, 0], 4 - b.action[i, 1]]
             assert m.teacher[i].tolist() == [b.teacher[i, 0], 4 - b.teacher[i, 1]]
             assert m.teacher_velocity[i].tolist() == [b.teacher_velocity[i, 0], -b.teacher_velocity[i, 1]]
-            assert m.aux[i].tolist() == b.aux[i][::-1].tolist()  # rays -90..+90 become +90..-90
         else:
-            for name in ("obs_image", "next_image", "obs_goal", "next_goal", "action", "teacher", "teacher_velocity",
-                         "aux"):
+            for name in ("obs_image", "next_image", "obs_goal", "next_goal", "action", "teacher", "teacher_velocity"):
                 assert np.array_equal(getattr(m, name)[i], getattr(b, name)[i]), name
     assert np.array_equal(m.reward, b.reward) and np.array_equal(m.terminated, b.terminated)
     # the input batch is left as it was, and mirroring twice gives it back
     assert np.array_equal(_batch().obs_image, b.obs_image)
     twice = mirror_batch(m, mask)
-    for name in ("obs_image", "next_image", "obs_goal", "next_goal", "action", "teacher", "teacher_velocity", "aux"):
+    for name in ("obs_image", "next_image", "obs_goal", "next_goal", "action", "teacher", "teacher_velocity"):
         assert np.array_equal(getattr(twice, name), getattr(b, name)), name
 
 

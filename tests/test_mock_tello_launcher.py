@@ -107,3 +107,21 @@ def test_bench_runs_and_reports_its_figures():
     result = json.loads(buf.getvalue().splitlines()[0])
     assert result["frame_shape"] == [720, 960, 3] and result["unreadable_stamps"] == 0
     assert result["frames_measured"] > 10 and result["latency_ms_p50"] > 0 and result["mock_cpu_cores"] > 0
+
+
+def test_the_launcher_takes_surprises_a_camera_and_a_video_delay(tmp_path):
+    """`tello-npe twin --surprise 2 --camera FILE --video-latency S --video-jitter S` (no djitellopy needed)."""
+    cam = tmp_path / "camera.toml"
+    cam.write_text("[camera]\ndiagonal_fov_deg = 66.0\npitch_deg = -11.0\n")
+    proc = subprocess.run([sys.executable, "-m", "sim.launcher", "--arena", "lab", "--tello", "127.0.0.6:9889",
+                           "--surprise", "2", "--camera", str(cam), "--video-latency", "0.12",
+                           "--video-jitter", "0.03", "--duration", "0.5"],
+                          capture_output=True, text=True, timeout=60, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    out = proc.stdout
+    assert "0.12 s late (+0..0.03 s)" in out, out
+    assert f"Camera {cam}: 66 deg diagonal, pitch -11 deg." in out
+    line = next(x for x in out.splitlines() if "surprise obstacle(s) not in the arena file" in x)
+    assert line.startswith("2 surprise") and line.count(" m") == 2
+    bad = subprocess.run([sys.executable, "-m", "sim.launcher", "--surprise", "-1"], capture_output=True, text=True)
+    assert bad.returncode == 2 and "must be >= 0" in bad.stderr

@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from tello_npe.learn.replay import FrameReplay, augment_torch, shift_torch
+from tello_npe.learn.replay import FrameReplay, augment_torch
 
 S = 4  # frame side
 STACK = 3
@@ -153,27 +153,6 @@ def test_augment_brightness_and_noise():
     assert dark.min() == 0.0 and dark.max() > 0  # clamped to [0, 255]
 
 
-def test_shift_moves_every_frame_of_a_sample_alike_within_the_pad():
-    import torch
-
-    torch.manual_seed(0)
-    b, stack, size, pad = 200, 4, 12, 2
-    # each pixel holds its own coordinates, so a shifted image says by how much it moved
-    ys, xs = np.meshgrid(np.arange(size), np.arange(size), indexing="ij")
-    coords = np.stack([ys, xs, ys * 0], axis=0).astype(np.uint8)  # (3, S, S)
-    images = torch.from_numpy(np.tile(coords, (b, stack, 1, 1)))
-    out = shift_torch(images, pad).numpy().astype(int)
-    assert out.shape == images.shape and shift_torch(images, pad).dtype == torch.uint8
-    frames = out.reshape(b, stack, 3, size, size)
-    dy = frames[:, :, 0, size // 2, size // 2] - size // 2  # the centre pixel came from (centre + shift)
-    dx = frames[:, :, 1, size // 2, size // 2] - size // 2
-    assert (dy == dy[:, :1]).all() and (dx == dx[:, :1]).all()  # one offset per sample, all its frames
-    assert set(np.unique(dy)) == set(range(-pad, pad + 1)) == set(np.unique(dx))  # every offset, none beyond
-    # edges are replicated, not zero: the corner pixel stays inside the image's own values
-    assert frames[:, :, 0].min() == 0 and frames[:, :, 0].max() == size - 1
-    assert shift_torch(images, 0) is images
-
-
 def _rgb(tag: int) -> np.ndarray:
     return np.full((S, S, 3), tag % 256, dtype=np.uint8)
 
@@ -221,51 +200,13 @@ def test_frame_stack_spacing_by_hand():
         FrameStack(depth=3, size=S, spacing=0)
 
 
-def test_aux_targets_and_teacher_velocities_travel_with_their_state():
-    r = FrameReplay(50, (3, 4, 4), stack=2, aux_dim=3)
+def test_teacher_velocities_travel_with_their_state():
+    r = FrameReplay(50, (3, 4, 4), stack=2)
     r.start_episode(np.zeros((3, 4, 4), np.uint8), np.zeros(2, np.float32))
     for k in range(10):
         r.add_step([4, 2], [4, 2], 0.0, np.full((3, 4, 4), k + 1, np.uint8), np.zeros(2, np.float32), False,
-                   aux=np.full(3, k, np.float32), teacher_velocity=np.array([k / 10, -k / 10], np.float32))
+                   teacher_velocity=np.array([k / 10, -k / 10], np.float32))
     b = r.sample(8, np.random.default_rng(0), need_next=False)
-    # the aux (and the teacher's velocity) of the state at position p is what add_step got when leaving it: p
-    np.testing.assert_array_equal(b.aux[:, 0], b.positions.astype(np.float32))
+    # the teacher's velocity of the state at position p is what add_step got when leaving it: p
     np.testing.assert_allclose(b.teacher_velocity, np.stack([b.positions / 10, -b.positions / 10], 1), rtol=1e-6)
     assert b.next_image.size == 0 and b.obs_image.shape == (8, 6, 4, 4)
-    with pytest.raises(ValueError, match="aux target"):
-        r.add_step([4, 2], [4, 2], 0.0, np.zeros((3, 4, 4), np.uint8), np.zeros(2, np.float32), False)
-
-
-def test_brake_lookahead_takes_the_lowest_forward_label_of_the_next_states_of_the_episode():
-    from tello_npe.learn.network import HEADS
-    from tello_npe.learn.replay import FORWARD_HEAD
-
-    assert HEADS[FORWARD_HEAD] == "forward"
-    r = FrameReplay(100, (3, 4, 4), stack=2)
-    # episode 1 (positions 0-5): forward levels 4 4 4 3 1 0, ends in a collision (terminal);
-    # episode 2 (positions 7-10): 0 4 4 4, cut by a time limit (the state at 11 has no labels)
-    episodes = [([4, 4, 4, 3, 1, 0], True), ([0, 4, 4, 4], False)]
-    for levels, terminal in episodes:
-        r.start_episode(frame(0), np.zeros(2, np.float32))
-        for k, level in enumerate(levels):
-            last = k == len(levels) - 1
-            r.add_step([4, 2], [level, 2], 0.0, frame(k + 1), np.zeros(2, np.float32), terminal and last,
-                       teacher_velocity=np.array([level / 4, 0.1 * k], np.float32))
-    pos = np.array([0, 1, 2, 3, 4, 5, 7, 8, 9, 10])
-    assert r.valid(pos).all()
-    stored = r.teacher[pos].copy(), r.teacher_velocity[pos].copy()
-    teacher, velocity = r.teacher[pos].copy(), r.teacher_velocity[pos].copy()
-    r.look_ahead(pos, teacher, velocity, 2)
-    # two states ahead, never past the collision and never into the next episode
-    assert teacher[:, 0].tolist() == [4, 3, 1, 0, 0, 0, 0, 4, 4, 4]
-    np.testing.assert_allclose(velocity[:, 0], teacher[:, 0] / 4)
-    # the lateral head and what is stored are untouched
-    assert teacher[:, 1].tolist() == [2] * 10
-    np.testing.assert_allclose(velocity[:, 1], stored[1][:, 1])
-    np.testing.assert_array_equal(r.teacher[pos], stored[0])
-    # sampling applies it (and 0 leaves the labels as stored)
-    b = r.sample(32, np.random.default_rng(1), need_next=False, brake_lookahead=1)
-    expect = {p: min(r.teacher[p, 0], r.teacher[p + 1, 0]) if p not in (5, 10) else r.teacher[p, 0] for p in pos}
-    assert [int(t) for t in b.teacher[:, 0]] == [expect[int(p)] for p in b.positions]
-    plain = r.sample(32, np.random.default_rng(1), need_next=False)
-    np.testing.assert_array_equal(plain.teacher, r.teacher[plain.positions])

@@ -17,8 +17,8 @@ def test_card_matches_file(shipped):
     card = json.loads(card_path_for(DEFAULT_MODEL).read_text())
     assert card["sha256"] == sha256_file(DEFAULT_MODEL)
     assert card["model_file"] == DEFAULT_MODEL.name
-    assert card["method"] == "npe"
-    assert card["training"]["command"].startswith("tello-npe train") and "--method npe" in card["training"]["command"]
+    assert card["method"] in ("imitation", "npe")  # npe: the name of imitation (alpha held at 0) before this release
+    assert card["training"]["command"].startswith("tello-npe train")
     assert isinstance(card["training"]["seed"], int)
     size, stack = card["image_size"], card["frame_stack"]
     assert card["inputs"]["image"]["shape"] == [None, 3 * stack, size, size]
@@ -36,37 +36,70 @@ def test_shipped_policy_succeeds_in_simple(shipped):
     assert summary["success_rate"] >= 0.8, results
 
 
-BOOKKEEPING = {"arena", "episodes", "seed", "max_minutes", "eval_every", "eval_episodes", "log_every",
-               "weight_averages", "snapshot_minutes"}
-"""Settings that say how long and where a run trained and what it reported or saved, not how it learned."""
+BEFORE_THEY_EXISTED = {"frame_spacing": 1, "imitation_temperature": 1.0, "teacher_escape": "goal",
+                       "imitation_targets": "level", "mirror_augment": 0.0, "bf16": False, "randomization": "nominal",
+                       "camera": ""}
+"""What the code did before these settings were added (a card written then does not list them). Settings deleted
+since (train.DELETED_SETTINGS) must hold the value at which they did nothing: `train.from_record` checks it."""
 
-BEFORE_THEY_EXISTED = {"frame_spacing": 1, "imitation_temperature": 1.0, "imitation_balance": 0.0, "teacher_view_deg": 0.0,
-                       "teacher_memory": False, "teacher_escape": "goal",
-                       "teacher_repulsion_gain": 1.0, "teacher_extra_margin": 0.0, "teacher_swirl": 1.0,
-                       "aux_rays": 0, "aux_range": 4.0, "aux_weight": 10.0, "imitation_targets": "level",
-                       "goal_stack": False, "mirror_augment": 0.0, "lr_decay_updates": 0, "lr_final": 1e-5,
-                       "shift_pixels": 0, "brake_lookahead": 0, "bf16": False}
-"""What the code did before these settings were added (a card written then does not list them)."""
+BASELINES = {"npe_nominal": "nominal", "npe_guided": "guided", "d3qn": "d3qn"}
+"""Models kept as baselines -> the recipe (tello_npe/configs/train/NAME.toml) that trained them."""
+
+LEGACY_PRESETS = {"robust": "shipped"}
+"""A card written before recipes were files names its preset in its command: the recipe that preset became."""
 
 
-@pytest.mark.parametrize("model, preset", [("npe.onnx", "imitation-mirror-full"), ("npe_mirror.onnx", "imitation-mirror"),
-                                           ("npe_guided.onnx", "guided"),
-                                           ("npe_v1.onnx", "cpu"), ("npe_imitation.onnx", "imitation")])
-def test_each_shipped_policy_is_reproduced_by_a_preset(model, preset):
-    """`tello-npe train --method npe --preset P` with the card's run length, arenas and seed trains what ships:
-    the card's learning settings are the preset's."""
+def _recipes() -> list[tuple[str, str]]:
+    """(model, recipe): the baselines, and every card in models/ whose training names a built-in recipe."""
+    pairs = dict(BASELINES)
+    for card_path in sorted(DEFAULT_MODEL.parent.glob("*.json")):
+        if card_path.name.endswith(".curves.json"):
+            continue
+        training = json.loads(card_path.read_text()).get("training", {})
+        first = (training.get("members") or [training])[0]
+        config = training.get("config") or first.get("config")
+        if config and config.get("builtin"):
+            pairs[card_path.stem] = config["name"]
+        else:
+            words = str(first.get("command", "")).split()
+            preset = words[words.index("--preset") + 1] if "--preset" in words[:-1] else None
+            if preset in LEGACY_PRESETS:
+                pairs[card_path.stem] = LEGACY_PRESETS[preset]
+    return sorted(pairs.items())
+
+
+def _unread(s) -> set[str]:
+    """Settings the run never read: the seed is the run's own; d3qn has no teacher to imitate; a teacher that acts
+    with one probability throughout has no schedule length."""
+    unread = {"seed"}
+    if s.method == "d3qn":
+        unread |= {"imitation_temperature", "imitation_targets", "teacher_escape"}
+    if s.teacher_act_start == s.teacher_act_end:
+        unread.add("teacher_act_steps")
+    return unread
+
+
+@pytest.mark.parametrize("model, recipe", _recipes())
+def test_each_kept_model_is_reproduced_by_its_recipe(model, recipe):
+    """`tello-npe train --config RECIPE --seed S` trains what the card says trained it: every member's recorded
+    settings are the recipe's resolved settings (what a card of an older version lacks, what the code did then;
+    the old name npe for method imitation)."""
     import dataclasses
 
-    from tello_npe.learn.train import PRESETS, Settings
+    from tello_npe.learn.train import from_record, resolve_settings
 
-    path = DEFAULT_MODEL.parent / model
+    path = DEFAULT_MODEL.parent / f"{model}.onnx"
+    if not path.exists():
+        pytest.skip(f"{path}: not in models/ (yet)")
     card = json.loads(card_path_for(path).read_text())
-    assert card["sha256"] == sha256_file(path) and card["method"] == "npe"
-    wanted = dataclasses.asdict(Settings(**PRESETS[preset]))
+    assert card["sha256"] == sha256_file(path)
+    wanted = dataclasses.asdict(resolve_settings(recipe)[0])
     members = card["training"].get("members", [card["training"]])  # an ensemble: every member's training
     assert len(members) == card.get("ensemble", {}).get("members", 1)
     for member in members:
-        assert member["command"].startswith("tello-npe train --method npe")
-        trained = {**BEFORE_THEY_EXISTED, **member["settings"]}
-        differ = {k: (trained.get(k), v) for k, v in wanted.items() if k not in BOOKKEEPING and trained.get(k) != v}
+        assert member["command"].startswith("tello-npe train")
+        trained = from_record({**BEFORE_THEY_EXISTED, **member["settings"]}, f"{card_path_for(path)}")
+        ignore = _unread(trained)
+        differ = {k: (getattr(trained, k), v) for k, v in wanted.items()
+                  if k not in ignore and getattr(trained, k) != v}
         assert not differ, (member["seed"], differ)

@@ -138,14 +138,12 @@ def _first_reaction(params, box, goal, lateral_offset=0.15):
     return 0.0
 
 
-def test_wide_berth_teacher_reacts_earlier_by_sliding():
-    """The wide-berth settings (train._WIDE_BERTH) turn away about 1 m earlier, sideways rather than braking."""
-    from tello_npe.learn.train import _WIDE_BERTH
-
+def test_a_stronger_wider_field_reacts_earlier_by_sliding():
+    """Gain 3, 0.2 m more margin and swirl 3 (the "wide berth" teacher, whose students flew no better: no longer a
+    training setting) turn away about 1 m earlier than the shipped teacher, sideways rather than braking."""
     box, goal, clearance = Box(0.0, 0.0, (0.6, 1.0, 1.8)), (6.0, 0.0), 0.5
     shipped = APFParams(tangential_gain=1.0, safety_margin=clearance, escape_side="drone")
-    wide = APFParams(tangential_gain=_WIDE_BERTH["teacher_swirl"], repulsion_gain=_WIDE_BERTH["teacher_repulsion_gain"],
-                     safety_margin=clearance + _WIDE_BERTH["teacher_extra_margin"], escape_side="drone")
+    wide = APFParams(tangential_gain=3.0, repulsion_gain=3.0, safety_margin=clearance + 0.2, escape_side="drone")
     assert _first_reaction(shipped, box, goal) == pytest.approx(1.5, abs=0.05)
     assert _first_reaction(wide, box, goal) == pytest.approx(2.55, abs=0.05)
     # at its first reaction it steps sideways at full speed ahead: a dodge, not a brake

@@ -2,6 +2,7 @@
 
     python -m tello_npe.flight.benchmark latency --model models/NAME.onnx [--flights 3]
     python -m tello_npe.flight.benchmark success --model models/NAME.onnx --seeds 20 [--arena lab --goal box]
+        [--surprise N] [--video-latency S]
     (--reference instead of --model: the hand-written goal seeker of tello_npe.flight.reference_policy)
 
 latency: decision latency from a camera frame's arrival (djitellopy's decoder
@@ -14,7 +15,10 @@ success: seeded flights (layout and start drawn from the seed), each judged
 by the twin's ground truth (landed, no crash, horizontal distance to the goal
 within its radius) and the supervisor's outcome; geofence breaches counted
 both from the logs (supervisor breach events) and from the twin (closest
-approach to a wall below the fence's breach tolerance).
+approach to a wall below the fence's breach tolerance). `--surprise N` puts
+N boxes the supervisor does not know in each flight's twin (`fly --sim
+--surprise`); collisions are the twin's, and those with a surprise box are
+counted apart. `--video-latency` sets the mock Tello's video delay.
 
 Each flight runs in its own network namespace when the kernel allows it
 (`unshare -rn`), so benchmarks do not fight other djitellopy users of the
@@ -91,7 +95,7 @@ def latency(model: str, flights: int, arena: str, goal: str, out_dir: Path, conf
 
 
 def success(model: str, seeds: int, arena: str, goal: str, out_dir: Path, first_seed: int = 0,
-            config: str | None = None) -> dict:
+            config: str | None = None, surprise: int = 0, extra: list[str] | None = None) -> dict:
     from tello_npe.flight import log as flog
     from tello_npe.flight.log import read_flight_log
     from tello_npe.flight.supervisor import SupervisorConfig
@@ -102,7 +106,8 @@ def success(model: str, seeds: int, arena: str, goal: str, out_dir: Path, first_
         path = out_dir / f"success-{seed}.mcap"
         t0 = time.monotonic()
         code, out, err, twin = fly_sim(["--arena", arena, f"--goal={goal}", "--model", model, "--seed", str(seed),
-                                        "--log", str(path)] + (["--config", config] if config else []))
+                                        "--log", str(path)] + (["--config", config] if config else [])
+                                       + (["--surprise", str(surprise)] if surprise else []) + list(extra or []))
         data = read_flight_log(path)
         margin = data.meta("flight", "config")["supervisor"]["geofence_margin"]
         events = [e for m in data.topic(flog.SUPERVISOR) for e in m.data.get("events", [])]
@@ -113,9 +118,11 @@ def success(model: str, seeds: int, arena: str, goal: str, out_dir: Path, first_
         summary = data.summary or {}
         ok = (code == 0 and twin is not None and twin["phase"] == "landed" and not twin["crashed"]
               and summary.get("outcome") == "success")
+        hit = None if twin is None else twin.get("collided_with")
         rows.append({"seed": seed, "success": ok, "exit": code, "outcome": summary.get("outcome"),
                      "crashed": None if twin is None else twin["crashed"],
                      "crash_reason": None if twin is None else twin.get("crash_reason"),
+                     "surprise_collision": bool(hit and hit.get("surprise")),
                      "goal_distance": None if twin is None else twin.get("goal_distance"),
                      "duration_s": summary.get("duration_s"), "distance_m": summary.get("distance_m"),
                      "min_clearance_m": summary.get("min_clearance_m"), "breach_events": breaches_log,
@@ -128,6 +135,9 @@ def success(model: str, seeds: int, arena: str, goal: str, out_dir: Path, first_
     ok = sum(r["success"] for r in rows)
     return {"flights": n, "successes": ok, "success_rate": round(ok / n, 4) if n else None,
             "collisions": sum(1 for r in rows if r["crashed"]),
+            "surprise_collisions": sum(1 for r in rows if r["surprise_collision"]), "surprise": surprise,
+            "min_clearance_m": min((r["min_clearance_m"] for r in rows if r["min_clearance_m"] is not None),
+                                   default=None),
             # a drone that hit an obstacle falls through the fence's floor: that is the collision, not a breach
             "geofence_breaches": sum(r["breach_events"] + r["twin_breach"] for r in rows if not r["crashed"]),
             "keep_out_events": sum(r["keep_out_events"] for r in rows),
@@ -145,6 +155,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, default=20)
     parser.add_argument("--first-seed", type=int, default=0)
     parser.add_argument("--config", default=None, help="a flight.toml passed to every flight (`fly --config`)")
+    parser.add_argument("--surprise", type=int, default=0, metavar="N",
+                        help="success: N boxes per flight that the supervisor does not know (`fly --sim --surprise`)")
+    parser.add_argument("--video-latency", type=float, default=None, metavar="S",
+                        help="success: the mock Tello's video latency (`fly --sim --video-latency`; default the rig's)")
     parser.add_argument("--out", default=None, help="directory for the flight logs (default: a temporary one)")
     parser.add_argument("--json", default=None, help="also write the result here")
     args = parser.parse_args(argv)
@@ -160,7 +174,11 @@ def main(argv: list[str] | None = None) -> int:
     if args.what == "latency":
         result = latency(model, args.flights, args.arena, args.goal, out_dir, args.config)
     else:
-        result = success(model, args.seeds, args.arena, args.goal, out_dir, args.first_seed, args.config)
+        if args.surprise < 0:
+            parser.error("--surprise must be >= 0")
+        extra = [] if args.video_latency is None else ["--video-latency", repr(args.video_latency)]
+        result = success(model, args.seeds, args.arena, args.goal, out_dir, args.first_seed, args.config,
+                         surprise=args.surprise, extra=extra)
     result.update({"model": model, "arena": args.arena, "goal": args.goal, "logs": str(out_dir)})
     text = json.dumps(result, indent=2)
     print(text)

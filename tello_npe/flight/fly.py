@@ -13,15 +13,17 @@ heading from mocap, and then the safety supervisor, which decides every
 command that is sent (`tello_npe.flight.supervisor`). Everything goes to an
 MCAP log in `flights/` (`tello_npe.flight.log`).
 
-Altitude and heading hold (documented gains, settable in the `[flight]`
-table of `--config`):
+Altitude and heading hold: the training environment's own controllers
+(`tello_npe.actions.hold_altitude_and_heading`, one definition for both), capped
+by the supervisor's limits:
 
-    vz       = clip(kp_altitude * (altitude - z), ±max_vertical_speed)       kp_altitude = 1.0 /s
-    yaw_rate = clip(kp_heading * wrap(heading - yaw), ±max_yaw_rate)         kp_heading  = 1.0 /s
+    vz       = clip(1.5 /s * (altitude - z), ±max_vertical_speed)
+    yaw_rate = clip(2.0 /s * wrap(heading - yaw), ±max_yaw_rate)
 
-With the Tello's ~0.25 s velocity lag these are well damped (time constant
-~1 s, no overshoot). The heading held is the yaw at the end of the takeoff
-unless `heading_deg` is set.
+The gains are not settings: a `[flight]` table that still sets `kp_altitude`
+or `kp_heading` is refused, since the policy would fly a loop it was not
+trained in. The heading held is the yaw at the end of the takeoff unless
+`heading_deg` is set.
 
 Every way out lands: the supervisor lands on a first SIGINT/SIGTERM or on
 any exception in the loop, a second interrupt sends `emergency` (motors off)
@@ -29,10 +31,16 @@ at once, and the log is closed with its summary on the way out. `--dry-run`
 runs everything except takeoff (and sends no rc), to check a setup with the
 drone on the ground.
 
+Before takeoff the drone's camera (`--camera FILE`, or the twin's default)
+is compared with the one the policy trained on (its card's world): outside
+it, a WARNING line and log event, not a refusal (`camera_warnings`).
+
 `--sim` starts the twin, the mock Tello, the simulated Motive and the mocap
 bridge in a child process (`sim.stack`, imported only for --sim), then flies exactly
 this code: djitellopy over UDP, NatNet over UDP, poses over Zenoh. Nothing
-here imports torch, PyBullet or `sim`.
+here imports torch, PyBullet or `sim`. `--surprise N` puts N boxes in the
+twin that the supervisor is not told of; the twin's crash report (asked
+before the log closes) makes a collision the flight's outcome.
 """
 
 from __future__ import annotations
@@ -52,7 +60,7 @@ from typing import Any
 
 import numpy as np
 
-from tello_npe.actions import RcScale
+from tello_npe.actions import HOVER_INDEX, RcScale, action_to_velocity, hold_altitude_and_heading
 from tello_npe.flight.supervisor import (Action, Decision, Geofence, Inputs, State, Supervisor, SupervisorConfig,
                                          SupervisorConfigError)
 from tello_npe.tomlfile import read_toml
@@ -68,10 +76,6 @@ class FlightSettings:
     """Decide at this rate over the newest frame (0: at every new video frame, the video rate)."""
     altitude: float = 1.0
     """Altitude held (m), as in training."""
-    kp_altitude: float = 1.0
-    """Altitude P gain (1/s): vz = kp * (altitude - z)."""
-    kp_heading: float = 1.0
-    """Heading P gain (1/s): yaw_rate = kp * wrap(heading - yaw)."""
     heading: float | None = None
     """Heading held (rad; TOML `heading_deg`); default: the yaw when the takeoff completes."""
     yaw_offset: float = 0.0
@@ -113,6 +117,11 @@ class FlightSettings:
             if name in _ANGLES and not key.endswith("_deg"):
                 raise SupervisorConfigError(f"{source}: [flight] key '{key}': angles in config files are degrees, "
                                             f"write '{key}_deg'")
+            if name in _TRAINING_GAINS:
+                raise SupervisorConfigError(
+                    f"{source}: [flight] key '{key}': not a flight setting any more: the altitude and heading hold "
+                    f"gains come from the training definition (tello_npe.actions.{_TRAINING_GAINS[name]}), so that "
+                    "the policy flies the loop it was trained in; remove the key")
             if name not in known:
                 raise SupervisorConfigError(f"{source}: [flight] unknown key '{key}'")
             if name == "log_dir":
@@ -133,6 +142,7 @@ class FlightSettings:
 
 
 _ANGLES = ("heading", "yaw_offset", "rc_yaw_rate_per_unit")  # given in degrees in TOML, as `<name>_deg`
+_TRAINING_GAINS = {"kp_altitude": "ALTITUDE_GAIN", "kp_heading": "HEADING_GAIN"}  # removed settings -> their source
 
 
 def load_config(path: str | None, arena=None) -> tuple[SupervisorConfig, FlightSettings]:
@@ -192,6 +202,70 @@ def parse_goal(text: str, arena) -> GoalSpec:
     return GoalSpec(text, position=tuple(float(v) for v in g.position), radius=g.radius)
 
 
+# -- the camera against the policy's training ------------------------------------------------------
+
+CAMERA_TOLERANCE_DEG = 3.0
+"""deg: a camera within this of the one fixed camera a policy trained on counts as that camera (a measurement's
+error, and what a policy trained on one camera tolerates); a trained range is taken as it is."""
+
+_CAMERA_FIELDS = (("diagonal_fov_deg", "diagonal field of view"), ("pitch_deg", "pitch"))
+
+
+def trained_camera_range(world: dict | None) -> tuple[dict[str, tuple[float, float]], str]:
+    """{field: (low, high)} of the camera (diagonal fov, pitch; deg) a policy trained on, and where that comes from.
+
+    From the card's world (`Policy.world`): its `ranges` where they vary; a range fixed at one value, or left at
+    the environment's nominal one (82.6 deg, level: the environment then renders its own `camera`), is that one
+    camera +- CAMERA_TOLERANCE_DEG. A card without world ranges (older models) trained on the twin's default
+    camera (tello_npe.camera.CameraParams: 82.6 deg diagonal, level). Anything malformed counts as absent.
+    """
+    from tello_npe.camera import CameraParams
+
+    default = CameraParams()
+    world = world if isinstance(world, dict) else {}
+    ranges = world.get("ranges") if isinstance(world.get("ranges"), dict) else {}
+    camera = world.get("camera") if isinstance(world.get("camera"), dict) else {}
+
+    def number(v):
+        return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) else None
+
+    out: dict[str, tuple[float, float]] = {}
+    for name, _ in _CAMERA_FIELDS:
+        nominal = float(getattr(default, name))
+        fixed = number(camera.get(name))
+        fixed = nominal if fixed is None else fixed
+        span = ranges.get(name)
+        lo = hi = None
+        if isinstance(span, (list, tuple)) and len(span) == 2:
+            lo, hi = number(span[0]), number(span[1])
+        if lo is None or hi is None or lo > hi or (lo == hi == nominal):  # absent, malformed, or the nominal: fixed
+            lo = hi = fixed
+        if hi - lo < 1e-9:
+            lo, hi = lo - CAMERA_TOLERANCE_DEG, hi + CAMERA_TOLERANCE_DEG
+        out[name] = (lo, hi)
+    if ranges:
+        name = world.get("randomization")
+        source = "the model card's world ranges" + (f" (randomization {name!r})" if isinstance(name, str) else "")
+    elif camera:
+        source = "the model card's world camera"
+    else:
+        source = "no world ranges in the model card: the twin's default camera, 82.6 deg diagonal, level"
+    return out, source
+
+
+def camera_warnings(camera, world: dict | None, camera_source: str) -> list[str]:
+    """One line per camera field (diagonal fov, pitch) outside what the policy trained on; pure."""
+    ranges, source = trained_camera_range(world)
+    out = []
+    for name, label in _CAMERA_FIELDS:
+        lo, hi = ranges[name]
+        value = float(getattr(camera, name))
+        if not lo - 1e-9 <= value <= hi + 1e-9:
+            out.append(f"WARNING: camera {camera_source}: {label} {value:.1f} deg is outside the {lo:.1f}..{hi:.1f} "
+                       f"deg the policy was trained on ({source}); it may not see the room as it learned to")
+    return out
+
+
 # -- the loop ---------------------------------------------------------------------------------------
 
 
@@ -219,12 +293,15 @@ class FrameSlot:
         return frame, t
 
 
-def _wrap(a: float) -> float:
-    return (a + math.pi) % (2 * math.pi) - math.pi
-
-
-def _clip(v: float, limit: float) -> float:
-    return max(-limit, min(limit, v))
+def command_velocity(forward: int, lateral: int, z: float, yaw: float, heading: float, *, altitude: float,
+                     max_speed: float, max_vertical_speed: float,
+                     max_yaw_rate: float) -> tuple[float, float, float, float]:
+    """The velocity (vx, vy, vz, yaw rate; body frame, m/s and rad/s) a decision asks for: the policy's action
+    levels through the training action mapping, altitude and heading through the training hold (both from
+    `tello_npe.actions`), the hold capped by the supervisor's limits. Pure: `Flight._decide` calls it."""
+    vx, vy = action_to_velocity(forward, lateral, max_speed)
+    vz, yaw_rate = hold_altitude_and_heading(z, yaw, altitude, heading, max_vertical_speed, max_yaw_rate)
+    return vx, vy, vz, yaw_rate
 
 
 class Flight:
@@ -234,10 +311,17 @@ class Flight:
                  supervisor_config: SupervisorConfig, settings: FlightSettings, drone: str, dry_run: bool,
                  log_path: Path, metadata: dict, obstacles, body_radius: float, wake: threading.Event,
                  frames: FrameSlot, preflight_errors: tuple[str, ...] = (), quiet: bool = False,
-                 stream=sys.stderr):
+                 stream=sys.stderr, clearance_obstacles=None, ground_truth=None, warnings: tuple[str, ...] = ()):
+        """`obstacles`: what the supervisor's keep-out knows (the arena file's, or the twin's mapped ones);
+        `clearance_obstacles`: what the clearance is judged against (default the same; with `--sim`, everything
+        the twin holds, surprises included). `ground_truth`: with `--sim`, a callable returning the twin's report
+        (phase, crashed, crash_reason, collided_with), asked once the flight ends, before the log closes.
+        `warnings`: preflight warnings, written to the log as WARNING events."""
         self.arena, self.goal_spec, self.link, self.poses, self.policy = arena, goal, link, poses, policy
         self.model_error, self.cfg, self.settings, self.drone = model_error, supervisor_config, settings, drone
-        self.dry_run, self.obstacles, self.body_radius = dry_run, list(obstacles), body_radius
+        self.dry_run, self.body_radius = dry_run, body_radius
+        self.obstacles = list(obstacles if clearance_obstacles is None else clearance_obstacles)
+        self.ground_truth, self.truth = ground_truth, None
         self.wake, self.frames = wake, frames
         self.preflight_errors = tuple(preflight_errors)
         self.quiet, self.stream = quiet, stream
@@ -258,6 +342,8 @@ class Flight:
         self.log = FlightLogWriter(log_path, metadata=metadata, flush_interval=settings.log_flush_interval,
                                    camera_width=settings.camera_log_width or None,
                                    jpeg_quality=settings.jpeg_quality)
+        for text in warnings:
+            self.log.event(self.ns(time.perf_counter()), text, "WARNING")
         self.path = PathMeter()
         self.min_clearance = math.inf
         self._stack = None
@@ -437,7 +523,6 @@ class Flight:
         self._goal_stack.push(t_frame, goal_features(*goal_vector(position[:2], yaw, goal[:2]), self._scale))
 
     def _decide(self, t_frame, position, yaw, goal, goal_vector):
-        from tello_npe.actions import action_to_velocity
         from tello_npe.observation import goal_features
 
         distance, bearing = goal_vector(position[:2], yaw, goal[:2])
@@ -453,14 +538,14 @@ class Flight:
         inference = (time.perf_counter() - t0) * 1e3
         self.inference_ms.append(inference)
         finite = bool(np.all(np.isfinite(act.q_forward)) and np.all(np.isfinite(act.q_lateral)))
-        if finite:
-            vx, vy = action_to_velocity(act.forward, act.lateral, self.policy.max_speed)
-        else:
-            vx = vy = math.nan
-        s = self.settings
-        vz = _clip(s.kp_altitude * (s.altitude - position[2]), self.cfg.max_vertical_speed)
         heading = yaw if self._heading is None else self._heading
-        wz = _clip(s.kp_heading * _wrap(heading - yaw), self.cfg.max_yaw_rate)
+        forward, lateral = (act.forward, act.lateral) if finite else (HOVER_INDEX, HOVER_INDEX)
+        vx, vy, vz, wz = command_velocity(forward, lateral, position[2], yaw, heading, altitude=self.settings.altitude,
+                                          max_speed=self.policy.max_speed,
+                                          max_vertical_speed=self.cfg.max_vertical_speed,
+                                          max_yaw_rate=self.cfg.max_yaw_rate)
+        if not finite:
+            vx = vy = math.nan  # the supervisor hovers on it and counts it
         velocity = (vx, vy, vz, wz)
         self._last_action = (act.forward, act.lateral)
         record = {"frame_ns": self.ns(t_frame), "stack_ns": stamps, "distance": distance, "bearing": bearing,
@@ -553,14 +638,18 @@ class Flight:
                 signal.signal(s, h)
             if not self.supervisor.done and not self.dry_run:
                 self._last_resort()
+            self._ask_ground_truth()
             summary = self.summary()
-            self.log.close(summary=summary.to_dict() | self._figures())
+            truth = {} if self.truth is None else {"twin": self.truth}
+            self.log.close(summary=summary.to_dict() | self._figures() | truth)
             if not self.quiet and self.stream.isatty():
                 self.stream.write("\n")
             print(summary.line(), flush=True)
             if self.log.error is not None:
                 print(f"warning: the flight log had a write error: {self.log.error}", file=sys.stderr)
         outcome = self.supervisor.outcome
+        if self.collision is not None:
+            return EXIT_ABORTED  # whatever the supervisor concluded, the twin's drone hit something
         if outcome is not None and outcome.success:
             return EXIT_SUCCESS
         if outcome is not None and outcome.kind == "refused":
@@ -569,6 +658,31 @@ class Flight:
                 t.state is State.FLYING for t in self.supervisor.transitions):
             return EXIT_SUCCESS  # a dry run that passed preflight and ran until stopped
         return EXIT_ABORTED
+
+    def _ask_ground_truth(self) -> None:
+        """With --sim: the twin's account of the flight; a crash becomes the flight's outcome and an ERROR event."""
+        if self.ground_truth is None:
+            return
+        try:
+            self.truth = self.ground_truth()
+        except Exception as e:  # the twin's report is a check, never a reason not to close the log
+            self.truth = {"error": f"{type(e).__name__}: {e}"}
+        if self.collision is not None:
+            self.log.event(self.ns(time.perf_counter()), self.collision, "ERROR")
+
+    @property
+    def collision(self) -> str | None:
+        """What the twin says the drone hit (None: nothing, or no twin). A fall after `emergency` is no collision."""
+        t = self.truth
+        if not isinstance(t, dict) or not t.get("crashed") or not str(t.get("crash_reason") or "").startswith("hit"):
+            return None
+        what = str(t["crash_reason"])
+        hit = t.get("collided_with")
+        if isinstance(hit, dict) and hit.get("surprise"):
+            what += f" (surprise obstacle at {hit.get('x')}, {hit.get('y')}, not in the arena the supervisor knew)"
+        elif isinstance(hit, dict):
+            what += f" (mapped obstacle at {hit.get('x')}, {hit.get('y')})"
+        return f"collision: {what}, said the twin"
 
     def _hover_now(self) -> None:
         """rc 0 0 0 0: a Tello keeps flying its last rc command, so a failed tick must not leave one standing."""
@@ -610,6 +724,8 @@ class Flight:
         end = next((t.time for t in sup.transitions if t.state in (State.LANDED, State.EMERGENCY)), None)
         duration = 0.0 if start is None else (end if end is not None else time.perf_counter()) - start
         outcome = str(sup.outcome) if sup.outcome is not None else "aborted: the loop ended early"
+        if self.collision is not None:
+            outcome = f"{self.collision}; supervisor: {outcome}"
         clearance = None if not self.obstacles or self.min_clearance == math.inf else self.min_clearance
         return FlightSummary(outcome, duration, self.path.total, clearance, str(self.log_path))
 
@@ -653,6 +769,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--faults", default=None, metavar="PROFILE",
                         help="--sim only: fault profile (built-in name or TOML file, see sim/faults.py)")
     parser.add_argument("--seed", type=int, default=0, help="--sim only: seed of the layout and faults")
+    parser.add_argument("--surprise", type=int, default=0, metavar="N",
+                        help="--sim only: N boxes in the twin that the arena (and so the supervisor) does not know, "
+                             "near the line from start to goal (seeded by --seed)")
+    parser.add_argument("--camera", default=None, metavar="FILE",
+                        help="the drone's camera.toml (tello-npe camera calibrate): checked against the policy's "
+                             "training before takeoff; with --sim the twin renders with it")
+    parser.add_argument("--video-latency", type=float, default=None, metavar="S",
+                        help="--sim only: the mock Tello's picture arrives this late (default: the real Tello's "
+                             "reported latency, sim.mock_tello.RIG_VIDEO_LATENCY_S; docs/mock_tello.md)")
+    parser.add_argument("--video-jitter", type=float, default=None, metavar="S",
+                        help="--sim only: plus a uniform 0..S per frame (default sim.mock_tello.RIG_VIDEO_JITTER_S)")
     parser.add_argument("--log", default=None, metavar="FILE.mcap", help="log file (default flights/<time>.mcap)")
     parser.add_argument("--sim-host", default="127.0.0.20", help=argparse.SUPPRESS)
     parser.add_argument("--quiet", action="store_true", help="no live status line")
@@ -673,6 +800,7 @@ def _versions() -> dict:
 
 def run(args: argparse.Namespace) -> int:
     from tello_npe.arena import ArenaError, load_arena
+    from tello_npe.camera import CameraError, load_camera
     from tello_npe.flight.summary import obstacles_to_json
     from tello_npe.flight.tello_link import TelloLink, parse_address
 
@@ -687,7 +815,14 @@ def run(args: argparse.Namespace) -> int:
         host, port = parse_address(args.tello)
         if args.faults and not args.sim:
             raise ValueError("--faults needs --sim (faults are injected by the simulated devices)")
-    except (SupervisorConfigError, ArenaError, ValueError, FileNotFoundError) as e:
+        for flag, value in (("--surprise", args.surprise), ("--video-latency", args.video_latency),
+                            ("--video-jitter", args.video_jitter)):
+            if value and not args.sim:
+                raise ValueError(f"{flag} needs --sim (it changes the simulated devices)")
+            if value is not None and not (0 <= value < 1000):
+                raise ValueError(f"{flag} {value}: must be >= 0")
+        camera = load_camera(args.camera) if args.camera else None
+    except (SupervisorConfigError, ArenaError, CameraError, ValueError, FileNotFoundError) as e:
         print(f"tello-npe fly: {e}", file=sys.stderr)
         return EXIT_USAGE
 
@@ -701,21 +836,43 @@ def run(args: argparse.Namespace) -> int:
     except Exception as e:  # ModelCardError names file and field; anything else too
         model_error = str(e)
 
+    # the camera against what the policy trained on: a warning, not a refusal (the supervisor keeps it safe)
+    warnings: list[str] = []
+    if camera is None:
+        from tello_npe.camera import CameraParams
+
+        print("tello-npe fly: camera not measured: the twin's default assumed (--camera FILE from "
+              "`tello-npe camera calibrate`)", file=sys.stderr)
+        camera_checked, camera_source = CameraParams(), "(not measured: the twin's default)"
+    else:
+        camera_checked, camera_source = camera, args.camera
+    if policy is not None:
+        warnings = camera_warnings(camera_checked, policy.world, camera_source)
+    for text in warnings:
+        print(text, file=sys.stderr)
+
     sim = None
     zenoh_spec, zenoh_connect = args.zenoh, None
     obstacles, body_radius, twin_meta = arena.obstacles, 0.1, {}
+    known, surprise = arena.obstacles, []
     if args.sim:
         from sim.stack import SimStack  # imports nothing heavy of sim until the child starts
 
         try:
             sim = SimStack(arena=args.arena, seed=args.seed, faults=args.faults, host=args.sim_host,
-                           goal=goal.body or None).start()
+                           goal=goal.body or None, surprise=args.surprise,
+                           target=goal.position[:2] if goal.position is not None else None,
+                           camera=str(Path(args.camera).resolve()) if args.camera else None,
+                           video_latency_s=args.video_latency,
+                           video_jitter_s=args.video_jitter).start()
         except Exception as e:
             print(f"tello-npe fly: --sim: {e}", file=sys.stderr)
             return EXIT_ABORTED
         host, port = sim.tello_address
         zenoh_spec, zenoh_connect = sim.zenoh_config, sim.zenoh_connect
-        obstacles = sim.obstacles  # the twin's actual layout: known exactly
+        obstacles = sim.obstacles  # everything in the twin: what clearance and collisions are judged against
+        known = sim.mapped_obstacles  # the twin's drawn layout of the arena's obstacles: known exactly
+        surprise = sim.surprise_obstacles  # in the twin, unknown to the supervisor
         body_radius = sim.body_radius
         twin_meta = sim.info
 
@@ -730,7 +887,9 @@ def run(args: argparse.Namespace) -> int:
         "goal": goal.text, "goal_body": goal.body or "", "goal_position": goal.position, "drone": args.drone,
         "model": args.model or "", "model_card": card or {}, "model_error": model_error or "",
         "config": {"supervisor": sup_cfg.to_dict(), "flight": asdict(settings)}, "versions": _versions(),
-        "obstacles": obstacles_to_json(obstacles), "body_radius": body_radius, "dry_run": bool(args.dry_run),
+        "obstacles": obstacles_to_json(obstacles), "supervisor_obstacles": obstacles_to_json(known),
+        "surprise_obstacles": obstacles_to_json(surprise), "body_radius": body_radius, "dry_run": bool(args.dry_run),
+        "camera": {"file": args.camera or "", **asdict(camera_checked)}, "camera_warnings": warnings,
         "observation": {} if policy is None else {
             "image_size": policy.image_size, "frame_stack": policy.frame_stack,
             "interval": policy.frame_interval, "goal_stack": policy.goal_stack,
@@ -765,12 +924,11 @@ def run(args: argparse.Namespace) -> int:
             preflight_errors.append(f"the Tello at {host}:{port} does not answer ({e})")
         flight = Flight(arena=arena, goal=goal, link=link, poses=poses, policy=policy, model_error=model_error,
                         supervisor_config=sup_cfg, settings=settings, drone=args.drone, dry_run=args.dry_run,
-                        log_path=log_path, metadata=metadata, obstacles=obstacles, body_radius=body_radius,
-                        wake=wake, frames=frames, preflight_errors=tuple(preflight_errors), quiet=args.quiet)
-        code = flight.run()
-        if args.sim and sim is not None:
-            sim.report(flight)
-        return code
+                        log_path=log_path, metadata=metadata, obstacles=known, clearance_obstacles=obstacles,
+                        body_radius=body_radius, wake=wake, frames=frames, preflight_errors=tuple(preflight_errors),
+                        quiet=args.quiet, warnings=tuple(warnings),
+                        ground_truth=None if sim is None else (lambda: sim.report(announce=True)))
+        return flight.run()
     finally:
         if link is not None:
             link.close()

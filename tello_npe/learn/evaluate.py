@@ -54,8 +54,7 @@ def summarise(results: list[dict]) -> dict:
 def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: str = "policy",
              max_steps: int = EVAL_MAX_STEPS, image_size: int = 64, frame_stack: int = 1, frame_spacing: int = 1,
              teacher_view_deg: float | None = None, teacher_memory: bool = False,
-             teacher_escape: str = "goal", teacher_repulsion_gain: float = 1.0, teacher_extra_margin: float = 0.0,
-             teacher_swirl: float = 1.0, forward_quantile: float | None = None,
+             teacher_escape: str = "goal", forward_quantile: float | None = None,
              max_speed: float = 1.0, world=None, camera=None) -> tuple[dict, list[dict]]:
     """Run the episodes; returns (summary, per-episode results).
 
@@ -72,8 +71,7 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
         env = TelloNPEEnv(arena=arena, image_size=image_size, frame_stack=frame_stack, max_steps=max_steps,
                           frame_spacing=frame_spacing, teacher_view_deg=teacher_view_deg,
                           teacher_memory=teacher_memory, teacher_escape=teacher_escape,
-                          teacher_repulsion_gain=teacher_repulsion_gain, teacher_extra_margin=teacher_extra_margin,
-                          teacher_swirl=teacher_swirl, max_speed=max_speed, randomization=world, camera=camera)
+                          max_speed=max_speed, randomization=world, camera=camera)
         act = None
     else:
         from tello_npe.policy.runtime import Policy
@@ -84,10 +82,12 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
 
             settings = policy.card.get("training", {}).get("settings", {})
             policy = policy.with_decision(DecisionRule.cautious_for(settings, forward_quantile))
+        if policy.goal_stack > 1:
+            raise ValueError(f"{model}: its card stacks {policy.goal_stack} goal vectors (goal_features.stack); the "
+                             "twin's environment gives the newest only (goal stacking was deleted from training)")
         env = TelloNPEEnv(arena=arena, image_size=policy.image_size, frame_stack=policy.frame_stack,
                           max_steps=max_steps, step_seconds=policy.step_seconds, frame_spacing=policy.frame_spacing,
-                          max_speed=policy.max_speed, goal_stack=policy.goal_stack > 1, randomization=world,
-                          camera=camera)
+                          max_speed=policy.max_speed, randomization=world, camera=camera)
 
         def act(image, goal):
             a = policy.act(image, goal)
@@ -138,11 +138,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     apf.add_argument("--frame-spacing", type=int, default=1, help="steps between its frames")
     apf.add_argument("--teacher-escape", choices=list(ESCAPE_SIDES), default="goal",
                      help="which way it slides round an obstacle (tello_npe.apf.escape_sign; goal: the first teacher)")
-    apf.add_argument("--teacher-repulsion-gain", type=float, default=1.0, help="its repulsion gain (1: the authors')")
-    apf.add_argument("--teacher-extra-margin", type=float, default=0.0,
-                     help="m: it repels from obstacles inflated by the collision clearance plus this")
-    apf.add_argument("--teacher-swirl", type=float, default=1.0,
-                     help="its tangential term as a fraction of the repulsion (0: the authors')")
     parser.add_argument("--world", choices=["nominal", "training", "stress"], default="nominal",
                         help="the world each episode is drawn in (sim/randomize.py): nominal (the twin's camera, the "
                              "arena's colours), training (the shipped policy's training ranges), stress (everything "
@@ -218,9 +213,8 @@ def run(args: argparse.Namespace) -> int:
         summary, _ = evaluate(args.model, arena, args.episodes, args.seed, args.method, args.max_steps,
                               frame_stack=args.frame_stack, frame_spacing=args.frame_spacing,
                               teacher_view_deg=args.teacher_view_deg, teacher_memory=args.teacher_memory,
-                              teacher_escape=args.teacher_escape, teacher_repulsion_gain=args.teacher_repulsion_gain,
-                              teacher_extra_margin=args.teacher_extra_margin, teacher_swirl=args.teacher_swirl,
-                              forward_quantile=args.forward_quantile, max_speed=args.max_speed, world=world,
+                              teacher_escape=args.teacher_escape, forward_quantile=args.forward_quantile,
+                              max_speed=args.max_speed, world=world,
                               camera=camera)
         summary.update({"arena": arena, "seed": args.seed, "max_steps": args.max_steps, "method": args.method,
                         "world": args.world})

@@ -1,9 +1,10 @@
 """`tello-npe export runs/NAME --out models/NAME.onnx`: the ONNX graph and its JSON card.
 
 The graph takes `image` (uint8, (batch, stack*3, S, S), scaled to [0, 1]
-inside) and `goal` (float32, (batch, 2 x the card's goal_features.stack,
-1 unless trained with --goal-stack)) and outputs `q_forward` and
-`q_lateral` (float32, (batch, 5)). The card beside it (models/NAME.json)
+inside) and `goal` (float32, (batch, 2): distance and bearing features; a
+run of an older version that stacked them has 2 x the card's
+goal_features.stack) and outputs `q_forward` and `q_lateral` (float32,
+(batch, 5)). The card beside it (models/NAME.json)
 says everything the flight needs to feed it and to trust it; see
 `tello_npe.policy.runtime` for the checks made when it is loaded.
 
@@ -50,7 +51,9 @@ def load_run(run_dir: str | Path, weights: str = "policy.pt") -> tuple[dict, QNe
     if not path.exists():
         raise FileNotFoundError(f"{path}: no weights in run {run_dir}")
     state = torch.load(path, map_location="cpu", weights_only=True)
-    net.load_state_dict(state["online"] if "online" in state else state)
+    state = state["online"] if "online" in state else state
+    # an older run's training-only depth head (network.LEGACY_KEYS) is not part of the graph
+    net.load_state_dict({k: v for k, v in state.items() if not k.startswith("aux_head.")})
     net.eval()
     return record, net
 
@@ -174,6 +177,7 @@ def training_entry(record: dict, weights: str, weights_episode: int | None) -> d
     progress = record.get("progress", {})
     return {
         "command": record["command"],
+        **({"config": record["config"]} if record.get("config") else {}),  # the recipe: name, path, overrides
         "seed": record["seed"],
         "episodes": progress.get("episodes"),
         "env_steps": progress.get("env_steps"),
@@ -191,7 +195,7 @@ def episode_of_weights(run_dir: Path, record: dict, weights: str) -> int | None:
         return best_validation_episode(run_dir)
     if weights in ("policy.pt", "checkpoint.pt") or weights.startswith("average-"):
         return record.get("progress", {}).get("episodes")
-    return None  # a snapshot: saved at the minute in its name
+    return None  # an older run's snapshot: saved at the minute in its name
 
 
 def export(run_dir: str | Path | list, out: str | Path, weights: str = "policy.pt",
@@ -267,12 +271,12 @@ def export(run_dir: str | Path | list, out: str | Path, weights: str = "policy.p
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("run_dir", nargs="+",
-                        help="training run directory (runs/NAME); several, or RUN:WEIGHTS (runs/NAME:snapshot-40.pt), "
+                        help="training run directory (runs/NAME); several, or RUN:WEIGHTS (runs/NAME:best.pt), "
                              "export one ensemble graph that averages their Q-values")
     parser.add_argument("--out", required=True, help="ONNX file to write (models/NAME.onnx); the card goes beside it")
     parser.add_argument("--weights", default="policy.pt",
-                        help="weights file in each run: policy.pt (final), best.pt, checkpoint.pt (latest), "
-                             "average-DECAY.pt (--weight-averages), snapshot-MINUTE.pt (--snapshot-minutes)")
+                        help="weights file in each run: policy.pt (final), best.pt (best validation), "
+                             "checkpoint.pt (latest)")
     parser.add_argument("--forward-quantile", type=float, default=None,
                         help="read the forward level cautiously: the smallest level whose probability softmax(Q / the "
                              "imitation temperature), summed from 'back off' up, reaches this (runtime.cautious_forward); "

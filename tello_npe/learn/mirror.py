@@ -40,8 +40,8 @@ def mirror_batch(batch, mask: np.ndarray):
 
     Images (B, C, S, S) flip along the width; every bearing of the goal changes sign; the lateral level of the
     agent's and the teacher's actions becomes n_levels - 1 - level; the teacher's lateral velocity changes
-    sign; depth rays (symmetric angles, -90..+90 degrees) reverse their order. Reward and termination are
-    unchanged: the mirrored scene is as far from the goal and as close to the obstacles.
+    sign. Reward and termination are unchanged: the mirrored scene is as far from the goal and as close to the
+    obstacles.
     """
     mask = np.asarray(mask, dtype=bool)
     if not mask.any():
@@ -74,10 +74,6 @@ def mirror_batch(batch, mask: np.ndarray):
         v = batch.teacher_velocity.copy()
         v[mask, LATERAL] = -v[mask, LATERAL]
         changes["teacher_velocity"] = v
-    if batch.aux is not None:
-        aux = batch.aux.copy()
-        aux[mask] = aux[mask][:, ::-1]
-        changes["aux"] = aux
     return dataclasses.replace(batch, **changes)
 
 

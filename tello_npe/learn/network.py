@@ -14,9 +14,10 @@ export takes exactly what the flight's observation code produces. Float input
 
 `NetworkConfig.paper(...)` is the authors' layout: 224x224x4 input, two conv
 layers (32 filters, 8x8 stride 4; 64 filters, 4x4 stride 3), a 64-unit goal
-layer, 20,800 concatenated features, two 256-unit layers. The CPU default
-keeps the same shape of network at a smaller input (see docs/training.md for
-the measurements behind it).
+layer, 20,800 concatenated features, two 256-unit layers. The shipped
+recipe keeps the same shape of network at a smaller input, 48 px, with an
+encoder that reads all of it (see docs/lab-notes/training-rounds.md for the
+measurements behind it).
 """
 
 from __future__ import annotations
@@ -28,6 +29,10 @@ from torch import nn
 
 HEADS = ("forward", "lateral")
 """Names of the two action heads, in output order."""
+
+LEGACY_KEYS = ("aux_outputs",)
+"""Keys of older records that `NetworkConfig.from_dict` drops: aux_outputs sized a training-only depth head
+(deleted: no gain), never part of the exported graph; `tello-npe export` leaves its weights out."""
 
 
 @dataclass(frozen=True)
@@ -54,9 +59,6 @@ class NetworkConfig:
     """discrete levels per head"""
     n_heads: int = 2
     """action heads (forward, lateral)"""
-    aux_outputs: int = 0
-    """training only: a small head on the image features that predicts this many depth rays (0: none); not
-    part of the exported graph"""
 
     def __post_init__(self) -> None:
         if not (len(self.conv_channels) == len(self.conv_kernels) == len(self.conv_strides)):
@@ -76,8 +78,9 @@ class NetworkConfig:
         """Columns at the right edge of the image (and rows at the bottom) that no output of the convolutions reads.
 
         The layers have no padding, so each drops the last (size - kernel) % stride positions of its input. The
-        48 px encoder of the presets before the ninth round (kernels 8, 4; strides 4, 3) ends at pixel 43: the right 4 columns, 6 degrees of
-        the 70-degree view, are never seen (docs/training.md, ninth round). Kernels 8, 5 with strides 4, 2 see all.
+        48 px encoder of the paper's layout (kernels 8, 4; strides 4, 3) ends at pixel 43: the right 4 columns, 6
+        degrees of the 70-degree view, are never seen (docs/lab-notes/training-rounds.md, ninth round). Kernels 8, 5
+        with strides 4, 2 (the shipped recipe's) see all.
         """
         size = self.image_size
         for k, s in zip(self.conv_kernels, self.conv_strides):
@@ -97,6 +100,7 @@ class NetworkConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "NetworkConfig":
+        d = {k: v for k, v in d.items() if k not in LEGACY_KEYS}
         known = {f for f in cls.__dataclass_fields__}
         unknown = set(d) - known
         if unknown:
@@ -145,20 +149,11 @@ class QNetwork(nn.Module):
             f_in = units
         self.trunk = nn.Sequential(*trunk)
         self.heads = nn.ModuleList(DuelingHead(f_in, config.n_levels) for _ in range(config.n_heads))
-        if config.aux_outputs:
-            self.aux_head = nn.Sequential(nn.Linear(self.image_features, 128), nn.ReLU(),
-                                          nn.Linear(128, config.aux_outputs))
 
     def forward(self, image: torch.Tensor, goal: torch.Tensor) -> tuple[torch.Tensor, ...]:
-        return self.forward_with_aux(image, goal)[0]
-
-    def forward_with_aux(self, image: torch.Tensor, goal: torch.Tensor):
-        """(Q per head, the aux head's prediction or None): one pass through the encoder for both."""
         x = image.to(torch.float32) * (1.0 / 255.0)
-        features = self.encoder(x)
-        h = self.trunk(torch.cat([features, self.goal(goal.to(torch.float32))], dim=1))
-        aux = self.aux_head(features) if self.config.aux_outputs else None
-        return tuple(head(h) for head in self.heads), aux
+        h = self.trunk(torch.cat([self.encoder(x), self.goal(goal.to(torch.float32))], dim=1))
+        return tuple(head(h) for head in self.heads)
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -27,10 +27,6 @@ from dataclasses import dataclass
 import numpy as np
 
 
-FORWARD_HEAD = 0
-"""Column of the forward head in the stored actions (`tello_npe.learn.network.HEADS` order)."""
-
-
 @dataclass
 class Batch:
     """A sampled minibatch; images are uint8 (B, stack*3, S, S) unless augmented (then float32 in 0..255)."""
@@ -44,7 +40,6 @@ class Batch:
     next_goal: np.ndarray
     terminated: np.ndarray  # float32 (B,), 1 when s' is terminal (no bootstrap)
     positions: np.ndarray  # int64 (B,), absolute positions of s (for tests and debugging)
-    aux: np.ndarray | None = None  # float32 (B, aux_dim): the training-only target of s, where stored
     teacher_velocity: np.ndarray | None = None  # float32 (B, 2): the teacher's continuous velocity of s, / max speed
 
 
@@ -52,7 +47,7 @@ class FrameReplay:
     """Ring of single uint8 frames with episode boundaries; see the module docstring."""
 
     def __init__(self, capacity: int, frame_shape: tuple[int, int, int], stack: int, goal_dim: int = 2,
-                 n_heads: int = 2, spacing: int = 1, aux_dim: int = 0):
+                 n_heads: int = 2, spacing: int = 1):
         if spacing < 1:
             raise ValueError(f"FrameReplay: spacing {spacing} must be >= 1")
         self.span = (int(stack) - 1) * int(spacing) + 1  # frames from the oldest stacked one to the newest
@@ -71,7 +66,6 @@ class FrameReplay:
         self.terminated = np.zeros(capacity, dtype=np.bool_)
         self.has_next = np.zeros(capacity, dtype=np.bool_)
         self.episode_start = np.zeros(capacity, dtype=np.int64)  # absolute position of the episode's first frame
-        self.aux = np.zeros((capacity, aux_dim), dtype=np.float32) if aux_dim else None  # of the state in the slot
         self.next_pos = 0  # absolute position the next frame goes to
         self._episode_first = -1  # absolute position of the current episode's first frame
         self._open = False  # a frame is waiting for the step that leaves it
@@ -96,20 +90,16 @@ class FrameReplay:
         self._write_frame(frame, goal)
 
     def add_step(self, action, teacher, reward: float, next_frame: np.ndarray, next_goal: np.ndarray,
-                 terminated: bool, aux=None, teacher_velocity=None) -> None:
+                 terminated: bool, teacher_velocity=None) -> None:
         """The step that left the last frame: actions taken, reward, and the newest frame of s'.
 
-        `terminated` is true only for a real end (goal, collision); a time limit is not terminal. `aux` is
-        the auxiliary target of s (the state that step left), like `teacher`, and so is `teacher_velocity`
-        (the continuous velocity the teacher's levels come from, for fuzzy imitation targets).
+        `terminated` is true only for a real end (goal, collision); a time limit is not terminal.
+        `teacher_velocity` belongs to s (the state that step left), like `teacher`: the continuous velocity the
+        teacher's levels come from, for fuzzy imitation targets.
         """
         if not self._open:
             raise RuntimeError("FrameReplay: add_step before start_episode")
         slot = (self.next_pos - 1) % self.capacity
-        if self.aux is not None:
-            if aux is None:
-                raise ValueError("FrameReplay: this memory stores an aux target per step; add_step got none")
-            self.aux[slot] = aux
         self.actions[slot] = action
         self.teacher[slot] = teacher
         self.teacher_velocity[slot] = np.nan if teacher_velocity is None else teacher_velocity
@@ -153,13 +143,8 @@ class FrameReplay:
         lo = max(self.next_pos - self.capacity, 0)
         return int(self.valid(np.arange(lo, self.next_pos)).sum())
 
-    def sample(self, batch_size: int, rng: np.random.Generator, need_next: bool = True,
-               brake_lookahead: int = 0) -> Batch:
-        """A minibatch of valid transitions; need_next=False leaves next_image empty (imitation alone reads no s').
-
-        `brake_lookahead` k > 0 replaces the teacher's forward level and velocity of each s by the most cautious
-        (lowest) of its own and those of the next k states of its episode (`look_ahead`).
-        """
+    def sample(self, batch_size: int, rng: np.random.Generator, need_next: bool = True) -> Batch:
+        """A minibatch of valid transitions; need_next=False leaves next_image empty (imitation alone reads no s')."""
         lo = max(self.next_pos - self.capacity, 0)
         hi = self.next_pos - 1  # the newest frame has no transition yet
         if hi <= lo:
@@ -175,43 +160,18 @@ class FrameReplay:
         pos = chosen[:batch_size]
         slots = pos % self.capacity
         nxt = pos + 1
-        teacher, teacher_velocity = self.teacher[slots].copy(), self.teacher_velocity[slots].copy()
-        if brake_lookahead > 0:
-            self.look_ahead(pos, teacher, teacher_velocity, brake_lookahead)
         return Batch(
             obs_image=self.stacks(pos),
             obs_goal=self.goals[slots].copy(),
             action=self.actions[slots].copy(),
-            teacher=teacher,
+            teacher=self.teacher[slots].copy(),
             reward=self.rewards[slots].copy(),
             next_image=self.stacks(nxt) if need_next else np.empty((0,), np.uint8),
             next_goal=self.goals[nxt % self.capacity].copy(),
             terminated=self.terminated[slots].astype(np.float32),
             positions=pos,
-            aux=None if self.aux is None else self.aux[slots].copy(),
-            teacher_velocity=teacher_velocity,
+            teacher_velocity=self.teacher_velocity[slots].copy(),
         )
-
-    def look_ahead(self, positions: np.ndarray, teacher: np.ndarray, velocity: np.ndarray, steps: int) -> None:
-        """In place, forward head only: the teacher's level and velocity of each s at `positions` become the lowest
-        of its own and those of the next `steps` states of the same episode that have labels stored.
-
-        Why: the teacher brakes 1 to 2 steps before a collision at full speed, and the students' collisions are
-        the steps where they kept full speed through that signal; labelling a state with the braking that
-        follows it asks for the brake earlier (with 2 steps: worse in `complex` and `lab`, docs/training.md,
-        seventh round). The chain stops at the episode's last state (a terminal step or the state a time limit
-        left without a step) and at the newest frame.
-        """
-        f = FORWARD_HEAD
-        alive = ~self.terminated[np.asarray(positions) % self.capacity]
-        cur = np.asarray(positions, dtype=np.int64)
-        for _ in range(int(steps)):
-            cur = cur + 1
-            slot = cur % self.capacity
-            alive &= (cur < self.next_pos) & self.has_next[slot]  # a step left that state: its labels are stored
-            teacher[alive, f] = np.minimum(teacher[alive, f], self.teacher[slot[alive], f])
-            velocity[alive, f] = np.fmin(velocity[alive, f], self.teacher_velocity[slot[alive], f])
-            alive &= ~self.terminated[slot]
 
 
 _NOISE_BANK_SIZE = 1 << 22
@@ -232,21 +192,6 @@ def _noise_window(n: int, generator=None):
         _noise_bank = torch.randn(max(_NOISE_BANK_SIZE, 2 * n), generator=generator)
     start = int(torch.randint(0, _noise_bank.numel() - n + 1, (1,), generator=generator))
     return _noise_bank[start:start + n]
-
-
-def shift_torch(images, pad: int, generator=None):
-    """Random translation of each sample by up to `pad` pixels in x and y, edges replicated (DrQ's shift):
-    (B, C, S, S) in, same shape and dtype out. Every frame of a sample moves alike (one camera, one offset),
-    so the motion between stacked frames is kept; a few pixels is a few degrees of the 70-degree view."""
-    import torch
-    import torch.nn.functional as F
-
-    if pad <= 0:
-        return images
-    b, c, h, w = images.shape
-    padded = F.pad(images, (pad, pad, pad, pad), mode="replicate")  # uint8 stays uint8: a quarter of the bytes
-    offsets = torch.randint(0, 2 * pad + 1, (b, 2), generator=generator).tolist()
-    return torch.stack([padded[i, :, y:y + h, x:x + w] for i, (y, x) in enumerate(offsets)])
 
 
 def augment_torch(images, stack: int, brightness: tuple[float, float] = (0.7, 1.3), noise_std: float = 5.0,

@@ -1,25 +1,33 @@
-"""`tello-npe train`: NPE-DRL (D3QN guided by the non-expert APF teacher) in the twin.
+"""`tello-npe train`: a D3QN policy taught by the non-expert APF teacher in the twin.
 
-One algorithm, top to bottom (REFERENCE.md §1):
+One algorithm, three methods (REFERENCE.md §1):
 
 - The agent acts from its own dueling double-DQN (epsilon-greedy); the APF
-  teacher's discretised action is recorded beside it in every transition,
-  (s, a_agent, a_teacher, r, s', terminated). Whether the teacher ever acts
-  is a setting (`teacher_act_start` .. `teacher_act_end`); the paper's
-  teacher never acts.
+  teacher's discretised action (and its continuous velocity) is recorded
+  beside it in every transition, (s, a_agent, a_teacher, r, s', terminated).
+  Whether the teacher acts is a setting (`teacher_act_start` ..
+  `teacher_act_end`); the paper's teacher never acts.
 - loss = alpha * TD + (1 - alpha) * imitation, where TD is the MSE to the
   double-DQN target summed over both heads, and imitation the cross-entropy
-  of each head's Q-values (as logits) against the teacher's level, summed
-  over heads. alpha follows `AlphaSchedule` (paper: 0.1, +0.05 every 500
-  gradient steps, cap 0.9). `--method d3qn` fixes alpha at 1: no teacher.
+  of each head's Q-values / a temperature (as logits) against the teacher's
+  level (or its fuzzy memberships), summed over heads.
+- `method`: `imitation` holds alpha at 0 (imitation of the teacher alone, on
+  the states the student's own flying reaches once the teacher stops acting,
+  DAgger-style: no TD term; what trains the shipped policy); `npe` is NPE-DRL,
+  alpha following `AlphaSchedule` (paper: 0.1, +0.05 every 500 gradient
+  steps, cap 0.9); `d3qn` fixes alpha at 1: no teacher.
 - Frames are stored once in `FrameReplay`; brightness and noise
-  augmentation happen when a batch is sampled.
+  augmentation (and the left-right mirror) happen when a batch is sampled.
 
-A run directory holds run.json (settings, command, progress), curves.csv
-and curves.png (learning curves), train.log when started with nohup,
-checkpoint.pt + state.json (resume), best.pt (best validation success) and
-policy.pt (final weights, what `tello-npe export` reads by default).
-Checkpoints are plain tensors loaded with weights_only=True.
+A recipe is a TOML file of `Settings` fields (tello_npe/configs/train/NAME.toml,
+`--config NAME` or a path); flags given on the command line override it, and
+without `--config` the shipped policy's recipe (`shipped`, the `Settings`
+defaults) trains. A run directory holds run.json (the recipe's name and path,
+the resolved settings, command, progress), curves.csv and curves.png
+(learning curves), train.log when started with nohup, checkpoint.pt +
+state.json (resume), best.pt (best validation success) and policy.pt (final
+weights, what `tello-npe export` reads by default). Checkpoints are plain
+tensors loaded with weights_only=True.
 
 Episodes reset with seed `seed * 100_000 + episode`, validation uses seeds
 from 5,000,000 and `tello-npe eval` from 10,000,000, so the layouts of the
@@ -52,41 +60,48 @@ import torch.nn.functional as F
 from tello_npe.apf import ESCAPE_SIDES
 from tello_npe.fuzzy import memberships
 from tello_npe.learn.episodes import VALIDATION_SEED_BASE, run_episodes, train_layout_seed
+from tello_npe.learn.mirror import mirror_batch
 from tello_npe.learn.network import NetworkConfig, QNetwork
-from tello_npe.learn.mirror import LATERAL, mirror_batch
-from tello_npe.learn.replay import FrameReplay, augment_torch, shift_torch
+from tello_npe.learn.replay import FrameReplay, augment_torch
 from tello_npe.learn.schedule import AlphaSchedule, linear
-
+from tello_npe.tomlfile import read_toml, table_values
 
 
 @dataclass
 class Settings:
-    """Everything a training run depends on; a run is reproduced by these and the seed."""
+    """Everything a training run depends on; a run is reproduced by these and the seed.
 
-    method: str = "npe"
-    """npe: alpha schedule with the APF teacher's imitation loss; d3qn: alpha fixed at 1, no teacher"""
-    arena: str = "simple"
-    """arena name or TOML path; several separated by commas are trained in turn, episode by episode"""
-    episodes: int = 600
-    """training episodes"""
+    The defaults are the recipe of the policy that ships (tello_npe/configs/train/shipped.toml spells it out).
+    """
+
+    method: str = "imitation"
+    """imitation: alpha held at 0, imitation of the APF teacher alone (DAgger-style: the teacher acts first, then
+    labels the states the student flies into; no TD term); npe: NPE-DRL, alpha_start .. alpha_cap mixes in the TD
+    term; d3qn: alpha fixed at 1, no teacher"""
+    arena: str = "simple,complex,complex,lab,rooms,rooms,corridor,columns"
+    """arena name or TOML path; several separated by commas are trained in turn, episode by episode (rooms,
+    corridor, columns: generated room families, a new layout every episode)"""
+    episodes: int = 100_000
+    """training episodes (an upper bound when max_minutes ends the run first)"""
     seed: int = 0
     """seeds torch, numpy, Python and the layouts of the training episodes"""
-    max_minutes: float = 0.0
-    """stop (and save) after this many minutes of wall clock; 0 = no limit"""
+    max_minutes: float = 55.0
+    """minutes of wall clock after which the run stops (and saves); 0 = no limit"""
 
     image_size: int = 48
     """side of the square camera frames fed to the network, pixels (the paper: 224)"""
-    frame_stack: int = 3
+    frame_stack: int = 4
     """frames stacked per observation (the paper: 4)"""
-    frame_spacing: int = 1
+    frame_spacing: int = 3
     """environment steps between stacked frames (the paper: 1, the latest frames): 3 with 4 frames sees
     t, t-0.9 s, t-1.8 s, t-2.7 s, and remembers what passed out of the camera's view beside the drone"""
     conv_channels: str = "32,64"
     """conv encoder output channels per layer"""
-    conv_kernels: str = "8,4"
-    """conv encoder kernel sizes"""
-    conv_strides: str = "4,3"
-    """conv encoder strides"""
+    conv_kernels: str = "8,5"
+    """conv encoder kernel sizes, pixels (the paper: 8,4, which with strides 4,3 never reads the right 4 columns
+    of a 48 px image: NetworkConfig.unseen_edge_pixels)"""
+    conv_strides: str = "4,2"
+    """conv encoder strides, pixels (the paper: 4,3)"""
     goal_hidden: int = 64
     """units of the goal-vector layer"""
     hidden: str = "256,256"
@@ -101,20 +116,16 @@ class Settings:
 
     learning_rate: float = 1e-4
     """Adam learning rate (the paper: 1e-4)"""
-    lr_decay_updates: int = 0
-    """cosine decay of the learning rate from learning_rate to lr_final over this many updates, then lr_final
-    (0: constant). A 44-minute imitation run on this CPU makes about 110,000 updates"""
-    lr_final: float = 1e-5
-    """the learning rate at the end of lr_decay_updates"""
     batch_size: int = 32
-    """minibatch size (the paper: 64)"""
+    """minibatch size, transitions (the paper: 64)"""
     gamma: float = 0.99
-    """discount"""
-    buffer_size: int = 30_000
-    """replay capacity in frames (= transitions); the paper's code 10,000"""
+    """discount per step (read by the TD term: methods npe and d3qn)"""
+    buffer_size: int = 400_000
+    """replay capacity in frames (= transitions); 400,000 keeps every transition of a 55-minute run: with alpha
+    at 0 no teacher label goes stale (the paper's code: 10,000)"""
     learning_starts: int = 1_000
     """environment steps before the first update"""
-    train_frequency: int = 2
+    train_frequency: int = 3
     """environment steps per update round (the paper: 1)"""
     gradient_steps: int = 1
     """gradient steps per update round"""
@@ -125,28 +136,20 @@ class Settings:
     td_loss: str = "mse"
     """mse (the paper) or huber"""
 
-    alpha_start: float = 0.1
-    """alpha at gradient step 0 (loss = alpha TD + (1 - alpha) imitation)"""
-    alpha_increment: float = 0.05
-    """alpha added every alpha_interval gradient steps"""
-    alpha_interval: int = 2000
-    """gradient steps between alpha increments (the paper: 500)"""
-    alpha_cap: float = 0.5
-    """largest alpha (the paper: 0.9)"""
-    imitation_balance: float = 0.0
-    """the imitation cross-entropy weighs each teacher level by (its frequency) ** -this, per head (0: the
-    paper, unweighted). The teacher says full speed ahead in about 9 of 10 steps; braking and dodging are
-    the rare levels that decide a collision"""
-    imitation_targets: str = "level"
+    alpha_start: float = 0.0
+    """method npe: alpha at gradient step 0 (loss = alpha TD + (1 - alpha) imitation; imitation holds alpha at
+    0, d3qn at 1)"""
+    alpha_increment: float = 0.0
+    """method npe: alpha added every alpha_interval gradient steps"""
+    alpha_interval: int = 3000
+    """method npe: gradient steps between alpha increments (the paper: 500)"""
+    alpha_cap: float = 0.0
+    """method npe: largest alpha (the paper: 0.9)"""
+    imitation_targets: str = "fuzzy"
     """level: the imitation cross-entropy's target is the teacher's discretised level (the paper); fuzzy: the
     fuzzy memberships of its continuous velocity in every level (tello_npe.fuzzy.memberships), a soft target
     that already moves while the hard level still says full speed"""
-    brake_lookahead: int = 0
-    """imitate, on the forward head, the most cautious of the teacher's levels (and velocities) at s and at the
-    next this many states of its episode (0: the teacher's own at s). The teacher brakes 1-2 steps before a
-    collision at full speed and the students' collisions are where they flew on through that; asking for the
-    brake 2 steps early was measured worse (docs/training.md, seventh round)"""
-    imitation_temperature: float = 1.0
+    imitation_temperature: float = 0.2
     """the imitation cross-entropy takes Q / this as logits (the paper: 1). Below 1, a smaller Q margin for the
     teacher's level satisfies it, so TD (which wants the levels' Q close together) and imitation stop pulling
     the same numbers apart"""
@@ -157,37 +160,16 @@ class Settings:
     """final epsilon"""
     eps_steps: int = 5_000
     """environment steps over which epsilon falls linearly"""
-    teacher_view_deg: float = 0.0
-    """0: the teacher repels from the nearest obstacle all around (the authors'); else only from obstacles
-    within ± this many degrees of the heading, i.e. roughly what the camera sees"""
-    teacher_memory: bool = False
-    """with teacher_view_deg: the teacher repels from the obstacles in view at the times of the stacked frames,
-    i.e. from what the observation can know (camera-limited teacher with the student's memory)"""
-    teacher_escape: str = "goal"
+    teacher_escape: str = "drone"
     """which way the teacher slides round the nearest obstacle: goal (the side the goal lies, seen from the
     drone; stalls in front of a flat face) or drone (the side of the obstacle the drone is on; tangent sign
     in tello_npe.apf.escape_sign)"""
-    teacher_repulsion_gain: float = 1.0
-    """the teacher's repulsion gain (1: the authors'); larger reacts farther from an obstacle"""
-    teacher_extra_margin: float = 0.0
-    """m: the teacher repels from the obstacles inflated by the arena's collision clearance plus this"""
-    teacher_swirl: float = 1.0
-    """the teacher's tangential term as a fraction of its repulsion (0: the authors'); larger slides round an
-    obstacle instead of braking in front of it"""
-    teacher_act_start: float = 0.5
+    teacher_act_start: float = 1.0
     """probability that the teacher's action is executed instead of the agent's, at step 0 (the paper: 0)"""
     teacher_act_end: float = 0.0
     """that probability after teacher_act_steps"""
-    teacher_act_steps: int = 20_000
+    teacher_act_steps: int = 30_000
     """environment steps over which the teacher's probability falls linearly"""
-
-    aux_rays: int = 0
-    """training-only depth target: a head on the image features predicts the distance to the nearest obstacle or
-    wall along this many directions from -90 to +90 degrees of the heading (0: none; it is not exported)"""
-    aux_range: float = 4.0
-    """m: those distances are clipped here and divided by it"""
-    aux_weight: float = 10.0
-    """weight of the aux head's mean squared error in the loss"""
 
     augment: bool = True
     """brightness x U(0.7, 1.3) per frame and Gaussian noise on sampled batches"""
@@ -197,46 +179,41 @@ class Settings:
     """upper brightness factor"""
     noise_std: float = 5.0
     """Gaussian noise std in 0..255 units"""
-    shift_pixels: int = 0
-    """random translation of sampled images by up to this many pixels each way, edges replicated, every frame
-    of a sample alike (DrQ); 0: none"""
-    goal_stack: bool = False
-    """feed the goal vector at the times of every stacked frame, oldest first (2 x frame_stack features), not
-    only the newest: with the heading held, how the drone moved since each frame it remembers"""
-    randomization: str = "nominal"
+    randomization: str = "training"
     """the world each training episode is drawn in (sim/randomize.py): nominal (the twin's one camera and the
     arena's colours) or training (camera field of view and pitch, exposure, white balance, blur, noise, JPEG,
     colours, light, video latency, the drone's rc scale and lag, altitude: the ranges go in the card)"""
     camera: str = ""
     """camera.toml the twin renders with (tello-npe camera calibrate); empty: the twin's default camera. With
     randomization training, the field of view and pitch are drawn around nothing: the ranges replace them"""
-    mirror_augment: float = 0.0
+    surprise: int = 2
+    """at most this many boxes the arena file does not have, mostly on the way to the goal, added to each episode
+    (0 to this many, drawn; sim/surprise.py): obstacles the policy must see, not remember"""
+    init_from: str = "models/npe_nominal.onnx"
+    """an exported policy (ONNX) whose network the online and target networks start from (member `seed` modulo
+    the members of an ensemble); empty: random weights. The shipped policy fine-tunes the nominal one
+    (configs/train/nominal.toml) in the randomised world"""
+    mirror_augment: float = 0.5
     """probability that a sampled transition is replaced by its left-right mirror image (image flipped, goal
     bearing, lateral levels and the teacher's lateral velocity negated: tello_npe.learn.mirror); 0: never"""
 
     threads: int = 1
     """torch intra-op threads; 1 is as fast as 2 on the shared 2-core machine and never stalls under load"""
     bf16: bool = False
-    """run the training passes of the networks in bfloat16 (torch.autocast on the CPU: this machine's AMX
-    units); the weights, Adam and the losses stay float32, and acting, validation and the export are float32.
-    13% off an update at 48 px, 26% at 64 px (scripts/bench_update.py); alone it made students no better
-    (docs/training.md, eighth round); `imitation-mirror-full` uses it for the speed"""
-    weight_averages: str = ""
-    """decays of exponential moving averages of the online weights (Polyak averaging), comma-separated, each
-    saved as average-DECAY.pt beside policy.pt (0.9998: about the last 5,000 updates); empty: none. They do not
-    change training: they are a smoother read of its last minutes"""
-    snapshot_minutes: float = 0.0
-    """save the online weights as snapshot-MINUTE.pt every this many minutes of wall clock (0: never), e.g. for
-    an ensemble of a run's last snapshots (tello-npe export with several weights)"""
+    """run the training passes of the networks in bfloat16 (torch.autocast on the CPU); the weights, Adam and the
+    losses stay float32, and acting, validation and the export are float32. Off: on an AVX2 CPU without AVX-512
+    or AMX (this AMD EPYC) an update takes 62 ms with it against 10.1 ms without (scripts/bench_update.py, 6x
+    slower); on an AMX machine it was 13% faster and made students no better. The nominal recipe sets it, to
+    reproduce its model"""
     checkpoint_every: int = 25
     """episodes between checkpoints"""
-    eval_every: int = 50
+    eval_every: int = 300
     """episodes between greedy validation runs (best.pt keeps the best); 0 = none"""
-    eval_episodes: int = 20
+    eval_episodes: int = 10
     """validation episodes per arena"""
     success_window: int = 50
     """episodes in the recent success rate"""
-    log_every: float = 10.0
+    log_every: float = 60.0
     """seconds between progress lines"""
 
     def network_config(self) -> NetworkConfig:
@@ -244,91 +221,210 @@ class Settings:
         return NetworkConfig(image_size=self.image_size, frame_stack=self.frame_stack,
                              conv_channels=ints(self.conv_channels), conv_kernels=ints(self.conv_kernels),
                              conv_strides=ints(self.conv_strides), goal_hidden=self.goal_hidden,
-                             hidden=ints(self.hidden), aux_outputs=self.aux_rays,
-                             goal_dim=2 * (self.frame_stack if self.goal_stack else 1))
+                             hidden=ints(self.hidden))
+
+    def npe_schedule(self) -> AlphaSchedule:
+        """The alpha schedule of method npe, from the alpha_* fields."""
+        return AlphaSchedule(self.alpha_start, self.alpha_increment, self.alpha_interval, self.alpha_cap)
 
     def alpha_schedule(self) -> AlphaSchedule:
         if self.method == "d3qn":
             return AlphaSchedule.constant(1.0)
-        return AlphaSchedule(self.alpha_start, self.alpha_increment, self.alpha_interval, self.alpha_cap)
-
-    def average_decays(self) -> list[float]:
-        decays = [float(v) for v in str(self.weight_averages).split(",") if v.strip()]
-        for d in decays:
-            if not 0.0 < d < 1.0:
-                raise ValueError(f"weight_averages: decay {d} must lie strictly between 0 and 1")
-        return decays
+        if self.method == "imitation":
+            return AlphaSchedule.constant(0.0)
+        return self.npe_schedule()
 
     def arenas(self) -> list[str]:
         return [a.strip() for a in self.arena.split(",") if a.strip()]
 
 
-_GUIDED = dict(frame_stack=4, frame_spacing=3, imitation_temperature=0.2, teacher_escape="drone",
-               teacher_act_start=1.0, teacher_act_end=0.0, teacher_act_steps=30_000, alpha_start=0.0,
-               alpha_increment=0.05, alpha_interval=3_000, alpha_cap=0.3, buffer_size=100_000)
-
-_WIDE_BERTH = dict(teacher_repulsion_gain=3.0, teacher_extra_margin=0.2, teacher_swirl=3.0)
-"""A teacher that reacts about 0.5 m earlier and slides round an obstacle more than it brakes in front of it."""
-
-_IMITATION_MIRROR = dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0, imitation_targets="fuzzy", mirror_augment=0.5)
-
-PRESETS: dict[str, dict] = {
-    # What trained models/npe_guided.onnx (the default of `fly` until the fifth round): 4 frames 3 steps apart
-    # (2.7 s of memory); the teacher flies first (probability 1 falling to 0 over 30k steps) and is imitated
-    # alone (alpha 0) for the first 3,000 updates, then alpha rises by 0.05 every 3,000 updates to 0.3;
-    # imitation temperature 0.2; the all-seeing teacher sliding round the flank it is on (teacher_escape
-    # "drone"); a 100k-frame replay. docs/training.md: 97% / 54% / 88% (simple / complex / lab), 44 minutes.
-    "guided": _GUIDED,
-    # `guided` with alpha held at 0: imitation of the teacher alone, no RL (the ablation behind
-    # models/npe_imitation.onnx: 97% / 70% / 86%, better in `complex` than with RL at this budget).
-    "imitation": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0),
-    # `imitation` with fuzzy targets: the memberships of the teacher's velocity in every level (docs/training.md,
-    # fourth round: level with hard targets for one network; two of them made the fourth round's ensemble).
-    "imitation-fuzzy": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0, imitation_targets="fuzzy"),
-    # `imitation-fuzzy` with every sampled transition mirrored left-right with probability 0.5 (fifth round):
-    # two runs side by side, exported as one mirrored ensemble, are models/npe_mirror.onnx, the default of `fly`
-    # from the fifth to the ninth round (100% / 84% / 91%, 44 minutes).
-    "imitation-mirror": _IMITATION_MIRROR,
-    # `imitation-mirror` keeping every transition of a 44-minute run (a 400,000-frame replay: with alpha at 0 no
-    # teacher label goes stale, so nothing need be thrown away), an encoder that reads the whole 48 px image
-    # (kernels 8, 5 and strides 4, 2; the 8, 4 / 4, 3 of the other presets never reads its right 4 columns:
-    # NetworkConfig.unseen_edge_pixels), one update every 3 steps instead of 2 (more layouts per update) and the
-    # training passes in bfloat16 (ninth round, docs/training.md). Two runs side by side, exported as one
-    # mirrored ensemble, are models/npe.onnx, the default of `fly` (100% / 85% / 96%, 44 minutes).
-    "imitation-mirror-full": dict(_IMITATION_MIRROR, buffer_size=400_000, conv_kernels="8,5", conv_strides="4,2",
-                                  train_frequency=3, bf16=True),
-    # `imitation-mirror-full` in a randomised world (sim/randomize.py TRAINING: camera, picture, colours, light,
-    # latency, drone) over the three home arenas and the three training families (rooms, corridor, columns).
-    "robust": dict(_IMITATION_MIRROR, buffer_size=400_000, conv_kernels="8,5", conv_strides="4,2",
-                   train_frequency=3, randomization="training",
-                   arena="simple,complex,complex,lab,rooms,rooms,corridor,columns"),
-    # `guided` (alpha rising to 0.3: NPE-DRL's TD term) with fuzzy targets and the mirror (fifth round).
-    "guided-mirror": dict(_GUIDED, imitation_targets="fuzzy", mirror_augment=0.5),
-    # `guided` and `imitation` with the wide-berth teacher (_WIDE_BERTH).
-    "guided-wide": dict(_GUIDED, **_WIDE_BERTH),
-    "imitation-wide": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0, **_WIDE_BERTH),
-    # `imitation` and `guided` with the training-only depth head (9 rays, -90..+90 degrees; docs/training.md).
-    "imitation-depth": dict(_GUIDED, alpha_increment=0.0, alpha_cap=0.0, aux_rays=9),
-    "guided-depth": dict(_GUIDED, aux_rays=9),
-    # The defaults: what trained models/npe_v1.onnx, the first policy (3 frames one step apart).
-    "cpu": {},
-    # 4 frames 3 steps apart, imitation temperature 0.2, the teacher limited to what those frames could show
-    # (the previous session's npe4x3, superseded by `guided` on all three arenas).
-    "memory": dict(frame_stack=4, frame_spacing=3, imitation_temperature=0.2, teacher_view_deg=35.0,
-                   teacher_memory=True),
-    # The authors' code (REFERENCE.md §1): 224x224x4, batch 64, one update per step, target copy every 4
-    # updates, alpha 0.1 +0.05 / 500 updates up to 0.9, replay 10,000, the teacher never acts. For a GPU.
-    "paper": dict(image_size=224, frame_stack=4, batch_size=64, train_frequency=1, target_update_interval=4,
-                  buffer_size=10_000, alpha_interval=500, alpha_cap=0.9, eps_start=1.0, eps_steps=20_000,
-                  teacher_act_start=0.0, teacher_act_end=0.0, frame_spacing=1, imitation_temperature=1.0,
-                  teacher_view_deg=0.0, teacher_memory=False),
-}
-"""Named starting points; flags given on the command line override them."""
+def highest_alpha(schedule: AlphaSchedule) -> float:
+    """The largest alpha a schedule ever reaches."""
+    if schedule.increment > 0:
+        return schedule.cap
+    if schedule.increment < 0:
+        return max(schedule.cap, schedule.start)
+    return min(schedule.cap, schedule.start)
 
 
-CHOICES = {"method": ["npe", "d3qn"], "randomization": ["nominal", "training", "stress"], "td_loss": ["mse", "huber"], "teacher_escape": list(ESCAPE_SIDES),
-           "imitation_targets": ["level", "fuzzy"]}
+ALPHA_KEYS = ("alpha_start", "alpha_increment", "alpha_interval", "alpha_cap")
+"""Method npe's alpha schedule; the other methods hold alpha fixed and leave these at their defaults."""
+
+CHOICES = {"method": ["imitation", "npe", "d3qn"], "randomization": ["nominal", "training", "stress"],
+           "td_loss": ["mse", "huber"], "teacher_escape": list(ESCAPE_SIDES), "imitation_targets": ["level", "fuzzy"]}
 """The values a text setting may take."""
+
+LIMITS = {
+    "episodes": ">=1", "seed": ">=0", "surprise": "0..5", "max_minutes": ">=0", "image_size": ">=8", "frame_stack": ">=1",
+    "frame_spacing": ">=1", "goal_hidden": ">=1", "max_steps": ">=1", "step_seconds": ">0", "max_speed": ">0",
+    "learning_rate": ">0", "batch_size": ">=1", "gamma": "0..1", "buffer_size": ">=1", "learning_starts": ">=0",
+    "train_frequency": ">=1", "gradient_steps": ">=1", "target_update_interval": ">=1", "max_grad_norm": ">=0",
+    "alpha_start": "0..1", "alpha_interval": ">=1", "alpha_cap": "0..1", "imitation_temperature": ">0",
+    "eps_start": "0..1", "eps_end": "0..1", "eps_steps": ">=0", "teacher_act_start": "0..1",
+    "teacher_act_end": "0..1", "teacher_act_steps": ">=0", "brightness_low": ">0", "brightness_high": ">0",
+    "noise_std": ">=0", "mirror_augment": "0..1", "threads": ">=1", "checkpoint_every": ">=1", "eval_every": ">=0",
+    "eval_episodes": ">=1", "success_window": ">=1", "log_every": ">=0",
+}
+"""The range of each number setting: >0, >=N, or LOW..HIGH (both included)."""
+
+DELETED_SETTINGS = {
+    "brake_lookahead": 0, "lr_decay_updates": 0, "lr_final": 1e-5, "shift_pixels": 0, "imitation_balance": 0.0,
+    "aux_rays": 0, "aux_range": 4.0, "aux_weight": 10.0, "goal_stack": False, "weight_averages": "",
+    "snapshot_minutes": 0.0, "teacher_repulsion_gain": 1.0, "teacher_extra_margin": 0.0, "teacher_swirl": 1.0,
+    "teacher_view_deg": 0.0, "teacher_memory": False,
+}
+"""Settings measured as no gain or worse and deleted (docs/lab-notes/training-rounds.md), with the value at which
+each did nothing: a run record or model card that holds that value trained as today's code does."""
+
+_INERT_UNLESS = {"lr_final": "lr_decay_updates", "aux_range": "aux_rays", "aux_weight": "aux_rays",
+                 "teacher_memory": "teacher_view_deg"}
+"""Deleted settings that did nothing while another deleted setting kept its do-nothing value."""
+
+CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs" / "train"
+"""The named recipes: NAME.toml, `--config NAME`."""
+
+DEFAULT_CONFIG = "shipped"
+"""The recipe `tello-npe train` trains without --config: the shipped policy's."""
+
+D3QN_DEFAULTS = dict(teacher_act_start=0.0, teacher_act_end=0.0, eps_start=1.0, eps_steps=20_000)
+"""`--method d3qn` over a recipe of another method is D3QN without the teacher: it never acts, and exploration
+starts from epsilon 1 (flags given still override these)."""
+
+
+class ConfigError(ValueError):
+    """A recipe or a flag that cannot train: one line naming the file (or flag) and the key."""
+
+
+def config_names() -> list[str]:
+    """The named recipes in tello_npe/configs/train."""
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.toml"))
+
+
+def config_path(name_or_path: str) -> Path:
+    """NAME (tello_npe/configs/train/NAME.toml) or a path to a TOML file."""
+    text = str(name_or_path)
+    path = Path(text)
+    if path.suffix == ".toml" or os.sep in text or "/" in text:
+        if not path.is_file() and path.name == text and (CONFIG_DIR / text).is_file():
+            return CONFIG_DIR / text  # `--config shipped.toml`: the named recipe
+        if not path.is_file():
+            raise ConfigError(f"{path}: file not found")
+        return path
+    named = CONFIG_DIR / f"{text}.toml"
+    if not named.is_file():
+        raise ConfigError(f"--config {text}: no such recipe (named: {', '.join(config_names())}; or a TOML path)")
+    return named
+
+
+def resolve_model(path: str) -> Path:
+    """A model path as given, or relative to the project (`models/NAME.onnx` from anywhere)."""
+    p = Path(path)
+    if p.is_file() or p.is_absolute():
+        return p
+    return Path(__file__).resolve().parents[2] / p
+
+
+def _limit_error(value, limit: str) -> str | None:
+    if limit == ">0":
+        return None if value > 0 else f"must be > 0, got {value!r}"
+    if limit.startswith(">="):
+        low = float(limit[2:])
+        return None if value >= low else f"must be >= {limit[2:]}, got {value!r}"
+    low, high = limit.split("..")
+    return None if float(low) <= value <= float(high) else f"must lie in [{low}, {high}], got {value!r}"
+
+
+def check_values(values: dict, where) -> None:
+    """Choices and ranges of the given settings; `where(key)` names the file and key (or the flag)."""
+    for key, value in values.items():
+        if key in CHOICES and value not in CHOICES[key]:
+            raise ConfigError(f"{where(key)} must be one of {', '.join(CHOICES[key])}, got {value!r}")
+        if key in LIMITS and isinstance(value, (int, float)) and not isinstance(value, bool):
+            if not math.isfinite(value):
+                raise ConfigError(f"{where(key)} must be a finite number, got {value!r}")
+            problem = _limit_error(value, LIMITS[key])
+            if problem:
+                raise ConfigError(f"{where(key)} {problem}")
+
+
+def check_settings(s: Settings, where) -> None:
+    """What no single value says: the method against its alpha schedule, the encoder, the camera file.
+
+    `where(*keys)` names the first of those keys that a file or flag set (or the first, as a default)."""
+    check_values(dataclasses.asdict(s), where)
+    top = highest_alpha(s.npe_schedule())
+    schedule = (f"alpha_start {s.alpha_start:g}, alpha_increment {s.alpha_increment:g}, alpha_cap "
+                f"{s.alpha_cap:g}")
+    if s.method == "npe" and top <= 0.0:
+        raise ConfigError(f"{where('method', *ALPHA_KEYS)}: method npe, but alpha never rises above 0 ({schedule}): "
+                          "that is method imitation")
+    if s.method == "imitation" and top > 0.0:
+        raise ConfigError(f"{where('method', *ALPHA_KEYS)}: method imitation holds alpha at 0, but the alpha schedule "
+                          f"rises to {top:g} ({schedule}): that is method npe")
+    if s.method != "npe":
+        for key in ALPHA_KEYS:
+            if getattr(s, key) != getattr(Settings, key):
+                held = 0 if s.method == "imitation" else 1
+                raise ConfigError(f"{where(key, 'method')}: {key} {getattr(s, key)!r}, but the alpha schedule is "
+                                  f"method npe's: {s.method} holds alpha at {held}")
+    if s.brightness_high < s.brightness_low:
+        raise ConfigError(f"{where('brightness_high', 'brightness_low')}: brightness_high {s.brightness_high:g} "
+                          f"must not be below brightness_low {s.brightness_low:g}")
+    for key in ("conv_channels", "conv_kernels", "conv_strides", "hidden"):
+        parts = [v.strip() for v in str(getattr(s, key)).split(",") if v.strip()]
+        if not parts or not all(p.isdigit() and int(p) > 0 for p in parts):
+            raise ConfigError(f"{where(key)} must be comma-separated whole numbers > 0, got {getattr(s, key)!r}")
+    encoder = where("image_size", "conv_kernels", "conv_strides", "conv_channels")
+    try:
+        cfg = s.network_config()
+    except ValueError as e:
+        raise ConfigError(f"{encoder}: {e}") from None
+    size = cfg.image_size
+    for k, stride in zip(cfg.conv_kernels, cfg.conv_strides):
+        if size < k:
+            raise ConfigError(f"{encoder}: a {cfg.image_size} px image is too small for conv kernels "
+                              f"{s.conv_kernels} with strides {s.conv_strides}")
+        size = (size - k) // stride + 1
+    if not s.arenas():
+        raise ConfigError(f"{where('arena')} names no arena")
+    if s.camera and not Path(s.camera).is_file():
+        raise ConfigError(f"{where('camera')}: {s.camera}: file not found")
+    if s.init_from and not resolve_model(s.init_from).is_file():
+        raise ConfigError(f"{where('init_from')}: {s.init_from}: file not found")
+
+
+def load_config(name_or_path: str) -> tuple[Path, dict]:
+    """The recipe's file and its settings (checked: unknown keys, types, finiteness, choices, ranges)."""
+    path = config_path(name_or_path)
+    values = table_values(Settings, read_toml(path, ConfigError), str(path), error=ConfigError)
+    check_values(values, lambda key: f"{path}: key '{key}'")
+    return path, values
+
+
+def from_record(settings: dict, source: str) -> Settings:
+    """A run record's (or card's) settings as today's Settings: deleted settings at their do-nothing value are
+    dropped, and method npe with an alpha that never rises above 0 is method imitation (its old name)."""
+    d = dict(settings)
+    for key, inert in DELETED_SETTINGS.items():
+        if key not in d:
+            continue
+        value = d.pop(key)
+        gate = _INERT_UNLESS.get(key)
+        if value != inert and not (gate and settings.get(gate, DELETED_SETTINGS[gate]) == DELETED_SETTINGS[gate]):
+            raise ConfigError(f"{source}: {key} = {value!r}: that setting was deleted (no gain, "
+                              "docs/lab-notes/training-rounds.md); this version cannot train it")
+    missing = [f.name for f in dataclasses.fields(Settings) if f.name not in d]
+    if missing:
+        raise ConfigError(f"{source}: no {', '.join(missing)}: written by an older version")
+    unknown = sorted(set(d) - {f.name for f in dataclasses.fields(Settings)})
+    if unknown:
+        raise ConfigError(f"{source}: unknown settings {', '.join(unknown)}")
+    s = Settings(**d)
+    if s.method == "npe" and highest_alpha(s.npe_schedule()) <= 0.0:
+        s = dataclasses.replace(s, method="imitation")
+    if s.method != "npe":  # the schedule those methods never read, as today's code leaves it
+        s = dataclasses.replace(s, **{k: getattr(Settings, k) for k in ALPHA_KEYS})
+    return s
 
 
 def _field_docs(cls) -> dict[str, str]:
@@ -343,31 +439,67 @@ def _field_docs(cls) -> dict[str, str]:
 
 def add_settings_arguments(parser: argparse.ArgumentParser, cls=Settings) -> None:
     docs = _field_docs(cls)
+    group = parser.add_argument_group("settings (each overrides the recipe's; the defaults shown are the shipped "
+                                      "recipe's)")
     for f in dataclasses.fields(cls):
         flag = "--" + f.name.replace("_", "-")
         # argparse %-formats help strings: a literal "%" in a docstring must reach it as "%%".
-        help_text = f"{docs.get(f.name, '')} (default {f.default})".replace("%", "%%")
+        help_text = f"{' '.join(docs.get(f.name, '').split())} (default {f.default})".replace("%", "%%")
         if f.type in (bool, "bool"):
-            parser.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=None,
-                                help=help_text)
+            group.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=None,
+                               help=help_text)
         else:
             typ = {"int": int, "float": float, "str": str}.get(f.type if isinstance(f.type, str) else f.type.__name__)
             kw = {"choices": CHOICES[f.name]} if f.name in CHOICES else {}
-            parser.add_argument(flag, dest=f.name, type=typ, default=None, help=help_text, **kw)
+            group.add_argument(flag, dest=f.name, type=typ, default=None, help=help_text, **kw)
 
 
-D3QN_DEFAULTS = dict(teacher_act_start=0.0, teacher_act_end=0.0, eps_start=1.0, eps_steps=20_000)
-"""`--method d3qn` is D3QN without the teacher: it never acts, and exploration starts from epsilon 1."""
+def resolve_settings(config: str | None = None, given: dict | None = None,
+                     base: Settings | None = None) -> tuple[Settings, dict]:
+    """The settings of a run and what its record says of the recipe.
+
+    Without `base`: the recipe `config` (default `shipped`) over the Settings defaults, `D3QN_DEFAULTS` where
+    `given` turns a recipe of another method into d3qn, then `given` (the flags). With `base` (a resumed run's
+    settings): `given` over it. Everything is checked; a ConfigError names the file and key, or the flag.
+    """
+    given = dict(given or {})
+    origin: dict[str, str] = {k: "flag" for k in given}
+    if base is not None:
+        s, record = dataclasses.replace(base, **given), {"name": None, "path": None}
+    else:
+        path, values = load_config(config or DEFAULT_CONFIG)
+        s = dataclasses.replace(Settings(), **values)
+        origin = {**{k: str(path) for k in values}, **origin}
+        if given.get("method") == "d3qn" and values.get("method") != "d3qn":
+            s = dataclasses.replace(s, **D3QN_DEFAULTS)
+        s = dataclasses.replace(s, **given)
+        builtin = path.resolve().parent == CONFIG_DIR
+        record = {"name": path.stem, "path": f"tello_npe/configs/train/{path.name}" if builtin else str(path),
+                  "builtin": builtin}
+
+    def where(*keys: str) -> str:
+        key = next((k for k in keys if origin.get(k) == "flag"), None)  # a flag overrides: it is the cause
+        key = key or next((k for k in keys if k in origin), keys[0])
+        source = origin.get(key)
+        if source == "flag":
+            return "--" + key.replace("_", "-")
+        if source:
+            return f"{source}: key '{key}'"
+        return f"setting '{key}' (default)"
+
+    check_settings(s, where)
+    record["overrides"] = {k: v for k, v in given.items()}
+    return s, record
 
 
 def settings_from_args(args: argparse.Namespace, base: Settings | None = None) -> Settings:
-    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(Settings)
-             if getattr(args, f.name, None) is not None}
-    if base is None:
-        base = Settings(**PRESETS[getattr(args, "preset", None) or "cpu"])
-        if given.get("method", base.method) == "d3qn":
-            base = dataclasses.replace(base, **D3QN_DEFAULTS)
-    return dataclasses.replace(base, **given)
+    """The run's settings from parsed arguments (the recipe of --config, or `base`, with the flags given over it)."""
+    return resolve_settings(getattr(args, "config", None), _given(args), base)[0]
+
+
+def _given(args: argparse.Namespace) -> dict:
+    return {f.name: getattr(args, f.name) for f in dataclasses.fields(Settings)
+            if getattr(args, f.name, None) is not None}
 
 
 # -- the environment ----------------------------------------------------------------------------
@@ -384,12 +516,7 @@ def make_env(arena: str, s: Settings, max_steps: int | None = None):
     return TelloNPEEnv(arena=arena, image_size=s.image_size, frame_stack=s.frame_stack,
                        camera=load_camera(s.camera) if s.camera else None, randomization=WORLDS[s.randomization],
                        max_steps=max_steps or s.max_steps, step_seconds=s.step_seconds, max_speed=s.max_speed,
-                       teacher_view_deg=s.teacher_view_deg or None,
-                       teacher_memory=s.teacher_memory and bool(s.teacher_view_deg),  # view 0: the authors' teacher
-                       frame_spacing=s.frame_spacing, teacher_escape=s.teacher_escape,
-                       teacher_repulsion_gain=s.teacher_repulsion_gain, teacher_extra_margin=s.teacher_extra_margin,
-                       teacher_swirl=s.teacher_swirl, aux_rays=s.aux_rays, aux_range=s.aux_range,
-                       goal_stack=s.goal_stack)
+                       frame_spacing=s.frame_spacing, teacher_escape=s.teacher_escape, surprise=s.surprise)
 
 
 def env_description(env, s: Settings) -> dict:
@@ -410,10 +537,6 @@ def env_description(env, s: Settings) -> dict:
         "bearing_scale": 1.0 / math.pi,
         "bearing": "rad from the body x axis, counter-clockwise positive, wrapped to [-pi, pi]",
     }
-    if s.goal_stack:
-        goal["stack"] = s.frame_stack
-        goal["stacking"] = ("the features at the times of the stacked frames, oldest first, frame_interval apart "
-                            "(tello_npe.observation.StepStack, TimedStack); the first of an episode fills the stack")
     u = env.unwrapped
     world = {"randomization": s.randomization, "ranges": u.randomization.to_dict(),
              "camera": dataclasses.asdict(u.camera)}
@@ -443,52 +566,22 @@ def newest_frame(image: np.ndarray) -> np.ndarray:
 
 
 class Learner:
-    """Online and target networks, optimiser and the NPE-DRL loss."""
+    """Online and target networks, optimiser and the loss (alpha TD + (1 - alpha) imitation)."""
 
     def __init__(self, s: Settings):
         self.s = s
         # Channels-last weights and inputs halve the conv backward on this CPU (oneDNN), and the fused Adam
         # is one kernel instead of a Python loop over the parameters: together about 40% off an update
-        # (docs/training.md, "Seventh round"). Neither changes what is computed; saved weights load anywhere.
+        # (docs/lab-notes/training-rounds.md, "Seventh round"). Neither changes what is computed; saved weights
+        # load anywhere.
         self.online = QNetwork(s.network_config()).to(memory_format=torch.channels_last)
         self.target = copy.deepcopy(self.online)
         self.target.requires_grad_(False)
         self.optimizer = torch.optim.Adam(self.online.parameters(), lr=s.learning_rate, fused=True)
         self.alpha = s.alpha_schedule()
         self.grad_steps = 0
-        self.teacher_counts = np.zeros((self.online.config.n_heads, self.online.config.n_levels))
-        """teacher levels seen so far, per head (for imitation_balance)"""
         if s.imitation_targets not in CHOICES["imitation_targets"]:
             raise ValueError(f"imitation_targets: {s.imitation_targets!r} is none of {CHOICES['imitation_targets']}")
-        self.averages = {d: copy.deepcopy(self.online).requires_grad_(False) for d in s.average_decays()}
-        """decay -> a network holding the exponential moving average of the online weights"""
-
-    def learning_rate(self, grad_steps: int) -> float:
-        """The learning rate of update number `grad_steps` (lr_decay_updates: a cosine from learning_rate down)."""
-        s = self.s
-        if s.lr_decay_updates <= 0:
-            return s.learning_rate
-        done = min(1.0, grad_steps / s.lr_decay_updates)
-        return s.lr_final + (s.learning_rate - s.lr_final) * 0.5 * (1.0 + math.cos(math.pi * done))
-
-    def update_averages(self) -> None:
-        online = list(self.online.parameters())
-        for decay, avg in self.averages.items():
-            torch._foreach_lerp_(list(avg.parameters()), online, 1.0 - decay)
-
-    def count_teacher(self, teacher) -> None:
-        self.teacher_counts[np.arange(len(teacher)), np.asarray(teacher)] += 1
-
-    def level_weights(self, head: int):
-        """Per-level weights of the imitation loss, (frequency) ** -balance, averaging 1 over the data seen."""
-        if self.s.imitation_balance <= 0 or self.teacher_counts[head].sum() == 0:
-            return None
-        counts = self.teacher_counts[head] + 1.0  # a level never seen yet still gets a finite weight
-        if head == LATERAL and self.s.mirror_augment > 0:  # the labels trained on: mirrored with that probability
-            counts = (1.0 - self.s.mirror_augment) * counts + self.s.mirror_augment * counts[::-1]
-        freq = counts / counts.sum()
-        w = freq ** -self.s.imitation_balance
-        return torch.as_tensor(w / float((freq * w).sum()), dtype=torch.float32)
 
     @torch.no_grad()
     def greedy(self, image: np.ndarray, goal: np.ndarray) -> np.ndarray:
@@ -507,10 +600,6 @@ class Learner:
                 raise ValueError("mirror_augment: Learner.update needs the training's rng to draw the mirrored samples")
             batch = mirror_batch(batch, rng.random(len(batch.reward)) < s.mirror_augment)
         x, x2 = torch.from_numpy(batch.obs_image), torch.from_numpy(batch.next_image)
-        if s.shift_pixels > 0:
-            x = shift_torch(x, s.shift_pixels)
-            if need_td:
-                x2 = shift_torch(x2, s.shift_pixels)
         if s.augment:
             lohi = (s.brightness_low, s.brightness_high)
             x = augment_torch(x, s.frame_stack, lohi, s.noise_std)
@@ -521,9 +610,8 @@ class Learner:
             x2 = _channels_last(x2)
         g, g2 = torch.from_numpy(batch.obs_goal), torch.from_numpy(batch.next_goal)
         a = torch.from_numpy(batch.action)
-        teacher = torch.from_numpy(batch.teacher)
-        targets = teacher  # (B, heads) level indices, or (B, heads, levels) memberships
-        if s.imitation_targets == "fuzzy":
+        targets = torch.from_numpy(batch.teacher)  # (B, heads) level indices, or (B, heads, levels) memberships
+        if s.imitation_targets == "fuzzy" and alpha < 1.0:
             if batch.teacher_velocity is None or np.isnan(batch.teacher_velocity).any():
                 raise ValueError("imitation_targets fuzzy: the batch lacks the teacher's velocity (replay add_step)")
             targets = torch.from_numpy(memberships(batch.teacher_velocity))
@@ -539,10 +627,8 @@ class Learner:
                 with torch.no_grad():
                     q_online_next = [q.float() for q in self.online(x2, g2)]
                     q_target_next = [q.float() for q in self.target(x2, g2)]
-            q_all, aux_pred = self.online.forward_with_aux(x, g)
+            q_all = self.online(x, g)
         q_all = [q.float() for q in q_all]  # the losses in float32 (a no-op without bf16)
-        if aux_pred is not None:
-            aux_pred = aux_pred.float()
         td = torch.zeros(())
         imitation = torch.zeros(())
         for h, q in enumerate(q_all):
@@ -555,29 +641,18 @@ class Learner:
                 else:
                     td = td + F.mse_loss(q_taken, y)
             if alpha < 1.0:
-                imitation = imitation + F.cross_entropy(q / s.imitation_temperature, targets[:, h],
-                                                        weight=self.level_weights(h))
+                imitation = imitation + F.cross_entropy(q / s.imitation_temperature, targets[:, h])
         loss = alpha * td + (1.0 - alpha) * imitation if alpha < 1.0 else td
-        aux_loss = None
-        if aux_pred is not None:  # the depth rays: teaches the encoder distance, whatever alpha is
-            aux_loss = F.mse_loss(aux_pred, torch.from_numpy(batch.aux))
-            loss = loss + s.aux_weight * aux_loss
-        for group in self.optimizer.param_groups:  # every update: a resumed optimiser keeps its old rate otherwise
-            group["lr"] = self.learning_rate(self.grad_steps)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if s.max_grad_norm > 0:
             torch.nn.utils.clip_grad_norm_(self.online.parameters(), s.max_grad_norm, foreach=True)
         self.optimizer.step()
-        self.update_averages()
         self.grad_steps += 1
         if self.grad_steps % s.target_update_interval == 0:
             self.target.load_state_dict(self.online.state_dict())
-        out = {"loss": loss.item(), "td": td.item() if need_td else math.nan, "imitation": imitation.item(),
-               "alpha": alpha, "lr": self.optimizer.param_groups[0]["lr"]}
-        if aux_loss is not None:
-            out["aux"] = aux_loss.item()
-        return out
+        return {"loss": loss.item(), "td": td.item() if need_td else math.nan, "imitation": imitation.item(),
+                "alpha": alpha}
 
 
 # -- curves -------------------------------------------------------------------------------------
@@ -643,17 +718,17 @@ def seed_everything(seed: int) -> None:
 def _save_checkpoint(out: Path, learner: Learner, state: dict, rng: np.random.Generator) -> None:
     tmp = out / "checkpoint.pt.tmp"
     torch.save({"online": learner.online.state_dict(), "target": learner.target.state_dict(),
-                "optimizer": learner.optimizer.state_dict(), "torch_rng": torch.get_rng_state(),
-                "teacher_counts": torch.from_numpy(learner.teacher_counts),
-                "averages": {str(d): avg.state_dict() for d, avg in learner.averages.items()}}, tmp)
+                "optimizer": learner.optimizer.state_dict(), "torch_rng": torch.get_rng_state()}, tmp)
     os.replace(tmp, out / "checkpoint.pt")
     state = dict(state, grad_steps=learner.grad_steps, numpy_rng=rng.bit_generator.state)
     (out / "state.json.tmp").write_text(json.dumps(state))
     os.replace(out / "state.json.tmp", out / "state.json")
 
 
-def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: bool = False) -> dict:
-    """Train; returns the final progress record (also in out/run.json)."""
+def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: bool = False,
+          config: dict | None = None) -> dict:
+    """Train; returns the final progress record (also in out/run.json). `config` is what the record says of the
+    recipe (`resolve_settings`)."""
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(max(1, s.threads))
     try:
@@ -665,13 +740,20 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
     arenas = s.arenas()
     envs = {a: make_env(a, s) for a in arenas}
     learner = Learner(s)
+    if s.init_from and not resume:
+        from tello_npe.learn.warm_start import load_onnx_member
+
+        member = load_onnx_member(resolve_model(s.init_from), learner.online, s.seed)
+        learner.target.load_state_dict(learner.online.state_dict())
+        if not quiet:
+            print(f"starting from {s.init_from} (member {member})", flush=True)
     cfg = learner.online.config
     if cfg.unseen_edge_pixels and not quiet:
         print(f"note: the convolutions never read the right {cfg.unseen_edge_pixels} columns and bottom "
               f"{cfg.unseen_edge_pixels} rows of the {cfg.image_size} px image (kernels {cfg.conv_kernels}, strides "
               f"{cfg.conv_strides}); --conv-kernels 8,5 --conv-strides 4,2 reads all of a 48 px image", flush=True)
     replay = FrameReplay(s.buffer_size, (3, cfg.image_size, cfg.image_size), cfg.frame_stack,
-                         goal_dim=cfg.goal_dim, spacing=s.frame_spacing, aux_dim=s.aux_rays)
+                         goal_dim=cfg.goal_dim, spacing=s.frame_spacing)
 
     state = {"episodes": 0, "env_steps": 0, "wall_seconds": 0.0, "best_validation": -1.0}
     curves_path = out / "curves.csv"
@@ -682,11 +764,9 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
         learner.online.load_state_dict(ck["online"])
         learner.target.load_state_dict(ck["target"])
         learner.optimizer.load_state_dict(ck["optimizer"])
+        for group in learner.optimizer.param_groups:  # a resumed optimiser keeps its old rate otherwise
+            group["lr"] = s.learning_rate
         torch.set_rng_state(ck["torch_rng"])
-        if "teacher_counts" in ck:
-            learner.teacher_counts = ck["teacher_counts"].numpy().copy()
-        for d, avg in learner.averages.items():  # an average the checkpoint lacks starts from the weights
-            avg.load_state_dict(ck.get("averages", {}).get(str(d), ck["online"]))
         saved = json.loads((out / "state.json").read_text())
         rng.bit_generator.state = saved.pop("numpy_rng")
         learner.grad_steps = saved.pop("grad_steps")
@@ -706,6 +786,7 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
         "arena": s.arena,
         "seed": s.seed,
         "command": command,
+        "config": config,
         "settings": dataclasses.asdict(s),
         "network": cfg.to_dict(),
         "env": env_description(next(iter(envs.values())), s),
@@ -727,8 +808,6 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
     t_start = time.monotonic() - state["wall_seconds"]
     t_log, steps_at_log = time.monotonic(), state["env_steps"]
     t_plot = -math.inf
-    next_snapshot = s.snapshot_minutes * (1 + int(state["wall_seconds"] / 60 / s.snapshot_minutes)) \
-        if s.snapshot_minutes > 0 else math.inf
     rate = 0.0
     last = {"loss": math.nan, "td": math.nan, "imitation": math.nan, "alpha": learner.alpha(learner.grad_steps)}
     curve_file = open(curves_path, "a", newline="")
@@ -746,7 +825,6 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
             replay.start_episode(newest_frame(obs["image"]), obs["goal"])
             teacher = np.asarray(info["teacher_action"], dtype=np.int64)
             teacher_velocity = info.get("teacher_velocity")
-            aux = info.get("rays")
             ep_return, ep_steps, losses = 0.0, 0, []
             while True:
                 t = state["env_steps"]
@@ -760,12 +838,10 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
                 else:
                     action = learner.greedy(obs["image"], obs["goal"])
                 obs, reward, terminated, truncated, info = env.step(action)
-                replay.add_step(action, teacher, reward, newest_frame(obs["image"]), obs["goal"], terminated, aux,
+                replay.add_step(action, teacher, reward, newest_frame(obs["image"]), obs["goal"], terminated,
                                 teacher_velocity)
-                learner.count_teacher(teacher)
                 teacher = np.asarray(info["teacher_action"], dtype=np.int64)
                 teacher_velocity = info.get("teacher_velocity")
-                aux = info.get("rays")
                 ep_return += float(reward)
                 ep_steps += 1
                 state["env_steps"] += 1
@@ -773,13 +849,10 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
                 if steps_since_start >= s.learning_starts and state["env_steps"] % s.train_frequency == 0:
                     for _ in range(s.gradient_steps):
                         need_next = learner.alpha(learner.grad_steps) > 0.0  # imitation alone reads no s'
-                        batch = replay.sample(s.batch_size, rng, need_next, s.brake_lookahead)
+                        batch = replay.sample(s.batch_size, rng, need_next)
                         last = learner.update(batch, rng)
                         losses.append((last["loss"], last["td"], last["imitation"]))
                 now = time.monotonic()
-                if now - t_start >= 60 * next_snapshot:
-                    torch.save(learner.online.state_dict(), out / f"snapshot-{next_snapshot:g}.pt")
-                    next_snapshot += s.snapshot_minutes
                 if now - t_log >= s.log_every:
                     rate = (state["env_steps"] - steps_at_log) / (now - t_log)
                     t_log, steps_at_log = now, state["env_steps"]
@@ -787,8 +860,7 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
                         sr = np.mean(recent) if recent else float("nan")
                         print(f"ep {ep}/{s.episodes} | success({len(recent)}) {sr:.2f} | alpha {last['alpha']:.2f} "
                               f"| loss {last['loss']:.4f} | eps {eps:.2f} | {rate:.0f} steps/s | "
-                              f"{state['env_steps']} steps | {(now - t_start) / 60:.1f} min"
-                              + (f" | aux {last['aux']:.4f}" if "aux" in last else ""), flush=True)
+                              f"{state['env_steps']} steps | {(now - t_start) / 60:.1f} min", flush=True)
                 if terminated or truncated:
                     break
             outcome = info.get("outcome") or ("timeout" if truncated else "unknown")
@@ -825,8 +897,6 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
     state["wall_seconds"] = time.monotonic() - t_start
     _save_checkpoint(out, learner, state, rng)
     torch.save(learner.online.state_dict(), out / "policy.pt")
-    for d, avg in learner.averages.items():
-        torch.save(avg.state_dict(), out / f"average-{d:g}.pt")
     write_record("finished" if stop_reason == "done" else f"stopped ({stop_reason})")
     plot_curves(curves_path, out / "curves.png", s.success_window)
     if not quiet:
@@ -850,36 +920,40 @@ def validate(learner: Learner, envs: dict, s: Settings, episodes_done: int) -> f
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="run directory (runs/NAME)")
+    parser.add_argument("--config", default=None, metavar="NAME_OR_PATH",
+                        help=f"the recipe: a name in tello_npe/configs/train ({', '.join(config_names())}) or a "
+                             f"TOML file of settings; flags given override it (default: {DEFAULT_CONFIG}, the "
+                             "shipped policy's recipe, whose values are the defaults shown below). docs/training.md "
+                             "says what each recipe reproduces")
     parser.add_argument("--resume", action="store_true",
                         help="continue the run in --out from its checkpoint (its settings; flags given override; "
                              "the replay memory refills)")
     parser.add_argument("--quiet", action="store_true", help="no progress lines")
-    parser.add_argument("--preset", choices=sorted(PRESETS), default=None,
-                        help="imitation-mirror-full: two runs of it side by side make models/npe.onnx (the default "
-                             "of fly; export both with --mirror); imitation-mirror: models/npe_mirror.onnx; guided: "
-                             "models/npe_guided.onnx; imitation: guided with "
-                             "alpha 0 (models/npe_imitation.onnx); cpu: the defaults "
-                             "(trained models/npe_v1.onnx, the first policy); memory: 4 frames 3 steps apart with the "
-                             "memory teacher; paper: the authors' configuration (224x224, for a GPU)")
     add_settings_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     base = None
-    if args.resume:
-        record_path = out / "run.json"
-        if not record_path.exists():
-            print(f"error: {record_path} not found: nothing to resume", file=sys.stderr)
-            return 2
-        base = Settings(**json.loads(record_path.read_text())["settings"])
-    s = settings_from_args(args, base)
-    if s.method not in ("npe", "d3qn"):
-        print(f"error: --method must be npe or d3qn, got {s.method}", file=sys.stderr)
+    try:
+        if args.resume:
+            record_path = out / "run.json"
+            if not record_path.exists():
+                print(f"error: {record_path} not found: nothing to resume", file=sys.stderr)
+                return 2
+            if args.config:
+                print("error: --config with --resume: a resumed run keeps its own settings (flags override them)",
+                      file=sys.stderr)
+                return 2
+            base = from_record(json.loads(record_path.read_text())["settings"], str(record_path))
+        s, config = resolve_settings(args.config, _given(args), base)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
         return 2
     command = "tello-npe " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[0].endswith(
         ("tello-npe", "__main__.py", "cli.py")) else " ".join(shlex.quote(a) for a in sys.argv)
-    if args.resume:
-        command = json.loads((out / "run.json").read_text())["command"]
-    train(s, out, command, resume=args.resume, quiet=args.quiet)
+    if args.resume:  # the run's own command and recipe
+        old = json.loads((out / "run.json").read_text())
+        command, config = old["command"], old.get("config")
+    train(s, out, command, resume=args.resume, quiet=args.quiet, config=config)
     return 0

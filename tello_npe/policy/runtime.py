@@ -330,3 +330,23 @@ class Policy:
     def goal_stack(self) -> int:
         """How many goal vectors the input stacks, at the times of the stacked frames, oldest first (1: the newest)."""
         return int(self.card["goal_features"].get("stack", 1))
+
+    @property
+    def world(self) -> dict | None:
+        """The world the policy trained in (camera and randomisation ranges), where the card records it: `world`
+        (export's place), else `training.settings.world` or `env.world`; None for older cards. Not validated:
+        the flight reads it defensively (`tello_npe.flight.fly.trained_camera_range`)."""
+        return card_world(self.card)
+
+
+def card_world(card: dict | None) -> dict | None:
+    """The card's `world` table (see `Policy.world`), or None."""
+    if not isinstance(card, dict):
+        return None
+    training = card.get("training") if isinstance(card.get("training"), dict) else {}
+    settings = training.get("settings") if isinstance(training.get("settings"), dict) else {}
+    env = card.get("env") if isinstance(card.get("env"), dict) else {}
+    for candidate in (card.get("world"), settings.get("world"), env.get("world")):
+        if isinstance(candidate, dict):
+            return candidate
+    return None
