@@ -17,7 +17,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "arena": ("tello_npe.arena_cli", "show or check an arena (top-down map)"),
     "twin": ("sim.launcher", "run the PyBullet twin with a mock Tello (and simulated Motive)"),
     "bridge": ("mocap.bridge", "bridge OptiTrack NatNet to Zenoh poses"),
-    "train": ("tello_npe.learn.train", "train a policy in the twin (NPE-DRL or D3QN)"),
+    "train": ("tello_npe.learn.train", "train a policy in the twin (imitation of the APF teacher, NPE-DRL or D3QN; recipes in tello_npe/configs/train)"),
     "eval": ("tello_npe.learn.evaluate", "evaluate an exported policy (or the APF teacher) in the twin"),
     "export": ("tello_npe.learn.export", "export a training run to ONNX with its model card"),
     "fly": ("tello_npe.flight.fly", "fly the Tello to a goal with the policy (--sim: in the twin)"),

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from tello_npe.learn.network import NetworkConfig, QNetwork
-from tello_npe.learn.replay import FrameReplay
+from tello_npe.learn.memory import FrameReplay
 from tello_npe.learn.schedule import AlphaSchedule, linear
 from tello_npe.learn.train import Learner, Settings, _field_docs
 

@@ -11,7 +11,7 @@ from tello_npe.arena import Box, Cylinder
 from tello_npe.geometry import nearest_obstacle
 from tello_npe.learn.mirror import LATERAL, MirroredQ, mirror_batch
 from tello_npe.learn.network import NetworkConfig, QNetwork
-from tello_npe.learn.replay import Batch
+from tello_npe.learn.memory import Batch
 
 def _mirror_obstacle(o):
     if isinstance(o, Box):

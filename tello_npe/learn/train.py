@@ -62,7 +62,7 @@ from tello_npe.fuzzy import memberships
 from tello_npe.learn.episodes import VALIDATION_SEED_BASE, run_episodes, train_layout_seed
 from tello_npe.learn.mirror import mirror_batch
 from tello_npe.learn.network import NetworkConfig, QNetwork
-from tello_npe.learn.replay import FrameReplay, augment_torch
+from tello_npe.learn.memory import FrameReplay, augment_torch
 from tello_npe.learn.schedule import AlphaSchedule, linear
 from tello_npe.tomlfile import read_toml, table_values
 

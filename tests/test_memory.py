@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from tello_npe.learn.replay import FrameReplay, augment_torch
+from tello_npe.learn.memory import FrameReplay, augment_torch
 
 S = 4  # frame side
 STACK = 3
