@@ -63,6 +63,10 @@ import numpy as np
 from tello_npe.actions import HOVER_INDEX, RcScale, action_to_velocity, hold_altitude_and_heading
 from tello_npe.flight.supervisor import (Action, Decision, Geofence, Inputs, State, Supervisor, SupervisorConfig,
                                          SupervisorConfigError)
+from tello_npe.flight.log import FlightLogWriter
+from tello_npe.flight.summary import FlightSummary, PathMeter, obstacles_to_json, percentile
+from tello_npe.geometry import clearance, goal_vector, yaw_from_quaternion
+from tello_npe.observation import DEFAULT_DISTANCE_SCALE, TimedFrameStack, TimedStack, goal_features, preprocess_frame
 from tello_npe.tomlfile import read_toml
 
 EXIT_SUCCESS, EXIT_ABORTED, EXIT_REFUSED, EXIT_USAGE = 0, 1, 3, 2
@@ -336,8 +340,6 @@ class Flight:
         self.decisions = 0
         self.log_path = log_path
         self._mono0, self._wall0 = time.perf_counter(), time.time_ns()
-        from tello_npe.flight.log import FlightLogWriter
-        from tello_npe.flight.summary import PathMeter
 
         self.log = FlightLogWriter(log_path, metadata=metadata, flush_interval=settings.log_flush_interval,
                                    camera_width=settings.camera_log_width or None,
@@ -350,13 +352,11 @@ class Flight:
         self._goal_stack = None
         self._stack_stamps: list[tuple[float, int]] = []
         if policy is not None:
-            from tello_npe.observation import TimedFrameStack
 
             self._interval = policy.frame_interval
             self._stack = TimedFrameStack(policy.frame_stack, policy.image_size, self._interval)
-            self._scale = float(policy.goal_features.get("distance_scale", 10.0))
+            self._scale = float(policy.goal_features.get("distance_scale", DEFAULT_DISTANCE_SCALE))
             if policy.goal_stack > 1:  # the goal vector at the stacked frames' times too (card goal_features.stack)
-                from tello_npe.observation import TimedStack
 
                 self._goal_stack = TimedStack(policy.goal_stack, self._interval)
         self._last_decision_t = -math.inf
@@ -405,7 +405,6 @@ class Flight:
     # -- one tick ------------------------------------------------------------------------------------
 
     def tick(self) -> Decision:
-        from tello_npe.geometry import goal_vector, yaw_from_quaternion
 
         now = time.perf_counter()
         frame, t_frame = self.frames.take()
@@ -430,7 +429,6 @@ class Flight:
         record = None
         chw = None
         if frame is not None and self._stack is not None:
-            from tello_npe.observation import preprocess_frame
 
             chw = preprocess_frame(frame, self.policy.image_size)
             self._preprocess_ms = (time.perf_counter() - t_frame) * 1e3  # from the frame's arrival
@@ -479,7 +477,6 @@ class Flight:
             if self.supervisor.state in (State.TAKING_OFF, State.FLYING, State.HOLDING, State.LANDING):
                 self.path.add(position)
                 if self.obstacles:
-                    from tello_npe.geometry import clearance
 
                     self.min_clearance = min(self.min_clearance,
                                              clearance(position, self.obstacles, self.body_radius))
@@ -518,12 +515,10 @@ class Flight:
         return decision
 
     def _push_goal(self, t_frame, position, yaw, goal, goal_vector) -> None:
-        from tello_npe.observation import goal_features
 
         self._goal_stack.push(t_frame, goal_features(*goal_vector(position[:2], yaw, goal[:2]), self._scale))
 
     def _decide(self, t_frame, position, yaw, goal, goal_vector):
-        from tello_npe.observation import goal_features
 
         distance, bearing = goal_vector(position[:2], yaw, goal[:2])
         image = self._stack.stacked(t_frame)
@@ -704,7 +699,6 @@ class Flight:
             time.sleep(0.05)
 
     def _figures(self) -> dict:
-        from tello_npe.flight.summary import percentile
 
         lat = self.latencies_ms
         return {"decisions": self.decisions, "latency_ms_p50": percentile(lat, 50) if lat else None,
@@ -717,8 +711,6 @@ class Flight:
                                 for t in self.supervisor.transitions]}
 
     def summary(self):
-        from tello_npe.flight.summary import FlightSummary
-
         sup = self.supervisor
         start = next((t.time for t in sup.transitions if t.state in (State.TAKING_OFF, State.FLYING)), None)
         end = next((t.time for t in sup.transitions if t.state in (State.LANDED, State.EMERGENCY)), None)
@@ -726,8 +718,8 @@ class Flight:
         outcome = str(sup.outcome) if sup.outcome is not None else "aborted: the loop ended early"
         if self.collision is not None:
             outcome = f"{self.collision}; supervisor: {outcome}"
-        clearance = None if not self.obstacles or self.min_clearance == math.inf else self.min_clearance
-        return FlightSummary(outcome, duration, self.path.total, clearance, str(self.log_path))
+        closest = None if not self.obstacles or self.min_clearance == math.inf else self.min_clearance
+        return FlightSummary(outcome, duration, self.path.total, closest, str(self.log_path))
 
 
 def _stack_stamps(history: list[tuple[float, int]], t: float, depth: int, interval: float) -> list[int]:
@@ -801,7 +793,6 @@ def _versions() -> dict:
 def run(args: argparse.Namespace) -> int:
     from tello_npe.arena import ArenaError, load_arena
     from tello_npe.camera import CameraError, load_camera
-    from tello_npe.flight.summary import obstacles_to_json
     from tello_npe.flight.tello_link import TelloLink, parse_address
 
     try:
@@ -893,7 +884,7 @@ def run(args: argparse.Namespace) -> int:
         "observation": {} if policy is None else {
             "image_size": policy.image_size, "frame_stack": policy.frame_stack,
             "interval": policy.frame_interval, "goal_stack": policy.goal_stack,
-            "distance_scale": float(policy.goal_features.get("distance_scale", 10.0))},
+            "distance_scale": float(policy.goal_features.get("distance_scale", DEFAULT_DISTANCE_SCALE))},
         "sim": twin_meta, "seed": args.seed if args.sim else None, "faults": args.faults or "",
         "tello": f"{host}:{port}",
     }

@@ -38,7 +38,7 @@ from typing import Sequence
 
 import numpy as np
 
-from tello_npe.geometry import horizontal_nearest_point
+from tello_npe.geometry import body_to_world, horizontal_nearest_point, world_to_body
 from tello_npe.tomlfile import read_toml
 
 
@@ -273,16 +273,6 @@ def keep_out_velocity(position: Sequence[float], velocity: Sequence[float], obst
             vx, vy = vx + (approach - allowed) * nx, vy + (approach - allowed) * ny
             changed = True
     return (vx, vy), changed
-
-
-def body_to_world(vx: float, vy: float, yaw: float) -> tuple[float, float]:
-    c, s = math.cos(yaw), math.sin(yaw)
-    return c * vx - s * vy, s * vx + c * vy
-
-
-def world_to_body(wx: float, wy: float, yaw: float) -> tuple[float, float]:
-    c, s = math.cos(yaw), math.sin(yaw)
-    return c * wx + s * wy, -s * wx + c * wy
 
 
 # -- ticks in, decisions out ------------------------------------------------------------------------
