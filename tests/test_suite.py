@@ -67,3 +67,25 @@ def test_eval_json_is_strict(tmp_path):
     assert out.returncode == 0, out.stderr
     text = out.stdout[out.stdout.index("{"):]
     json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard JSON constant {c}"))
+
+
+@pytest.mark.parametrize("case", ["not a model", "missing arena", "missing camera"])
+def test_eval_refuses_a_users_mistake_in_one_line(tmp_path, case):
+    bad = tmp_path / "bad.onnx"
+    bad.write_text("hello")
+    args = {"not a model": ["--model", str(bad), "--arena", "lab"],
+            "missing arena": ["--model", str(MODEL.with_name("npe_nominal.onnx")), "--arena", "nosuch"],
+            "missing camera": ["--model", str(MODEL.with_name("npe_nominal.onnx")), "--camera",
+                               str(tmp_path / "camera.toml")]}[case]
+    out = subprocess.run([sys.executable, "-m", "tello_npe", "eval", "--episodes", "1", *args],
+                         capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert out.stderr.strip().splitlines()[-1].startswith("tello-npe eval: error: ")
+
+
+def test_eval_finds_a_project_model_from_any_directory(tmp_path):
+    out = subprocess.run([sys.executable, "-m", "tello_npe", "eval", "--model", "models/npe_nominal.onnx",
+                          "--arena", "lab", "--episodes", "1"], capture_output=True, text=True, timeout=120,
+                         cwd=tmp_path)
+    assert out.returncode == 0, out.stderr
+    assert "lab " in out.stdout

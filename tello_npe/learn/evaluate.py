@@ -186,18 +186,29 @@ def run_suite_command(args: argparse.Namespace, camera) -> int:
 
 
 def run(args: argparse.Namespace) -> int:
+    """A user's mistake (a file that is no model, an edited card, a missing arena or camera) is one line."""
+    from tello_npe.arena import ArenaError
+    from tello_npe.camera import CameraError
+    from tello_npe.policy.runtime import ModelCardError, resolve_model
+
+    if args.model:
+        args.model = str(resolve_model(args.model))
+    try:
+        return _run(args)
+    except (ModelCardError, ArenaError, CameraError, FileNotFoundError) as e:
+        print(f"tello-npe eval: error: {e}", file=sys.stderr)
+        return 2
+
+
+def _run(args: argparse.Namespace) -> int:
     if (args.method == "policy" or args.suite) and not args.model:
-        print("error: --model is required (or --method apf)", file=sys.stderr)
+        print("tello-npe eval: error: --model is required (or --method apf)", file=sys.stderr)
         return 2
     camera = None
     if args.camera:
-        from tello_npe.camera import CameraError, load_camera
+        from tello_npe.camera import load_camera
 
-        try:
-            camera = load_camera(args.camera)
-        except CameraError as e:
-            print(f"error: {e}", file=sys.stderr)
-            return 2
+        camera = load_camera(args.camera)  # a CameraError is reported by run()
     if args.suite:
         return run_suite_command(args, camera)
     from sim.randomize import PRESETS as WORLDS

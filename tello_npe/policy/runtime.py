@@ -64,6 +64,18 @@ def sha256_file(path: str | Path) -> str:
     return h.hexdigest()
 
 
+def resolve_model(path: str | Path | None) -> Path:
+    """The model a command means: the path as given when it exists, else the same path under the project
+    (`models/NAME.onnx` from any directory), else as given (its error then names it); None: DEFAULT_MODEL."""
+    if path is None:
+        return DEFAULT_MODEL
+    p = Path(path)
+    if p.exists() or p.is_absolute():
+        return p
+    project = DEFAULT_MODEL.parents[1] / p
+    return project if project.exists() else p
+
+
 def card_path_for(model_path: str | Path) -> Path:
     """models/NAME.onnx -> models/NAME.json"""
     return Path(model_path).with_suffix(".json")
