@@ -213,4 +213,5 @@ def test_the_status_line_shows_state_goal_action_rate_latency_battery_and_pose_a
     lines = [line for line in out.getvalue().splitlines() if line.startswith("FLYING")]
     assert lines
     line = lines[len(lines) // 2]
-    assert re.search(r"dist +\d+\.\d+m act \d,\d loop +\d+Hz lat +\d+\.\dms bat  80% pose +\d+ms", line), line
+    assert re.search(r"goal \d+\.\d m \| fwd [+-]\d\.\d lat [+-]\d\.\d m/s \| decision \d+\.\d ms \| loop \d+ Hz \| "
+                     r"battery 80% \| pose age \d+ ms", line), line

@@ -50,6 +50,7 @@ import gc
 import math
 import os
 import platform
+import shutil
 import signal
 import sys
 import threading
@@ -580,17 +581,20 @@ class Flight:
         self._last_status = now
         recent = [t for t in self._loop_times[-200:] if now - t <= 1.0]
         self._loop_times = self._loop_times[-200:]
-        dist = "-" if goal is None or position is None else f"{math.hypot(goal[0] - position[0], goal[1] - position[1]):.2f}m"
-        lat = f"{self.latencies_ms[-1]:.1f}ms" if self.latencies_ms else "-"
-        act = "-" if self._last_action is None else f"{self._last_action[0]},{self._last_action[1]}"
-        bat = "-" if self._battery is None else f"{self._battery:.0f}%"
-        page = "-" if pose_age is None else f"{pose_age * 1e3:.0f}ms"
-        line = (f"{d.state.value:<10} {d.reason[:48]:<48} dist {dist:>6} act {act} loop {len(recent):>3}Hz "
-                f"lat {lat:>6} bat {bat:>4} pose {page:>6}")
+        velocity = None
+        if self._last_action is not None and self.policy is not None:
+            velocity = action_to_velocity(*self._last_action, self.policy.max_speed)
+        line_fields = StatusFields(
+            state=d.state.value, reason=d.reason,
+            distance=None if goal is None or position is None else math.hypot(goal[0] - position[0],
+                                                                                goal[1] - position[1]),
+            velocity=velocity, decision_ms=self.latencies_ms[-1] if self.latencies_ms else None,
+            loop_hz=len(recent), battery=self._battery, pose_age_ms=None if pose_age is None else pose_age * 1e3)
         if self.stream.isatty():
-            self.stream.write("\r" + line[:160].ljust(160))
+            width = shutil.get_terminal_size((80, 24)).columns - 1
+            self.stream.write("\r" + status_line(line_fields, width).ljust(width))
         else:
-            self.stream.write(line + "\n")
+            self.stream.write(status_line(line_fields, 10_000) + "\n")
         self.stream.flush()
 
     # -- the whole flight ----------------------------------------------------------------------------
@@ -720,6 +724,49 @@ class Flight:
             outcome = f"{self.collision}; supervisor: {outcome}"
         closest = None if not self.obstacles or self.min_clearance == math.inf else self.min_clearance
         return FlightSummary(outcome, duration, self.path.total, closest, str(self.log_path))
+
+
+@dataclass(frozen=True)
+class StatusFields:
+    """What the live status line shows (None: not known yet)."""
+
+    state: str
+    reason: str
+    distance: float | None  # m to the goal
+    velocity: tuple[float, float] | None  # m/s commanded, body forward and left
+    decision_ms: float | None
+    loop_hz: int
+    battery: float | None  # percent
+    pose_age_ms: float | None
+
+
+def status_line(f: StatusFields, width: int) -> str:
+    """The status line in words, the most important first, cut to `width` columns: the state, the distance to
+    the goal and the commanded velocity always; then the decision latency, loop rate, battery and pose age as
+    room allows; the reason gets what is left."""
+    parts = [f.state]
+    if f.distance is not None:
+        parts.append(f"goal {f.distance:.1f} m")
+    if f.velocity is not None:
+        parts.append(f"fwd {f.velocity[0]:+.1f} lat {f.velocity[1]:+.1f} m/s")
+    optional = []
+    if f.decision_ms is not None:
+        optional.append(f"decision {f.decision_ms:.1f} ms")
+    optional.append(f"loop {f.loop_hz} Hz")
+    if f.battery is not None:
+        optional.append(f"battery {f.battery:.0f}%")
+    if f.pose_age_ms is not None:
+        optional.append(f"pose age {f.pose_age_ms:.0f} ms")
+    sep = " | "
+    for part in optional:
+        if len(sep.join(parts + [part])) <= width:
+            parts.append(part)
+    line = sep.join(parts)
+    room = width - len(line) - len(sep)
+    if f.reason and room >= 12:
+        reason = f.reason if len(f.reason) <= room else f.reason[:room - 3] + "..."
+        line = line + sep + reason
+    return line[:width]
 
 
 def _stack_stamps(history: list[tuple[float, int]], t: float, depth: int, interval: float) -> list[int]:
