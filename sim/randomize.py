@@ -95,8 +95,13 @@ class Randomization:
     """drone response lag, seconds"""
     altitude: Span = (1.0, 1.0)
     """flight altitude the hold keeps, m"""
+    nominal_probability: float = 0.0
+    """probability that an episode is flown in the nominal world instead (the twin's camera, the arena's
+    colours): the skill in the home arenas is kept while the rest is learnt"""
 
     def draw(self, rng: np.random.Generator) -> Conditions:
+        if self.nominal_probability and rng.random() < self.nominal_probability:
+            return Conditions(palette="jitter")
         gains = tuple(float(g) for g in 1.0 + rng.uniform(-self.color_gain, self.color_gain, 3)) \
             if self.color_gain else (1.0, 1.0, 1.0)
         jpeg = int(round(_draw(rng, self.jpeg_quality))) if rng.random() < self.jpeg_probability else 0
@@ -139,18 +144,21 @@ NOMINAL = Randomization()
 """The twin's one camera (82.6 deg diagonal, level) and the arena's own colours."""
 
 TRAINING = Randomization(
-    diagonal_fov_deg=(52.0, 92.0), pitch_deg=(-20.0, 8.0),
+    diagonal_fov_deg=(58.0, 88.0), pitch_deg=(-16.0, 6.0),
     brightness=(0.55, 1.5), contrast=(0.6, 1.35), color_gain=0.2, gamma=(0.75, 1.35),
     blur_px=(0.0, 1.0), noise_std=(0.0, 8.0), jpeg_quality=(30.0, 90.0), jpeg_probability=0.3,
-    palette=("jitter", "muted", "muted"), light=True, latency_s=(0.0, 0.3), rc_scale=(0.6, 1.4),
-    tau_horizontal=(0.15, 0.45), altitude=(0.8, 1.4))
-"""What the shipped policy trains with: the real Tello's guessed camera (55 x 43 deg, about 11 deg down) with
-margin on every side, the picture's exposure and white balance, the link's compression and latency, the drone's
-response, colours of low and medium saturation."""
+    palette=("jitter", "muted", "muted"), light=True, latency_s=(0.0, 0.25), rc_scale=(0.7, 1.35),
+    tau_horizontal=(0.18, 0.4), altitude=(0.8, 1.3), nominal_probability=0.25)
+"""What the shipped policy trains with: the real Tello's guessed camera (55 x 43 deg, i.e. 69 deg diagonal, about
+11 deg down, or DJI's 82.6 deg) with a few degrees to spare, the picture's exposure and white balance, the link's
+compression and latency, the drone's response, colours of low and medium saturation; a quarter of the episodes in
+the nominal world. (A first run drew the camera from 52-92 deg and -20 to +8 deg with latency to 0.3 s and rc scale
+x0.6-1.4, all episodes randomised: after 12 minutes it flew 16-30% of its episodes; docs/lab-notes.)"""
 
 STRESS = replace(
-    TRAINING, diagonal_fov_deg=(58.0, 88.0), pitch_deg=(-15.0, 5.0), brightness=(0.45, 1.7),
-    palette=("muted", "vivid"), jpeg_probability=0.5, rc_scale=(0.5, 1.5))
+    TRAINING, diagonal_fov_deg=(60.0, 85.0), pitch_deg=(-15.0, 5.0), brightness=(0.45, 1.7),
+    palette=("muted", "vivid"), jpeg_probability=0.5, latency_s=(0.0, 0.3), rc_scale=(0.5, 1.5),
+    tau_horizontal=(0.15, 0.45), nominal_probability=0.0)
 """Everything at once for the suite: the realistic ranges, some beyond training's (vivid colours, darker and
 brighter light, rc scale x0.5 to x1.5)."""
 

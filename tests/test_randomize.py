@@ -52,6 +52,7 @@ def test_draws_stay_in_their_ranges_and_are_seeded():
     assert max(pitch) - min(pitch) > 20  # it really varies
     assert {c.palette for c in draws} == {"jitter", "muted"}  # vivid colours are never trained on
     assert all(0.0 <= c.latency_s <= 0.3 for c in draws)
+    assert 30 < sum(c == Conditions(palette="jitter") for c in draws) < 70  # a quarter nominal
     assert TRAINING.draw(np.random.default_rng(5)) == TRAINING.draw(np.random.default_rng(5))
     assert "vivid" in STRESS.palette
 
