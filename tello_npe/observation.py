@@ -101,6 +101,11 @@ class TimedStack:
         return len(self._history)
 
     @property
+    def capacity(self) -> int:
+        """How many entries it keeps: enough for `depth` entries `interval` apart at up to `max_fps`."""
+        return self._history.maxlen
+
+    @property
     def newest_time(self) -> float:
         return self._history[-1][0]
 

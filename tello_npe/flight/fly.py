@@ -406,88 +406,104 @@ class Flight:
     # -- one tick ------------------------------------------------------------------------------------
 
     def tick(self) -> Decision:
-
+        """One pass of the loop: sense, decide, supervise, send, record. The command goes out before the
+        bookkeeping, so that logging never delays it."""
         now = time.perf_counter()
+        sensed = self._sense(now)
+        velocity, record, t_frame, chw = self._think(now, sensed)
+        decision = self.supervisor.step(self._inputs(now, sensed, velocity))
+        rc = self._execute(decision, sensed.state_age)
+        t_sent = time.perf_counter()
+        latency = None
+        if velocity is not None and rc is not None and t_frame is not None:
+            latency = (t_sent - t_frame) * 1e3
+            self.latencies_ms.append(latency)
+        self._record(now, sensed, chw, decision, record, rc, t_sent, latency)
+        self._status(now, decision, sensed.goal, sensed.position, sensed.pose_age, record)
+        self._ticks += 1
+        if gc.get_count()[0] > 700:
+            gc.collect(0 if self._ticks % 50 else 1)
+        return decision
+
+    def _sense(self, now: float) -> "Sensed":
+        """The newest frame, the drone's and the goal's poses, the Tello's state, and how old each is."""
         frame, t_frame = self.frames.take()
         pose, pose_age = self._pose(self.drone)
         position = yaw = None
         if pose is not None:
             position = tuple(float(v) for v in pose.position)
             yaw = math.remainder(yaw_from_quaternion(*pose.orientation) + self.settings.yaw_offset, 2 * math.pi)
-        goal_age = None
+        goal_pose = goal_age = None
         if self.goal_spec.body is not None:
-            gpose, goal_age = self._pose(self.goal_spec.body)
-            if gpose is not None:
-                self._goal_last = tuple(float(v) for v in gpose.position)
-        goal = self._goal_last
+            goal_pose, goal_age = self._pose(self.goal_spec.body)
+            if goal_pose is not None:
+                self._goal_last = tuple(float(v) for v in goal_pose.position)
         state, state_age, state_new = self.link.poll_state(now)
         if state and "bat" in state:
             self._battery = float(state["bat"])
         video_age = None if self.frames.last_arrival is None else now - self.frames.last_arrival
+        return Sensed(frame, t_frame, pose, pose_age, position, yaw, goal_pose, self._goal_last, goal_age,
+                      state, state_age, state_new, video_age)
 
-        # the policy, on a new frame
-        velocity = None
-        record = None
-        chw = None
-        if frame is not None and self._stack is not None:
-
-            chw = preprocess_frame(frame, self.policy.image_size)
+    def _think(self, now: float, s: "Sensed"):
+        """Preprocess a new frame into the stacks and, when a decision is due in the air, run the policy:
+        (velocity or None, the policy's log record or None, the decision's frame time, the frame's CHW)."""
+        t_frame, chw = s.t_frame, None
+        if s.frame is not None and self._stack is not None:
+            chw = preprocess_frame(s.frame, self.policy.image_size)
             self._preprocess_ms = (time.perf_counter() - t_frame) * 1e3  # from the frame's arrival
             self._stack.push(t_frame, chw.transpose(1, 2, 0))
             self._stack_stamps.append((t_frame, self.ns(t_frame)))
-            del self._stack_stamps[: max(0, len(self._stack_stamps) - self._stack._history.maxlen)]
-            if self._goal_stack is not None and position is not None and goal is not None:
+            del self._stack_stamps[: max(0, len(self._stack_stamps) - self._stack.capacity)]
+            if self._goal_stack is not None and s.position is not None and s.goal is not None:
                 # the goal vector of every frame, as the image stack keeps every frame (before takeoff too: both
                 # stacks hold what the drone saw and where it was, whatever rate the policy decides at)
-                self._push_goal(t_frame, position, yaw, goal, goal_vector)
+                self._push_goal(t_frame, s.position, s.yaw, s.goal, goal_vector)
         if self.settings.rate_hz <= 0:  # at the video rate: on every new frame
-            due = frame is not None
+            due = s.frame is not None
         else:  # at the configured rate, over the newest frame (its arrival starts the latency clock)
             due = bool(self._stack_stamps) and now - self._last_decision_t >= 1.0 / self.settings.rate_hz - 1e-4
             if due:
                 t_frame = self._stack_stamps[-1][0]
         airborne = self.supervisor.state in (State.FLYING, State.HOLDING)
-        if due and airborne and self.policy is not None and position is not None and goal is not None:
+        if due and airborne and self.policy is not None and s.position is not None and s.goal is not None:
             self._last_decision_t = now
-            velocity, record = self._decide(t_frame, position, yaw, goal, goal_vector)
+            velocity, record = self._decide(t_frame, s.position, s.yaw, s.goal, goal_vector)
+            return velocity, record, t_frame, chw
+        return None, None, t_frame, chw
 
-        decision = self.supervisor.step(Inputs(
-            now=now, position=position, yaw=yaw, pose_age=pose_age, video_age=video_age, state_age=state_age,
-            battery=self._battery, goal=goal, goal_radius=self.goal_spec.radius, goal_age=goal_age,
-            velocity=velocity,
-            signals=tuple(self.signals), fault=self.fault, model_error=self.model_error,
-            preflight_errors=self.preflight_errors, takeoff_result=self.link.takeoff_result,
-            landed=self.link.land_confirmed))
-        rc = self._execute(decision, state_age)
-        t_sent = time.perf_counter()
-        latency = None
-        if velocity is not None and rc is not None and t_frame is not None:
-            latency = (t_sent - t_frame) * 1e3
-            self.latencies_ms.append(latency)
+    def _inputs(self, now: float, s: "Sensed", velocity) -> Inputs:
+        """What the supervisor decides from."""
+        return Inputs(
+            now=now, position=s.position, yaw=s.yaw, pose_age=s.pose_age, video_age=s.video_age,
+            state_age=s.state_age, battery=self._battery, goal=s.goal, goal_radius=self.goal_spec.radius,
+            goal_age=s.goal_age, velocity=velocity, signals=tuple(self.signals), fault=self.fault,
+            model_error=self.model_error, preflight_errors=self.preflight_errors,
+            takeoff_result=self.link.takeoff_result, landed=self.link.land_confirmed)
 
-        # everything below is bookkeeping, after the command went out
-        if decision.state is State.FLYING and self._heading is None and yaw is not None:
-            self._heading = yaw
-        if frame is not None:
-            self.log.camera(self.ns(t_frame), frame)
+    def _record(self, now: float, s: "Sensed", chw, decision: Decision, record, rc, t_sent: float,
+                latency) -> None:
+        """Everything the log keeps of this pass, after the command went out."""
+        if decision.state is State.FLYING and self._heading is None and s.yaw is not None:
+            self._heading = s.yaw
+        if s.frame is not None:
+            self.log.camera(self.ns(s.t_frame), s.frame)
             if chw is not None:
-                self.log.observation(self.ns(t_frame), chw)
-        if pose is not None and self._last_pose_frame.get(self.drone) != pose.frame_number:
-            self._last_pose_frame[self.drone] = pose.frame_number
-            self.log.pose(self.ns(now), self.drone, pose.position, pose.orientation)
+                self.log.observation(self.ns(s.t_frame), chw)
+        if s.pose is not None and self._last_pose_frame.get(self.drone) != s.pose.frame_number:
+            self._last_pose_frame[self.drone] = s.pose.frame_number
+            self.log.pose(self.ns(now), self.drone, s.pose.position, s.pose.orientation)
             if self.supervisor.state in (State.TAKING_OFF, State.FLYING, State.HOLDING, State.LANDING):
-                self.path.add(position)
+                self.path.add(s.position)
                 if self.obstacles:
-
                     self.min_clearance = min(self.min_clearance,
-                                             clearance(position, self.obstacles, self.body_radius))
-        if self.goal_spec.body is not None:
-            gpose, _ = self._pose(self.goal_spec.body)
-            if gpose is not None and self._last_pose_frame.get(self.goal_spec.body) != gpose.frame_number:
-                self._last_pose_frame[self.goal_spec.body] = gpose.frame_number
-                self.log.pose(self.ns(now), self.goal_spec.body, gpose.position, gpose.orientation)
-        if state_new:
-            self.log.tello_state(self.ns(now), state)
+                                             clearance(s.position, self.obstacles, self.body_radius))
+        gpose = s.goal_pose
+        if gpose is not None and self._last_pose_frame.get(self.goal_spec.body) != gpose.frame_number:
+            self._last_pose_frame[self.goal_spec.body] = gpose.frame_number
+            self.log.pose(self.ns(now), self.goal_spec.body, gpose.position, gpose.orientation)
+        if s.state_new:
+            self.log.tello_state(self.ns(now), s.state)
         if record is not None:
             self.decisions += 1
             self.log.policy(self.ns(now), record)
@@ -509,11 +525,6 @@ class Flight:
                 self.log.event(self.ns(now), f"{decision.state.value}: {decision.reason}", level)
         self._last_decision = decision
         self._loop_times.append(now)
-        self._status(now, decision, goal, position, pose_age, record)
-        self._ticks += 1
-        if gc.get_count()[0] > 700:
-            gc.collect(0 if self._ticks % 50 else 1)
-        return decision
 
     def _push_goal(self, t_frame, position, yaw, goal, goal_vector) -> None:
 
@@ -724,6 +735,25 @@ class Flight:
             outcome = f"{self.collision}; supervisor: {outcome}"
         closest = None if not self.obstacles or self.min_clearance == math.inf else self.min_clearance
         return FlightSummary(outcome, duration, self.path.total, closest, str(self.log_path))
+
+
+@dataclass(frozen=True)
+class Sensed:
+    """What one pass of the loop read: the newest frame, the poses, the Tello's state, and their ages (s)."""
+
+    frame: np.ndarray | None  # RGB, new since the last pass
+    t_frame: float | None  # its arrival (perf_counter)
+    pose: object | None  # the drone's newest pose (mocap.pose_source), None when lost
+    pose_age: float | None
+    position: tuple[float, float, float] | None
+    yaw: float | None  # with the configured yaw offset
+    goal_pose: object | None
+    goal: tuple[float, float, float] | None  # the goal's last known position
+    goal_age: float | None
+    state: dict | None  # the Tello's state packet
+    state_age: float | None
+    state_new: bool
+    video_age: float | None
 
 
 @dataclass(frozen=True)
