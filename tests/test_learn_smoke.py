@@ -19,7 +19,7 @@ pytestmark = pytest.mark.slow
 TINY = ["--image-size", "32", "--frame-stack", "2", "--conv-channels", "8,16", "--hidden", "64",
         "--goal-hidden", "16", "--max-steps", "60", "--learning-starts", "100", "--train-frequency", "2",
         "--batch-size", "16", "--buffer-size", "2000", "--eval-every", "3", "--eval-episodes", "1",
-        "--checkpoint-every", "2", "--threads", "1"]
+        "--checkpoint-every", "2", "--threads", "1", "--init-from", "", "--surprise", "0"]
 
 
 def parse(argv):
@@ -48,6 +48,17 @@ def trained(tmp_path_factory):
                   "--out", str(out), "--quiet"] + TINY)
     assert train_mod.run(args) == 0
     return out
+
+
+def test_export_refuses_a_run_that_barely_trained(trained, tmp_path, capsys):
+    parser = argparse.ArgumentParser()
+    export_mod.add_arguments(parser)
+    assert export_mod.run(parser.parse_args([str(trained), "--out", str(tmp_path / "p.onnx")])) == 2
+    err = capsys.readouterr().err
+    assert "updates (fewer than 1000)" in err and "--allow-untrained" in err and not (tmp_path / "p.onnx").exists()
+    assert export_mod.run(parser.parse_args([str(trained), "--out", str(tmp_path / "p.onnx"),
+                                             "--allow-untrained"])) == 0
+    assert (tmp_path / "p.onnx").exists()
 
 
 def test_training_leaves_a_complete_run(trained):

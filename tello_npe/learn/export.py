@@ -281,13 +281,41 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="read the forward level cautiously: the smallest level whose probability softmax(Q / the "
                              "imitation temperature), summed from 'back off' up, reaches this (runtime.cautious_forward); "
                              "default: greedy")
+    parser.add_argument("--allow-untrained", action="store_true",
+                        help="export a run that made fewer than 1,000 updates (a smoke test's)")
     parser.add_argument("--mirror", action="store_true",
                         help="average the Q-values on each observation and on its left-right mirror "
                              "(tello_npe.learn.mirror.MirroredQ): twice the inference, one network's symmetry used")
 
 
+MIN_UPDATES = 1000
+"""Fewer updates than this and a run's network is close to its random start: export refuses it unless told."""
+
+
+def untrained_runs(run_dirs) -> list[str]:
+    """'RUN: N updates' for each run that made fewer than MIN_UPDATES updates (as its run.json says)."""
+    short = []
+    for run_dir in run_dirs:
+        record_path = Path(str(run_dir).split(":")[0]) / "run.json"
+        if not record_path.exists():
+            continue  # load_run names the missing record
+        updates = json.loads(record_path.read_text()).get("progress", {}).get("grad_steps", 0)
+        if updates < MIN_UPDATES:
+            short.append(f"{record_path.parent}: {updates} updates")
+    return short
+
+
 def run(args: argparse.Namespace) -> int:
     command = "tello-npe " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[1:2] == ["export"] else None
-    out, card = export(args.run_dir, args.out, args.weights, args.forward_quantile, command, args.mirror)
+    short = untrained_runs(args.run_dir)
+    if short and not args.allow_untrained:
+        print(f"tello-npe export: error: {'; '.join(short)} (fewer than {MIN_UPDATES}): the network is barely "
+              "trained; train longer, or --allow-untrained to export it anyway", file=sys.stderr)
+        return 2
+    try:
+        out, card = export(args.run_dir, args.out, args.weights, args.forward_quantile, command, args.mirror)
+    except (FileNotFoundError, ValueError) as e:
+        print(f"tello-npe export: error: {e}", file=sys.stderr)
+        return 2
     print(f"wrote {out} and {card}")
     return 0

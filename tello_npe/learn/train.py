@@ -899,6 +899,10 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
     torch.save(learner.online.state_dict(), out / "policy.pt")
     write_record("finished" if stop_reason == "done" else f"stopped ({stop_reason})")
     plot_curves(curves_path, out / "curves.png", s.success_window)
+    if learner.grad_steps < 1000:  # export.MIN_UPDATES: say so now, not when eval shows 0%
+        print(f"warning: {out} made {learner.grad_steps} updates (learning starts after {s.learning_starts} steps; "
+              f"this run took {state['env_steps']}): its network is barely trained and export will refuse it "
+              "without --allow-untrained", file=sys.stderr, flush=True)
     if not quiet:
         print(f"finished: {state['episodes']} episodes, {state['env_steps']} steps, {learner.grad_steps} updates "
               f"in {state['wall_seconds'] / 60:.1f} min ({stop_reason}); wrote {out}/policy.pt", flush=True)
