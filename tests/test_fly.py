@@ -424,11 +424,9 @@ def test_refuses_without_a_pose_or_video(work):
 def test_dry_run_runs_everything_but_takeoff(work):
     log_path = work["dir"] / "dry.mcap"
     proc = start_fly("--arena", "lab", "--goal", "box", "--model", work["model"], "--dry-run", "--log", str(log_path))
-    wait_for_state(proc, log_path, "FLYING")
-    time.sleep(1.0)
-    proc.send_signal(signal.SIGINT)
-    code, out, err, twin = finish(proc)
+    code, out, err, twin = finish(proc)  # it ends by itself after the dry run's 5 s of decisions
     assert code == 0, err[-3000:]
+    assert "dry run ok" in out
     assert not twin["flew"] and twin["mock"]["rc"] == 0 and "takeoff" not in twin["mock"]["events"]
     data = read_flight_log(log_path)
     assert data.complete and data.meta("flight", "dry_run") is True

@@ -392,6 +392,23 @@ def test_dry_run_never_takes_off_and_ignores_the_floor():
     assert d.state is State.LANDED and d.command.action is Action.NONE
 
 
+def test_a_dry_run_ends_by_itself_with_dry_run_ok():
+    s = airborne(dry_run=True)
+    for k in range(1, 60):
+        d = s.step(ok(k * 0.1))
+    assert d.state is State.LANDED and s.outcome.success
+    assert str(s.outcome).startswith("success: dry run ok: preflight passed and the policy decided")
+    assert CFG.dry_run_time == 5.0 and s.dry_run_decisions >= 45
+
+
+def test_a_dry_run_whose_policy_never_decides_fails():
+    s = airborne(dry_run=True)
+    for k in range(1, 60):
+        d = s.step(ok(k * 0.1, velocity=None))
+    assert d.state is State.LANDED and not s.outcome.success
+    assert "the policy never decided" in str(s.outcome)
+
+
 def test_transitions_are_recorded_with_times_and_reasons():
     s = airborne()
     s.step(ok(1.0, pose_age=0.5))

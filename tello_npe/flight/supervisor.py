@@ -84,6 +84,9 @@ class SupervisorConfig:
     """Look-ahead (s) of the obstacle keep-out: at 1 m/s the clamp begins this many metres before it."""
     max_flight_time: float = 90.0
     """Land after this long in the air (s), counted from the takeoff command."""
+    dry_run_time: float = 5.0
+    """A dry run (`fly --dry-run`) lets the policy decide this long (s) with the motors off, then ends: "dry run
+    ok" when it decided at least once, aborted when it never could."""
     max_horizontal_speed: float = 1.0
     """Horizontal speed commands are capped to this norm (m/s)."""
     max_vertical_speed: float = 0.5
@@ -333,7 +336,7 @@ class Outcome:
         return self.kind == "success"
 
     def __str__(self) -> str:
-        return self.kind if not self.reason or self.kind == "success" else f"{self.kind}: {self.reason}"
+        return self.kind if not self.reason else f"{self.kind}: {self.reason}"
 
 
 @dataclass(frozen=True)
@@ -419,6 +422,7 @@ class Supervisor:
         self._goal_stale = False
         self._started: float | None = None
         self._takeoff_time: float | None = None
+        self.dry_run_decisions = 0  # policy decisions a dry run saw
         self._landing_since: float | None = None
         self._last_land_sent: float | None = None
         self._low_since: float | None = None
@@ -584,6 +588,16 @@ class Supervisor:
             return self._land(x, f"battery low ({x.battery:.0f}% < {c.min_battery_flight:.0f}%)", events)
         if self.flight_time(x.now) > c.max_flight_time:
             return self._land(x, f"flight time limit ({c.max_flight_time:.0f} s)", events)
+        if self.dry_run:
+            if x.velocity is not None:
+                self.dry_run_decisions += 1
+            if self.flight_time(x.now) > c.dry_run_time:
+                n = self.dry_run_decisions
+                self.outcome = Outcome("success", f"dry run ok: preflight passed and the policy decided {n} times "
+                                                  f"in {c.dry_run_time:g} s with the motors off") if n else \
+                    Outcome("aborted", f"dry run: the policy never decided in {c.dry_run_time:g} s (no frame, pose or "
+                                       "goal reached it)")
+                return self._land(x, "dry run over", events)
         if x.pose_age is None or x.pose_age > c.pose_land_age or x.position is None or x.yaw is None:
             return self._land(x, f"drone pose lost ({_age(x.pose_age)})", events)
         if x.video_age is None or x.video_age > c.video_land_age:
