@@ -38,8 +38,8 @@ from tello_npe.actions import N_LEVELS, action_to_velocity, hold_altitude_and_he
 from tello_npe.apf import APFParams, apf_velocity, in_view, remembered, velocity_levels
 from tello_npe.arena import DEFAULT_ALTITUDE, Arena, load_arena
 from tello_npe.geometry import goal_vector
-from tello_npe.camera import CameraParams
-from tello_npe.observation import DEFAULT_DISTANCE_SCALE, FrameStack, goal_features
+from tello_npe.camera import CameraParams, same_view
+from tello_npe.observation import DEFAULT_DISTANCE_SCALE, CanonicalView, FrameStack, goal_features, preprocess_frame
 from sim.randomize import NOMINAL, Conditions, Randomization, apply_picture, light_direction, palette_colors
 from sim.surprise import surprise_layout
 from sim.twin import MotionParams, Twin
@@ -58,7 +58,8 @@ class TelloNPEEnv(gym.Env):
                  teacher_view_deg: float | None = None, teacher_memory: bool = False, frame_spacing: int = 1,
                  teacher_escape: str = "goal", camera: CameraParams | None = None,
                  randomization: Randomization | None = None,
-                 surprise: int = 0, render_mode: str | None = None, seed: int | None = None):
+                 surprise: int = 0, canonical: CameraParams | None = None, reproject: bool = True,
+                 render_mode: str | None = None, seed: int | None = None):
         self.arena = arena if isinstance(arena, Arena) else load_arena(arena)
         self.image_size, self.frame_stack = image_size, frame_stack
         self.max_steps, self.step_seconds, self.max_speed = max_steps, step_seconds, max_speed
@@ -85,6 +86,10 @@ class TelloNPEEnv(gym.Env):
         # The world each episode is flown in (sim/randomize.py): the camera (this one, or drawn around it), the
         # picture, colours, light, video latency, the drone's response and the altitude it holds.
         self.surprise = int(surprise)  # at most this many unmapped boxes per episode (0 to this, drawn)
+        # The policy sees through the canonical camera: frames of any other are re-projected into it.
+        self.canonical = canonical or CameraParams()
+        self.reproject = reproject  # False: frames as the camera takes them (a policy from before re-projection)
+        self._view: CanonicalView | None = None
         self.camera = camera or CameraParams()
         self.randomization = randomization or NOMINAL
         self.conditions = Conditions(diagonal_fov_deg=self.camera.diagonal_fov_deg, pitch_deg=self.camera.pitch_deg,
@@ -181,7 +186,20 @@ class TelloNPEEnv(gym.Env):
             self.twin.paint(light=light)
 
     def _picture(self) -> np.ndarray:
-        return apply_picture(self.twin.render(self.image_size, self.image_size), self.conditions, self._world_rng)
+        """The observation's frame: rendered by the episode's camera, re-projected into the canonical one (with
+        the camera as a calibration would believe it) when they differ, then the picture's conditions."""
+        if self._view is None:
+            frame = self.twin.render(self.image_size, self.image_size)
+        else:  # rendered at twice the size, so that the re-projection has detail to spare
+            big = self.twin.render(2 * self.image_size, 2 * self.image_size)
+            frame = preprocess_frame(big, self.image_size, self._view).transpose(1, 2, 0)
+        return apply_picture(np.ascontiguousarray(frame), self.conditions, self._world_rng)
+
+    def _make_view(self) -> None:
+        c, cam = self.conditions, self.twin.camera
+        believed = cam.with_fov(cam.diagonal_fov_deg + c.calibration_error[0], cam.pitch_deg + c.calibration_error[1])
+        self._view = None if not self.reproject or (same_view(cam, self.canonical) and same_view(believed, cam)) \
+            else CanonicalView(believed, self.canonical, self.image_size)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
@@ -205,6 +223,7 @@ class TelloNPEEnv(gym.Env):
                     continue
         self.twin.reset(layout=layout, flying=True, altitude=self.altitude)
         self._apply_conditions()
+        self._make_view()
         self._steps, self._path_length, self._energy = 0, 0.0, 0.0
         self._distance = self._goal()[0]
         self._clearance = self.twin.clearance()

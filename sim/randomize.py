@@ -53,6 +53,7 @@ class Conditions:
     rc_scale: float = 1.0  # the drone's speed per command, relative to the nominal
     tau_horizontal: float = 0.25  # s: the drone's response lag
     altitude: float = 1.0  # m: the height the hold keeps
+    calibration_error: tuple[float, float] = (0.0, 0.0)  # deg: believed minus true field of view and pitch
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
@@ -95,6 +96,9 @@ class Randomization:
     """drone response lag, seconds"""
     altitude: Span = (1.0, 1.0)
     """flight altitude the hold keeps, m"""
+    calibration_error_deg: float = 0.0
+    """the camera the frames are re-projected with (its camera.toml) is off by up to this in field of view and
+    in pitch, as a calibration is (tello_npe.observation.CanonicalView)"""
     nominal_probability: float = 0.0
     """probability that an episode is flown in the nominal world instead (the twin's camera, the arena's
     colours): the skill in the home arenas is kept while the rest is learnt"""
@@ -114,7 +118,9 @@ class Randomization:
             light_elevation_deg=_draw(rng, (25.0, 85.0)) if self.light else 60.0,
             light_azimuth_deg=_draw(rng, (-180.0, 180.0)) if self.light else 37.0,
             latency_s=_draw(rng, self.latency_s), rc_scale=_draw(rng, self.rc_scale),
-            tau_horizontal=_draw(rng, self.tau_horizontal), altitude=_draw(rng, self.altitude))
+            tau_horizontal=_draw(rng, self.tau_horizontal), altitude=_draw(rng, self.altitude),
+            calibration_error=tuple(float(v) for v in rng.uniform(-1, 1, 2) * self.calibration_error_deg)
+            if self.calibration_error_deg else (0.0, 0.0))
 
     def to_dict(self) -> dict:
         return {k: (list(v) if isinstance(v, tuple) else v) for k, v in asdict(self).items()}
@@ -148,7 +154,7 @@ TRAINING = Randomization(
     brightness=(0.55, 1.5), contrast=(0.6, 1.35), color_gain=0.2, gamma=(0.75, 1.35),
     blur_px=(0.0, 1.0), noise_std=(0.0, 8.0), jpeg_quality=(30.0, 90.0), jpeg_probability=0.3,
     palette=("jitter", "muted", "muted"), light=True, latency_s=(0.0, 0.25), rc_scale=(0.7, 1.35),
-    tau_horizontal=(0.18, 0.4), altitude=(0.8, 1.3), nominal_probability=0.25)
+    tau_horizontal=(0.18, 0.4), altitude=(0.8, 1.3), calibration_error_deg=1.5, nominal_probability=0.25)
 """What the shipped policy trains with: the real Tello's guessed camera (55 x 43 deg, i.e. 69 deg diagonal, about
 11 deg down, or DJI's 82.6 deg) with a few degrees to spare, the picture's exposure and white balance, the link's
 compression and latency, the drone's response, colours of low and medium saturation; a quarter of the episodes in
@@ -158,7 +164,7 @@ x0.6-1.4, all episodes randomised: after 12 minutes it flew 16-30% of its episod
 STRESS = replace(
     TRAINING, diagonal_fov_deg=(60.0, 85.0), pitch_deg=(-15.0, 5.0), brightness=(0.45, 1.7),
     palette=("muted", "vivid"), jpeg_probability=0.5, latency_s=(0.0, 0.3), rc_scale=(0.5, 1.5),
-    tau_horizontal=(0.15, 0.45), nominal_probability=0.0)
+    tau_horizontal=(0.15, 0.45), calibration_error_deg=1.5, nominal_probability=0.0)
 """Everything at once for the suite: the realistic ranges, some beyond training's (vivid colours, darker and
 brighter light, rc scale x0.5 to x1.5)."""
 

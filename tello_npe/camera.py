@@ -6,7 +6,7 @@ read from `camera.toml` (`tello-npe camera calibrate` measures one); the twin
 renders with it, the model card records the range a policy was trained on,
 and `fly` checks the drone's camera against that range before takeoff.
 
-Pure: no PyBullet, no torch; flight code imports it.
+Pure: no PyBullet, no torch; flight code imports it (numpy only).
 """
 
 from __future__ import annotations
@@ -14,6 +14,8 @@ from __future__ import annotations
 import math
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
+
+import numpy as np
 
 from tello_npe.tomlfile import read_toml
 
@@ -143,3 +145,47 @@ def _toml_value(v) -> str:
     if isinstance(v, (list, tuple)):
         return "[" + ", ".join(_toml_value(x) for x in v) + "]"
     return '"' + str(v).replace("\\", "\\\\").replace('"', '\\"') + '"'
+
+
+def _basis(pitch_deg: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Forward, right and up of a camera pitched by `pitch_deg` (+ up), in the body frame (x fwd, y left, z up):
+    the twin's `_camera_frame` at yaw 0."""
+    p = math.radians(pitch_deg)
+    return (np.array([math.cos(p), 0.0, math.sin(p)]), np.array([0.0, -1.0, 0.0]),
+            np.array([-math.sin(p), 0.0, math.cos(p)]))
+
+
+def view_map(src: CameraParams, dst: CameraParams, out_w: int, out_h: int, src_w: int, src_h: int):
+    """Where each pixel of a `dst` picture (out_w x out_h) looks in a `src` picture (src_w x src_h).
+
+    Both are pinholes on the same lens centre (only field of view, aspect and pitch differ), with the twin's
+    pixel model: the optics fill the picture whatever its pixel shape. Returns float32 (map_x, map_y) for
+    cv2.remap; a ray that leaves the src picture (or points behind it) maps outside it.
+    """
+    def grid(cam: CameraParams, w: int, h: int):
+        tan_v = math.tan(math.radians(cam.vertical_fov_deg) / 2)
+        kx = (2 * (np.arange(w) + 0.5) / w - 1) * tan_v * cam.aspect
+        ky = (1 - 2 * (np.arange(h) + 0.5) / h) * tan_v
+        return np.meshgrid(kx, ky), tan_v
+
+    (kx, ky), _ = grid(dst, out_w, out_h)
+    f0, r0, u0 = _basis(dst.pitch_deg)
+    rays = f0[:, None, None] + kx[None] * r0[:, None, None] + ky[None] * u0[:, None, None]  # (3, H, W)
+    f1, r1, u1 = _basis(src.pitch_deg)
+    depth = np.tensordot(f1, rays, axes=1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        kx1 = np.tensordot(r1, rays, axes=1) / depth
+        ky1 = np.tensordot(u1, rays, axes=1) / depth
+    tan_v1 = math.tan(math.radians(src.vertical_fov_deg) / 2)
+    map_x = ((kx1 / (tan_v1 * src.aspect)) + 1) * src_w / 2 - 0.5
+    map_y = (1 - ky1 / tan_v1) * src_h / 2 - 0.5
+    behind = ~(depth > 1e-6)
+    map_x[behind] = -1e6
+    map_y[behind] = -1e6
+    return map_x.astype(np.float32), map_y.astype(np.float32)
+
+
+def same_view(a: CameraParams, b: CameraParams, tolerance_deg: float = 1e-6) -> bool:
+    """Do the two cameras see the same picture (field of view, aspect and pitch)?"""
+    return (abs(a.diagonal_fov_deg - b.diagonal_fov_deg) <= tolerance_deg and abs(a.pitch_deg - b.pitch_deg)
+            <= tolerance_deg and abs(a.aspect - b.aspect) <= 1e-9)

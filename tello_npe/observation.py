@@ -20,13 +20,54 @@ import numpy as np
 DEFAULT_DISTANCE_SCALE = 10.0  # m: goal distance is fed to the network as distance / scale
 
 
-def preprocess_frame(rgb: np.ndarray, size: int) -> np.ndarray:
-    """One RGB frame (H, W, 3) uint8 to (3, size, size) uint8."""
+def preprocess_frame(rgb: np.ndarray, size: int, view: "CanonicalView | None" = None) -> np.ndarray:
+    """One RGB frame (H, W, 3) uint8 to (3, size, size) uint8: area-resized, or re-projected by `view` into the
+    camera the policy was trained to see."""
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
         raise ValueError(f"expected an RGB uint8 frame (H, W, 3), got {rgb.dtype} {rgb.shape}")
-    if rgb.shape[0] != size or rgb.shape[1] != size:
+    if view is not None:
+        rgb = view(rgb)
+    elif rgb.shape[0] != size or rgb.shape[1] != size:
         rgb = cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
     return np.ascontiguousarray(rgb.transpose(2, 0, 1))
+
+
+class CanonicalView:
+    """Frames of a measured camera, re-projected into the canonical camera the policy sees.
+
+    A drone's lens and tilt (camera.toml) differ from the twin's; a pinhole that only turns and zooms about its
+    centre maps onto another exactly, so the policy sees every obstacle where it would through the canonical
+    camera (the card's `preprocessing.canonical_camera`), and what the real lens does not cover is left black.
+    Training draws cameras, renders with them and re-projects here, with the camera believed a little off, as
+    a calibration is; the flight re-projects the real frames with its camera.toml. The frame is first shrunk
+    by area to 4x the output, so that the re-projection does not alias.
+    """
+
+    OVERSAMPLE = 4
+
+    def __init__(self, camera, canonical, size: int):
+        self.camera, self.canonical, self.size = camera, canonical, size
+        self._maps: dict[tuple[int, int], tuple[np.ndarray, np.ndarray, tuple[int, int] | None]] = {}
+
+    def _map_for(self, h: int, w: int):
+        key = (h, w)
+        if key not in self._maps:
+            from tello_npe.camera import view_map
+
+            # shrink the source to about OVERSAMPLE output pixels per output pixel of its own field
+            shrink = min(1.0, self.OVERSAMPLE * self.size / max(h, w))
+            sw, sh = max(1, round(w * shrink)), max(1, round(h * shrink))
+            mx, my = view_map(self.camera, self.canonical, self.size * self.OVERSAMPLE, self.size * self.OVERSAMPLE,
+                              sw, sh)
+            self._maps[key] = (mx, my, None if (sw, sh) == (w, h) else (sw, sh))
+        return self._maps[key]
+
+    def __call__(self, rgb: np.ndarray) -> np.ndarray:
+        mx, my, shrink_to = self._map_for(*rgb.shape[:2])
+        if shrink_to is not None:
+            rgb = cv2.resize(rgb, shrink_to, interpolation=cv2.INTER_AREA)
+        big = cv2.remap(rgb, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT, borderValue=(0, 0, 0))
+        return cv2.resize(big, (self.size, self.size), interpolation=cv2.INTER_AREA)
 
 
 class StepStack:

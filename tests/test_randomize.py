@@ -99,24 +99,30 @@ def test_nominal_world_keeps_the_given_camera():
     env.close()
 
 
-def test_camera_pitch_and_field_of_view_change_the_picture():
-    """Looking down shows more floor; a narrower lens makes the box ahead fill more of the picture."""
+def test_any_camera_is_seen_through_the_canonical_one():
+    """Another lens or tilt is re-projected into the canonical camera: the box stands where the canonical camera
+    shows it, and what the lens does not cover is black (a pitched-down camera misses the top, a narrow one the
+    rim)."""
     def picture(**cam):
         env = TelloNPEEnv(OPEN, image_size=48, frame_stack=1, camera=CameraParams(**cam), randomize_appearance=False)
         obs, _ = env.reset(seed=0)
+        raw = env.twin.render(48, 48)
         env.close()
-        return obs["image"].transpose(1, 2, 0)
+        return obs["image"].transpose(1, 2, 0), raw
 
-    level, down = picture(), picture(pitch_deg=-20.0)
-    floor = np.asarray(OPEN.floor_color) * 255
-
-    def floor_rows(img):  # rows whose middle pixel is near the floor's colour (lit or in a dark tile)
-        return sum(np.abs(img[r, 24].astype(float) - floor).max() < 90 for r in range(48))
-
-    assert floor_rows(down) > floor_rows(level) + 4
-    wide, narrow = picture(diagonal_fov_deg=90.0), picture(diagonal_fov_deg=50.0)
-    red = lambda img: int(((img[..., 0] > 100) & (img[..., 1] < 60)).sum())  # noqa: E731 - the red box
-    assert red(narrow) > 1.5 * red(wide) > 0
+    level, level_raw = picture()
+    red = lambda img: (img[..., 0] > 100) & (img[..., 1] < 60)  # noqa: E731 - the red box
+    for cam in ({"pitch_deg": -15.0}, {"diagonal_fov_deg": 60.0}, {"diagonal_fov_deg": 88.0, "pitch_deg": 5.0}):
+        seen, raw = picture(**cam)
+        assert not np.array_equal(raw, level_raw)  # the lens itself sees differently
+        ys, xs = np.nonzero(red(seen))
+        y0, x0 = np.nonzero(red(level))
+        assert len(ys) == pytest.approx(len(y0), rel=0.3), cam  # as large as the canonical camera has it
+        assert abs(xs.mean() - x0.mean()) < 1.0 and abs(ys.mean() - y0.mean()) < 1.0, cam  # and where
+    down, _ = picture(pitch_deg=-15.0)
+    assert down[:6].max() == 0 and down[-6:].max() > 0  # the top is not covered, the bottom is
+    narrow, _ = picture(diagonal_fov_deg=60.0)
+    assert narrow[:, :4].max() == 0 and narrow[:, -4:].max() == 0 and narrow[24, 24].max() > 0
 
 
 def test_latency_shows_a_frame_from_before_the_step():

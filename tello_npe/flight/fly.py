@@ -67,7 +67,8 @@ from tello_npe.flight.supervisor import (Action, Decision, Geofence, Inputs, Sta
 from tello_npe.flight.log import FlightLogWriter
 from tello_npe.flight.summary import FlightSummary, PathMeter, obstacles_to_json, percentile
 from tello_npe.geometry import clearance, goal_vector, yaw_from_quaternion
-from tello_npe.observation import DEFAULT_DISTANCE_SCALE, TimedFrameStack, TimedStack, goal_features, preprocess_frame
+from tello_npe.observation import (DEFAULT_DISTANCE_SCALE, CanonicalView, TimedFrameStack, TimedStack, goal_features,
+                                   preprocess_frame)
 from tello_npe.tomlfile import read_toml
 
 EXIT_SUCCESS, EXIT_ABORTED, EXIT_REFUSED, EXIT_USAGE = 0, 1, 3, 2
@@ -316,13 +317,15 @@ class Flight:
                  supervisor_config: SupervisorConfig, settings: FlightSettings, drone: str, dry_run: bool,
                  log_path: Path, metadata: dict, obstacles, body_radius: float, wake: threading.Event,
                  frames: FrameSlot, preflight_errors: tuple[str, ...] = (), quiet: bool = False,
-                 stream=sys.stderr, clearance_obstacles=None, ground_truth=None, warnings: tuple[str, ...] = ()):
+                 stream=sys.stderr, clearance_obstacles=None, ground_truth=None, warnings: tuple[str, ...] = (),
+                 view: CanonicalView | None = None):
         """`obstacles`: what the supervisor's keep-out knows (the arena file's, or the twin's mapped ones);
         `clearance_obstacles`: what the clearance is judged against (default the same; with `--sim`, everything
         the twin holds, surprises included). `ground_truth`: with `--sim`, a callable returning the twin's report
         (phase, crashed, crash_reason, collided_with), asked once the flight ends, before the log closes.
         `warnings`: preflight warnings, written to the log as WARNING events."""
         self.arena, self.goal_spec, self.link, self.poses, self.policy = arena, goal, link, poses, policy
+        self.view = view  # the measured camera's frames re-projected into the policy's canonical camera
         self.model_error, self.cfg, self.settings, self.drone = model_error, supervisor_config, settings, drone
         self.dry_run, self.body_radius = dry_run, body_radius
         self.obstacles = list(obstacles if clearance_obstacles is None else clearance_obstacles)
@@ -450,7 +453,7 @@ class Flight:
         (velocity or None, the policy's log record or None, the decision's frame time, the frame's CHW)."""
         t_frame, chw = s.t_frame, None
         if s.frame is not None and self._stack is not None:
-            chw = preprocess_frame(s.frame, self.policy.image_size)
+            chw = preprocess_frame(s.frame, self.policy.image_size, self.view)
             self._preprocess_ms = (time.perf_counter() - t_frame) * 1e3  # from the frame's arrival
             self._stack.push(t_frame, chw.transpose(1, 2, 0))
             self._stack_stamps.append((t_frame, self.ns(t_frame)))
@@ -737,6 +740,17 @@ class Flight:
         return FlightSummary(outcome, duration, self.path.total, closest, str(self.log_path))
 
 
+def canonical_view(camera, policy) -> CanonicalView | None:
+    """How the flight's frames reach the policy: re-projected from the measured camera into the policy's canonical
+    camera when both are known and differ; None (resized as they come) for an unmeasured camera or an older card."""
+    from tello_npe.camera import same_view
+
+    canonical = policy.canonical_camera
+    if camera is None or canonical is None or same_view(camera, canonical):
+        return None
+    return CanonicalView(camera, canonical, policy.image_size)
+
+
 @dataclass(frozen=True)
 class Sensed:
     """What one pass of the loop read: the newest frame, the poses, the Tello's state, and their ages (s)."""
@@ -906,6 +920,7 @@ def run(args: argparse.Namespace) -> int:
 
     # the camera against what the policy trained on: a warning, not a refusal (the supervisor keeps it safe)
     warnings: list[str] = []
+    view = None
     if camera is None:
         from tello_npe.camera import CameraParams
 
@@ -916,6 +931,10 @@ def run(args: argparse.Namespace) -> int:
         camera_checked, camera_source = camera, args.camera
     if policy is not None:
         warnings = camera_warnings(camera_checked, policy.world, camera_source)
+        try:
+            view = canonical_view(camera, policy)
+        except ValueError as e:  # ModelCardError: a malformed canonical_camera; preflight refuses the model
+            model_error = str(e)
     for text in warnings:
         print(text, file=sys.stderr)
 
@@ -957,7 +976,8 @@ def run(args: argparse.Namespace) -> int:
         "config": {"supervisor": sup_cfg.to_dict(), "flight": asdict(settings)}, "versions": _versions(),
         "obstacles": obstacles_to_json(obstacles), "supervisor_obstacles": obstacles_to_json(known),
         "surprise_obstacles": obstacles_to_json(surprise), "body_radius": body_radius, "dry_run": bool(args.dry_run),
-        "camera": {"file": args.camera or "", **asdict(camera_checked)}, "camera_warnings": warnings,
+        "camera": {"file": args.camera or "", **asdict(camera_checked), "reprojected": view is not None},
+        "camera_warnings": warnings,
         "observation": {} if policy is None else {
             "image_size": policy.image_size, "frame_stack": policy.frame_stack,
             "interval": policy.frame_interval, "goal_stack": policy.goal_stack,
@@ -994,7 +1014,7 @@ def run(args: argparse.Namespace) -> int:
                         supervisor_config=sup_cfg, settings=settings, drone=args.drone, dry_run=args.dry_run,
                         log_path=log_path, metadata=metadata, obstacles=known, clearance_obstacles=obstacles,
                         body_radius=body_radius, wake=wake, frames=frames, preflight_errors=tuple(preflight_errors),
-                        quiet=args.quiet, warnings=tuple(warnings),
+                        quiet=args.quiet, warnings=tuple(warnings), view=view,
                         ground_truth=None if sim is None else (lambda: sim.report(announce=True)))
         return flight.run()
     finally:

@@ -87,7 +87,8 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
                              "twin's environment gives the newest only (goal stacking was deleted from training)")
         env = TelloNPEEnv(arena=arena, image_size=policy.image_size, frame_stack=policy.frame_stack,
                           max_steps=max_steps, step_seconds=policy.step_seconds, frame_spacing=policy.frame_spacing,
-                          max_speed=policy.max_speed, randomization=world, camera=camera)
+                          max_speed=policy.max_speed, randomization=world, camera=camera,
+                          canonical=policy.canonical_camera, reproject=policy.canonical_camera is not None)
 
         def act(image, goal):
             a = policy.act(image, goal)

@@ -156,6 +156,10 @@ def make_card(record: dict, net: QNetwork, onnx_path: Path, sha256: str, weights
                       "TimedFrameStack); the first frame of an episode fills the stack",
             "dtype": "uint8 0..255; the graph scales to [0, 1] itself",
             "channels": f"{cfg.frame_stack} frames x RGB = {cfg.in_channels}",
+            **({"canonical_camera": env["world"]["canonical_camera"],
+                "camera": "frames of any other camera are re-projected into canonical_camera by "
+                          "tello_npe.observation.CanonicalView(camera.toml's camera, canonical_camera, image_size)"}
+               if "canonical_camera" in env.get("world", {}) else {}),
         },
         "action_levels": list(env["action_levels"]),
         "heads": list(HEAD_NAMES),

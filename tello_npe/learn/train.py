@@ -539,7 +539,7 @@ def env_description(env, s: Settings) -> dict:
     }
     u = env.unwrapped
     world = {"randomization": s.randomization, "ranges": u.randomization.to_dict(),
-             "camera": dataclasses.asdict(u.camera)}
+             "camera": dataclasses.asdict(u.camera), "canonical_camera": dataclasses.asdict(u.canonical)}
     return {
         "world": world,
         "action_levels": list(actions.LEVELS),

@@ -344,6 +344,21 @@ class Policy:
         return int(self.card["goal_features"].get("stack", 1))
 
     @property
+    def canonical_camera(self):
+        """The camera the policy sees through (`preprocessing.canonical_camera`): a measured camera's frames are
+        re-projected into it (tello_npe.observation.CanonicalView). None for cards from before it existed: their
+        frames are resized as they come."""
+        from tello_npe.camera import CameraError, parse_camera
+
+        table = self.card.get("preprocessing", {}).get("canonical_camera")
+        if table is None:
+            return None
+        try:
+            return parse_camera({"camera": table}, f"{self.card_path}: preprocessing.canonical_camera")
+        except CameraError as e:
+            raise ModelCardError(str(e)) from None
+
+    @property
     def world(self) -> dict | None:
         """The world the policy trained in (camera and randomisation ranges), where the card records it: `world`
         (export's place), else `training.settings.world` or `env.world`; None for older cards. Not validated:
