@@ -48,7 +48,8 @@ def test_home_cells_have_no_suite_target():
 
 def test_a_small_suite_runs_policy_and_teacher_on_the_same_worlds(tmp_path):
     cells = [c for c in suite.robustness_cells() if c.name in ("lab", "pitch -15 deg, lab")]
-    rows = suite.run_suite(str(MODEL), cells, episodes=2, seed=3, jobs=1, progress=lambda line: None)
+    rows = suite.run_suite(str(MODEL.with_name("npe_nominal.onnx")), cells, episodes=2, seed=3, jobs=1,
+                           progress=lambda line: None)
     assert [r["cell"] for r in rows] == ["lab", "pitch -15 deg, lab"]
     for r in rows:
         assert r["policy"]["episodes"] == 2 and r["teacher"]["episodes"] == 2
@@ -89,3 +90,16 @@ def test_eval_finds_a_project_model_from_any_directory(tmp_path):
                          cwd=tmp_path)
     assert out.returncode == 0, out.stderr
     assert "lab " in out.stdout
+
+
+def test_teacher_figures_are_lent_between_runs_of_the_same_cells():
+    cells = [c for c in suite.robustness_cells() if c.name == "lab"]
+    first = suite.run_suite(str(MODEL.with_name("npe_nominal.onnx")), cells, episodes=2, seed=3, jobs=1,
+                            progress=lambda line: None)
+    seen = []
+    second = suite.run_suite(str(MODEL.with_name("npe_nominal.onnx")), cells, episodes=2, seed=3, jobs=1,
+                             progress=seen.append, teacher_rows=first)
+    assert second[0]["teacher"] == first[0]["teacher"] and len(seen) == 1  # only the policy flew again
+    third = suite.run_suite(str(MODEL.with_name("npe_nominal.onnx")), cells, episodes=2, seed=4, jobs=1,
+                            progress=seen.append, teacher_rows=first)
+    assert len(seen) == 3  # other layouts: the teacher flies them

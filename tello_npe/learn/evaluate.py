@@ -150,6 +150,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "--world and --method are then ignored")
     parser.add_argument("--jobs", type=int, default=2, help="--suite: processes running cells side by side")
     parser.add_argument("--plot", help="--suite: write a PNG heat map of the table here")
+    parser.add_argument("--teacher-from", metavar="SUITE.json",
+                        help="--suite: take the teacher's figures from another model's suite --json on the same "
+                             "layouts and worlds (the teacher never sees the policy)")
     parser.add_argument("--json", action="store_true", help="print JSON instead of a table")
     parser.add_argument("--update-card", action="store_true",
                         help="record the results in the model card (models/NAME.json) under evaluation.ARENA")
@@ -174,7 +177,11 @@ def run_suite_command(args: argparse.Namespace, camera) -> int:
     escape = settings.get("teacher_escape", "goal")  # the teacher the policy learnt from
     cells = suite.robustness_cells()
     progress = (lambda line: print(line, file=sys.stderr, flush=True))  # noqa: E731
-    rows = suite.run_suite(args.model, cells, args.episodes, args.seed, args.jobs, escape, camera, progress)
+    lent = None
+    if args.teacher_from:
+        data = json.loads(Path(args.teacher_from).read_text())
+        lent = data.get("cells", []) if isinstance(data, dict) else []
+    rows = suite.run_suite(args.model, cells, args.episodes, args.seed, args.jobs, escape, camera, progress, lent)
     if args.plot:
         suite.heat_map(rows, Path(args.plot), f"{args.model}: {args.episodes} layouts a cell, seed {args.seed}")
     if args.json:

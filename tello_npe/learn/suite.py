@@ -18,6 +18,7 @@ least 85% wherever the teacher reaches 95%; `everything` asks for 80%.
 
 from __future__ import annotations
 
+import json
 import math
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -85,11 +86,23 @@ def _run_cell(job) -> tuple[int, str, dict]:
 
 
 def run_suite(model: str, cells: list[Cell], episodes: int, seed: int, jobs: int = 2, teacher_escape: str = "drone",
-              camera=None, progress=print) -> list[dict]:
-    """Every cell with the policy and the teacher; rows in cell order with both summaries and the verdict."""
-    work = [(i, m, model, c, episodes, seed, teacher_escape, camera) for i, c in enumerate(cells)
-            for m in ("policy", "apf")]
+              camera=None, progress=print, teacher_rows: list[dict] | None = None) -> list[dict]:
+    """Every cell with the policy and the teacher; rows in cell order with both summaries and the verdict.
+
+    `teacher_rows` (another run's rows, e.g. of another policy) lend their teacher figures to cells run on the
+    same layouts, worlds and teacher: the teacher never sees the policy, so it need not fly them again.
+    """
+    lent = {}
+    for r in teacher_rows or ():
+        if r.get("episodes") == episodes and r.get("seed") == seed and r.get("teacher_escape") == teacher_escape:
+            lent[(r["group"], r["cell"], json.dumps(r["world"], sort_keys=True))] = r["teacher"]
     results: dict[tuple[int, str], dict] = {}
+    for i, c in enumerate(cells):
+        key = (c.group, c.name, json.dumps(c.world.to_dict(), sort_keys=True))
+        if key in lent:
+            results[(i, "apf")] = lent[key]
+    work = [(i, m, model, c, episodes, seed, teacher_escape, camera) for i, c in enumerate(cells)
+            for m in ("policy", "apf") if (i, m) not in results]
     with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
         futures = [pool.submit(_run_cell, job) for job in work]
         for n, future in enumerate(as_completed(futures), 1):
@@ -101,6 +114,7 @@ def run_suite(model: str, cells: list[Cell], episodes: int, seed: int, jobs: int
     for i, c in enumerate(cells):
         p, t = results[(i, "policy")], results[(i, "apf")]
         rows.append({"group": c.group, "cell": c.name, "arena": c.arena, "world": c.world.to_dict(),
+                     "episodes": episodes, "seed": seed, "teacher_escape": teacher_escape,
                      "policy": p, "teacher": t, **verdict(c.group, p["success_rate"], t["success_rate"])})
     return rows
 
