@@ -27,3 +27,15 @@ def test_a_narrow_terminal_drops_the_optional_fields_first():
 def test_unknown_fields_are_left_out_not_shown_as_dashes():
     line = status_line(StatusFields("PREFLIGHT", "waiting for pose", None, None, None, 0, None, None), 80)
     assert line.startswith("PREFLIGHT | loop 0 Hz") and "goal" not in line and "waiting for pose" in line
+
+
+def test_a_flight_never_overwrites_an_existing_log(tmp_path):
+    import subprocess
+    import sys
+
+    old = tmp_path / "flight.mcap"
+    old.write_bytes(b"an earlier flight")
+    out = subprocess.run([sys.executable, "-m", "tello_npe", "fly", "--sim", "--goal", "box", "--arena", "lab",
+                          "--log", str(old)], capture_output=True, text=True, timeout=60)
+    assert out.returncode == 2 and "the file exists" in out.stderr and "Traceback" not in out.stderr
+    assert old.read_bytes() == b"an earlier flight"

@@ -74,7 +74,7 @@ def latency(model: str, flights: int, arena: str, goal: str, out_dir: Path, conf
     for k in range(flights):
         path = out_dir / f"latency-{k}.mcap"
         code, out, err, twin = fly_sim(["--arena", arena, f"--goal={goal}", "--model", model, "--seed", str(k),
-                                        "--log", str(path)] + (["--config", config] if config else []))
+                                        "--log", str(path), "--force"] + (["--config", config] if config else []))
         data = read_flight_log(path)
         lat += [m.data["latency_ms"] for m in data.topic(flog.RC) if isinstance(m.data.get("latency_ms"), float)]
         pol = [m for m in data.topic(flog.POLICY)]

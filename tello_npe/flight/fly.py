@@ -863,7 +863,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "reported latency, sim.mock_tello.RIG_VIDEO_LATENCY_S; docs/mock_tello.md)")
     parser.add_argument("--video-jitter", type=float, default=None, metavar="S",
                         help="--sim only: plus a uniform 0..S per frame (default sim.mock_tello.RIG_VIDEO_JITTER_S)")
-    parser.add_argument("--log", default=None, metavar="FILE.mcap", help="log file (default flights/<time>.mcap)")
+    parser.add_argument("--log", default=None, metavar="FILE.mcap",
+                        help="log file (default flights/<time>.mcap); an existing file is refused")
+    parser.add_argument("--force", action="store_true", help="with --log: overwrite an existing file")
     parser.add_argument("--sim-host", default="127.0.0.20", help=argparse.SUPPRESS)
     parser.add_argument("--quiet", action="store_true", help="no live status line")
 
@@ -904,6 +906,9 @@ def run(args: argparse.Namespace) -> int:
             if value is not None and not (0 <= value < 1000):
                 raise ValueError(f"{flag} {value}: must be >= 0")
         camera = load_camera(args.camera) if args.camera else None
+        if args.log and Path(args.log).exists() and not args.force:
+            raise ValueError(f"--log {args.log}: the file exists; a flight never overwrites a log (another path, "
+                             "or --force)")
     except (SupervisorConfigError, ArenaError, CameraError, ValueError, FileNotFoundError) as e:
         print(f"tello-npe fly: {e}", file=sys.stderr)
         return EXIT_USAGE
