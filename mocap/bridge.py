@@ -73,6 +73,7 @@ class Bridge:
         self._frames_in_interval = 0
         self.published = 0
         self.skipped_unnamed = 0
+        self.nonfinite_poses = 0  # rigid bodies whose pose held a NaN or infinity: not published
         self.publish_errors = 0
         self.bodies: dict[str, dict] = {}
         self._wall_minus_mono = time.time_ns() - time.monotonic_ns()
@@ -171,7 +172,11 @@ class Bridge:
                 continue
             pos, quat = to_world(rb.position, rb.orientation, up)
             flags = base_flags | (wire.FLAG_TRACKING_VALID if rb.params & 1 else 0)
-            payload = wire.encode_pose(wire.Pose(name, rb.id, frame.frame_number, capture_wall, pos, quat, flags))
+            try:
+                payload = wire.encode_pose(wire.Pose(name, rb.id, frame.frame_number, capture_wall, pos, quat, flags))
+            except wire.WireError:  # a NaN pose is counted and skipped: the flight sees tracking lost, not NaN
+                self.nonfinite_poses += 1
+                continue
             try:
                 self._publisher(name).put(payload)
                 self.published += 1
@@ -234,6 +239,7 @@ class Bridge:
             "published": self.published,
             "publish_errors": self.publish_errors,
             "skipped_unnamed": self.skipped_unnamed,
+            "nonfinite_poses": self.nonfinite_poses,
             "bodies": dict(self.bodies),
             "last_frame": c.last_frame_number,
         }

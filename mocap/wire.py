@@ -27,6 +27,7 @@ or reserved bits set raise :class:`WireError`.
 from __future__ import annotations
 
 import json
+import math
 import struct
 from typing import NamedTuple
 
@@ -86,9 +87,16 @@ def name_from_key(key: str) -> str:
     return parts[2]
 
 
+def _check_finite(position, orientation) -> None:
+    """A NaN or infinite coordinate is no pose: refused on both sides of the wire."""
+    if not all(math.isfinite(v) for v in (*position, *orientation)):
+        raise WireError(f"non-finite pose: position {list(position)}, orientation {list(orientation)}")
+
+
 def encode_pose(pose: Pose) -> bytes:
     if pose.flags & ~_KNOWN_FLAGS:
         raise WireError(f"unknown flags 0x{pose.flags:02x}")
+    _check_finite(pose.position, pose.orientation)
     return _POSE.pack(VERSION, pose.flags, 0, pose.id, pose.frame_number & 0xFFFFFFFF,
                       pose.capture_time_ns, *pose.position, *pose.orientation)
 
@@ -101,6 +109,7 @@ def decode_pose(payload: bytes, name: str = "") -> Pose:
         raise WireError(f"pose payload version {v}, this reader knows {VERSION}")
     if reserved or flags & ~_KNOWN_FLAGS:
         raise WireError(f"reserved bits set (flags 0x{flags:02x}, reserved {reserved})")
+    _check_finite((x, y, z), (qx, qy, qz, qw))
     return Pose(name, rid, frame, t, (x, y, z), (qx, qy, qz, qw), flags)
 
 

@@ -35,3 +35,20 @@ def wait_until(pred, timeout: float, step: float = 0.01) -> bool:
             return True
         time.sleep(step)
     return pred()
+
+
+def test_the_wire_refuses_a_non_finite_pose_both_ways():
+    import struct
+
+    import pytest
+
+    from mocap import wire
+
+    pose = wire.Pose("tello1", 1, 7, 0, (math.nan, 0.0, 1.0), (0.0, 0.0, 0.0, 1.0), 0)
+    with pytest.raises(wire.WireError, match="non-finite pose"):
+        wire.encode_pose(pose)
+    good = wire.encode_pose(wire.Pose("tello1", 1, 7, 0, (1.0, 0.0, 1.0), (0.0, 0.0, 0.0, 1.0), 0))
+    bad = bytearray(good)
+    bad[-28:-24] = struct.pack("<f", math.inf)  # x, the first of the payload's seven trailing float32
+    with pytest.raises(wire.WireError, match="non-finite pose"):
+        wire.decode_pose(bytes(bad), "tello1")

@@ -18,7 +18,7 @@ from sim.motive import SimulatedMotive
 from test_mocap_helpers import zenoh_endpoint
 
 REPO = Path(__file__).resolve().parents[1]
-f32 = st.floats(width=32, allow_nan=False)
+f32 = st.floats(width=32, allow_nan=False, allow_infinity=False)  # a non-finite pose is refused (below)
 
 
 @given(rid=st.integers(-(2**31), 2**31 - 1), frame=st.integers(0, 2**32 - 1), t=st.integers(-(2**63), 2**63 - 1),

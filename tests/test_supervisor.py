@@ -468,3 +468,21 @@ def test_bad_config_names_file_and_key(tmp_path, text, message):
 def test_geofence_margin_must_leave_room():
     with pytest.raises(ValueError, match="leaves nothing"):
         Geofence.from_bounds((0, 0, 0), (1, 1, 1), 0.6)
+
+
+def test_a_stream_of_nan_poses_lands_by_the_pose_loss_rule():
+    """Fresh but NaN: it holds at once and lands once the poses have been NaN for pose_land_age, not at 90 s."""
+    s = airborne()
+    t, d = 1.0, None
+    while t < 1.0 + CFG.pose_land_age + 0.5:
+        d = s.step(ok(t, position=(math.nan, 0.0, 1.0)))
+        t += 0.05
+    assert d.state is State.LANDING and "not finite" in d.reason
+
+
+def test_one_nan_pose_only_holds():
+    s = airborne()
+    d = s.step(ok(1.0, position=(math.nan, 0.0, 1.0)))
+    assert d.state is State.HOLDING
+    d = s.step(ok(1.1))
+    assert d.state is State.FLYING

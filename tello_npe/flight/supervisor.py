@@ -423,6 +423,7 @@ class Supervisor:
         self._started: float | None = None
         self._takeoff_time: float | None = None
         self.dry_run_decisions = 0  # policy decisions a dry run saw
+        self._bad_pose_since: float | None = None  # since when the drone's poses are not finite
         self._landing_since: float | None = None
         self._last_land_sent: float | None = None
         self._low_since: float | None = None
@@ -600,6 +601,13 @@ class Supervisor:
                 return self._land(x, "dry run over", events)
         if x.pose_age is None or x.pose_age > c.pose_land_age or x.position is None or x.yaw is None:
             return self._land(x, f"drone pose lost ({_age(x.pose_age)})", events)
+        finite_pose = _finite(x.position) and _finite([x.yaw])
+        if finite_pose:
+            self._bad_pose_since = None
+        else:  # a stream of NaN poses is no pose at all: it lands by the pose-loss rule, fresh or not
+            self._bad_pose_since = x.now if self._bad_pose_since is None else self._bad_pose_since
+            if x.now - self._bad_pose_since > c.pose_land_age:
+                return self._land(x, f"drone pose not finite for {x.now - self._bad_pose_since:.1f} s", events)
         if x.video_age is None or x.video_age > c.video_land_age:
             return self._land(x, f"video lost (last frame {_age(x.video_age)})", events)
         if self._latched is not None:
