@@ -486,3 +486,13 @@ def test_one_nan_pose_only_holds():
     assert d.state is State.HOLDING
     d = s.step(ok(1.1))
     assert d.state is State.FLYING
+
+
+def test_landing_sends_stop_between_land_commands():
+    """Under link loss the last rc stays in force: while landing, every tick that is not a land retry is rc 0."""
+    s = airborne()
+    d = s.step(ok(1.0, signals=("SIGINT",)))
+    assert d.state is State.LANDING and d.command.action is Action.LAND
+    actions = [s.step(ok(1.0 + 0.05 * k, position=(-3.0, 0.0, 0.9))).command.action for k in range(1, 80)]
+    assert Action.LAND in actions  # retried
+    assert set(actions) == {Action.LAND, Action.HOVER}  # and rc 0 0 0 0 in between

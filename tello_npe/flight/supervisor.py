@@ -694,7 +694,9 @@ class Supervisor:
             self._last_land_sent = x.now
             events.append("land command (retry)")
             return Command(Action.LAND), ()
-        return _NONE, ()
+        # Between land commands, rc 0 0 0 0: a Tello keeps flying its last rc until told otherwise, and a link
+        # that comes back must hear "stop" first (a landing Tello ignores rc; a lost land command is retried).
+        return _HOVER, ()
 
     def _landed(self, x: Inputs, events: list[str]):
         return _NONE, ()
