@@ -78,7 +78,11 @@ def robustness_cells(home=HOME_ARENAS, heldout=HELDOUT_ARENAS, perturbation_aren
 
 def _run_cell(job) -> tuple[int, str, dict]:
     i, method, model, cell, episodes, seed, teacher_escape, camera = job
+    import cv2
+
     from tello_npe.learn.evaluate import evaluate
+
+    cv2.setNumThreads(1)  # one cell a process, the processes side by side
 
     summary, _ = evaluate(model if method == "policy" else None, cell.arena, episodes, seed, method,
                           teacher_escape=teacher_escape, world=cell.world, camera=camera)

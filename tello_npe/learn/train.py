@@ -731,6 +731,9 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
     recipe (`resolve_settings`)."""
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(max(1, s.threads))
+    import cv2
+
+    cv2.setNumThreads(max(1, s.threads))  # its own pool on every core otherwise: two runs side by side then fight
     try:
         torch.set_num_interop_threads(1)
     except RuntimeError:  # only settable once per process, before any parallel work
