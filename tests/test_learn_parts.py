@@ -452,8 +452,11 @@ def test_an_older_record_reads_as_todays_settings():
     assert d3qn.method == "d3qn" and d3qn.alpha_start == Settings().alpha_start  # unread by d3qn
     guided = train_mod.from_record({**record, "alpha_increment": 0.05, "alpha_cap": 0.3}, "x")
     assert guided.method == "npe"
-    with pytest.raises(train_mod.ConfigError, match="no camera: written by an older version"):
-        train_mod.from_record({k: v for k, v in record.items() if k != "camera"}, "x")
+    # settings newer than a record read as what the code did before them; any other missing one is refused
+    older = train_mod.from_record({k: v for k, v in record.items() if k not in train_mod.ADDED_SETTINGS}, "x")
+    assert (older.randomization, older.camera, older.surprise, older.init_from) == ("nominal", "", 0, "")
+    with pytest.raises(train_mod.ConfigError, match="no batch_size: written by an older version"):
+        train_mod.from_record({k: v for k, v in record.items() if k != "batch_size"}, "x")
 
 
 def test_table_values_checks_any_dataclass():

@@ -267,6 +267,9 @@ LIMITS = {
 }
 """The range of each number setting: >0, >=N, or LOW..HIGH (both included)."""
 
+ADDED_SETTINGS = {"randomization": "nominal", "camera": "", "surprise": 0, "init_from": ""}
+"""Settings added after some kept runs were trained, and the value that is what the code did before them."""
+
 DELETED_SETTINGS = {
     "brake_lookahead": 0, "lr_decay_updates": 0, "lr_final": 1e-5, "shift_pixels": 0, "imitation_balance": 0.0,
     "aux_rays": 0, "aux_range": 4.0, "aux_weight": 10.0, "goal_stack": False, "weight_averages": "",
@@ -413,6 +416,8 @@ def from_record(settings: dict, source: str) -> Settings:
         if value != inert and not (gate and settings.get(gate, DELETED_SETTINGS[gate]) == DELETED_SETTINGS[gate]):
             raise ConfigError(f"{source}: {key} = {value!r}: that setting was deleted (no gain, "
                               "docs/lab-notes/training-rounds.md); this version cannot train it")
+    for key, before in ADDED_SETTINGS.items():  # settings newer than the record: what the code did before them
+        d.setdefault(key, before)
     missing = [f.name for f in dataclasses.fields(Settings) if f.name not in d]
     if missing:
         raise ConfigError(f"{source}: no {', '.join(missing)}: written by an older version")
