@@ -137,8 +137,8 @@ def test_sim_flight_renders_with_the_camera_and_warns_before_takeoff(tmp_path, t
     from test_fly import fly
 
     log_path = tmp_path / "cam.mcap"
-    # the shipped policy's card has no world ranges: it trained on the default 82.6 deg, level camera
-    code, out, err, twin = fly("--arena", "lab", "--goal=9,0", "--model", str(ROOT / "models" / "npe.onnx"),
+    # npe_nominal's card has no world ranges: it trained on the default 82.6 deg, level camera
+    code, out, err, twin = fly("--arena", "lab", "--goal=9,0", "--model", str(ROOT / "models" / "npe_nominal.onnx"),
                                "--camera", str(tello_camera), "--log", str(log_path))
     assert code == 3 and not twin["flew"], err[-3000:]  # refused for the goal, after the camera check
     lines = [line for line in err.splitlines() if line.startswith("WARNING: camera")]
@@ -172,10 +172,23 @@ def test_a_real_flight_warns_too(tmp_path, tello_camera):
 
     log_path = tmp_path / "real.mcap"
     proc = start_fly("--tello", "127.0.0.29", "--arena", "lab", "--goal", "box", "--camera", str(tello_camera),
-                     "--model", str(ROOT / "models" / "npe.onnx"), "--log", str(log_path), sim=False)
+                     "--model", str(ROOT / "models" / "npe_nominal.onnx"), "--log", str(log_path), sim=False)
     code, out, err, _ = finish(proc, timeout=60)
     assert code == 3 and "does not answer" in out
     assert sum(line.startswith("WARNING: camera") for line in err.splitlines()) == 2
     data, events = _events(log_path)
     assert sum(level == "WARNING" and m.startswith("WARNING: camera") for level, m in events) == 2
     assert data.meta("flight", "twin") is False and data.meta("flight", "camera_warnings")
+
+
+def test_the_shipped_card_covers_the_reported_tello_camera(tello_camera):
+    """The shipped policy trained on 58-88 deg and -16 to +6 deg: the reported 66 deg, -11 deg camera is inside,
+    a 45 deg lens is not."""
+    from tello_npe.camera import CameraParams, load_camera
+    from tello_npe.flight.fly import camera_warnings
+    from tello_npe.policy.runtime import Policy
+
+    world = Policy(ROOT / "models" / "npe.onnx").world
+    assert camera_warnings(load_camera(tello_camera), world, "camera.toml") == []
+    far = camera_warnings(CameraParams(diagonal_fov_deg=45.0), world, "camera.toml")
+    assert len(far) == 1 and "diagonal field of view 45.0 deg" in far[0]
