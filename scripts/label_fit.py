@@ -72,7 +72,7 @@ def fit(args: argparse.Namespace) -> None:
     import torch.nn.functional as F
 
     from tello_npe.learn.network import NetworkConfig, QNetwork
-    from tello_npe.learn.replay import augment_torch
+    from tello_npe.learn.memory import augment_torch
 
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
