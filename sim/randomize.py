@@ -177,12 +177,8 @@ def palette_colors(conditions: Conditions, floor, wall, obstacles: list) -> tupl
     """(floor, wall, [obstacle colours]) for the conditions' palette; the arena's colours come in."""
     rng = np.random.default_rng(conditions.palette_seed)
     mode = conditions.palette
-    if mode == "arena":
+    if mode in ("arena", "jitter"):  # jitter: the twin's own (Twin(randomize_appearance=True)) on these
         return tuple(floor), tuple(wall), [tuple(c) for c in obstacles]
-    if mode == "jitter":
-        def jitter(c):
-            return tuple(np.clip(np.asarray(c) * rng.uniform(0.75, 1.25) + rng.uniform(-0.15, 0.15, 3), 0, 1))
-        return jitter(floor), jitter(wall), [jitter(c) for c in obstacles]
     if mode not in ("muted", "vivid"):
         raise ValueError(f"palette: unknown scheme {mode!r} (known: arena, jitter, muted, vivid)")
     sat = (0.0, 0.55) if mode == "muted" else (0.75, 1.0)

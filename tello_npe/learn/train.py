@@ -64,6 +64,7 @@ from tello_npe.learn.mirror import mirror_batch
 from tello_npe.learn.network import NetworkConfig, QNetwork
 from tello_npe.learn.memory import FrameReplay, augment_torch
 from tello_npe.learn.schedule import AlphaSchedule, linear
+from tello_npe.policy.runtime import resolve_model
 from tello_npe.tomlfile import read_toml, table_values
 
 
@@ -317,14 +318,6 @@ def config_path(name_or_path: str) -> Path:
     if not named.is_file():
         raise ConfigError(f"--config {text}: no such recipe (named: {', '.join(config_names())}; or a TOML path)")
     return named
-
-
-def resolve_model(path: str) -> Path:
-    """A model path as given, or relative to the project (`models/NAME.onnx` from anywhere)."""
-    p = Path(path)
-    if p.is_file() or p.is_absolute():
-        return p
-    return Path(__file__).resolve().parents[2] / p
 
 
 def _limit_error(value, limit: str) -> str | None:
