@@ -122,71 +122,33 @@ def usage_text(host: str, port: int) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from sim.faults import FaultProfileError, load_profile
-    from sim.mock_tello import MockConfig, MockTello
-    from sim.surprise import surprise_layout
-    from sim.twin import MotionParams, Twin
-    from tello_npe.arena import ArenaError, load_arena
-    from tello_npe.camera import CameraError, load_camera
+    from sim.mock_tello import MockConfig
+    from sim.rig import Rig, RigError, RigSpec
 
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
                         format="%(asctime)s %(name)s: %(message)s")
     logging.getLogger("sim.mock_tello").setLevel(logging.INFO)  # events (takeoff, auto-land, ...) are useful
-    try:
-        arena = load_arena(args.arena)
-        profile = load_profile(args.faults, seed=args.seed if args.faults else None)
-        camera = load_camera(args.camera) if args.camera else None
-    except (ArenaError, FaultProfileError, CameraError, OSError) as e:
-        print(f"tello-npe twin: {e}", file=sys.stderr)
-        return 2
     host, port = args.tello
-    twin = Twin(arena, seed=args.seed, motion=MotionParams().varied(profile.drone), camera=camera)
-    if args.goal:
-        twin.reset(goal=args.goal)
-    surprise = ()
-    if args.surprise:
-        try:
-            layout, surprise = surprise_layout(arena, twin.layout, args.surprise, args.seed)
-        except (ArenaError, ValueError) as e:
-            twin.close()
-            print(f"tello-npe twin: {e}", file=sys.stderr)
-            return 2
-        twin.reset(layout=layout)
-    lock = threading.RLock()
-    config = MockConfig(host=host, port=port, video_size=tuple(args.video_size), render_size=tuple(args.render_size),
-                        fps=args.fps, auto_land_s=args.auto_land, video_latency_s=args.video_latency,
-                        video_jitter_s=args.video_jitter, video_seed=args.seed)
-    mock = MockTello(twin, config, faults=profile.tello, lock=lock)
-    stoppers = []
+    motive_factory = None
+    if getattr(args, "motive", False):
+        from sim.motive import motive_from_args
+
+        def motive_factory(poses, fault_section):
+            return motive_from_args(args, poses, fault_section=fault_section)
+
+    mock = MockConfig(host=host, port=port, video_size=tuple(args.video_size), render_size=tuple(args.render_size),
+                      fps=args.fps, auto_land_s=args.auto_land, video_latency_s=args.video_latency,
+                      video_jitter_s=args.video_jitter)
+    spec = RigSpec(arena=args.arena, seed=args.seed, goal=args.goal, faults=args.faults, surprise=args.surprise,
+                   camera=args.camera, mock=mock, motive=motive_factory)
     try:
-        try:
-            mock.start()
-        except OSError as e:
-            print(f"tello-npe twin: {e}", file=sys.stderr)
-            return 1
-        stoppers.append(mock.close)
-
-        # --- simulated Motive: started here when --motive is given (sim/motive.py) ---------
-        motive = None
-        if getattr(args, "motive", False):
-            try:
-                from sim.motive import motive_from_args
-            except ImportError:
-                print("tello-npe twin: --motive needs sim/motive.py", file=sys.stderr)
-                return 2
-
-            def poses():
-                with lock:  # the twin is stepped by the mock's thread
-                    return twin.rigid_body_poses()
-
-            try:
-                motive = motive_from_args(args, poses, fault_section=profile.motive)
-            except ValueError as e:
-                print(f"tello-npe twin: {e}", file=sys.stderr)
-                return 2
-            motive.start()
-            stoppers.append(motive.stop)
-
+        rig = Rig(spec)
+    except (RigError, ValueError, OSError) as e:
+        print(f"tello-npe twin: {e}", file=sys.stderr)
+        return 2 if isinstance(e, ValueError) else 1
+    arena, profile, camera, surprise, motive = rig.arena, rig.profile, rig.camera, rig.surprise, rig.motive
+    config, mock = rig.mock.config, rig.mock
+    try:
         done = threading.Event()
         # Ctrl-C and SIGTERM stop the same way, from before the "Ctrl-C stops" line on. SIGINT gets its own
         # handler because a process started in the background by a non-interactive shell inherits SIGINT
@@ -224,12 +186,8 @@ def run(args: argparse.Namespace) -> int:
               f"{s.video_frames} video frames.")
         return 0
     finally:
-        for stop in reversed(stoppers):
-            try:
-                stop()
-            except Exception as e:  # report, keep closing
-                print(f"tello-npe twin: while stopping: {e}", file=sys.stderr)
-        twin.close()
+        for problem in rig.close():
+            print(f"tello-npe twin: while stopping: {problem}", file=sys.stderr)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -21,7 +21,8 @@ as a real lab does when someone leaves a box in the room. The parent hands
 the flight's supervisor only the mapped obstacles (`mapped_obstacles`) and
 judges clearance against everything the twin holds (`obstacles`).
 
-The parent side (`SimStack`) imports nothing heavy; only the child imports the twin (and PyBullet).
+The child builds the rig that `tello-npe twin` builds too (sim/rig.py), with Motive and the bridge. The parent
+side (`SimStack`) imports nothing heavy; only the child imports the twin (and PyBullet).
 """
 
 from __future__ import annotations
@@ -34,9 +35,6 @@ import sys
 import threading
 import time
 from pathlib import Path
-
-
-from sim.surprise import surprise_layout
 
 
 def _free_tcp_port(host: str) -> int:
@@ -192,23 +190,6 @@ class SimStack:
 # -- the child --------------------------------------------------------------------------------------
 
 
-def mock_config(host: str, port: int, camera=None, video_latency_s: float | None = None,
-                video_jitter_s: float | None = None, seed: int = 0):
-    """The mock Tello's settings for the rig: its video at the camera's resolution (the render keeps the default
-    width and the camera's aspect), the video delay given or else the rig's (`RIG_VIDEO_LATENCY_S`, ...)."""
-    from dataclasses import replace
-
-    from sim.mock_tello import RIG_VIDEO_JITTER_S, RIG_VIDEO_LATENCY_S, MockConfig
-
-    config = MockConfig(host=host, port=port, video_seed=seed)
-    if camera is not None:
-        w, h = int(camera.width) // 2 * 2, int(camera.height) // 2 * 2  # H.264 4:2:0 needs even sizes
-        rw = config.render_size[0]
-        config = replace(config, video_size=(w, h), render_size=(rw, max(2, int(round(rw * h / w / 2)) * 2)))
-    return replace(config, video_latency_s=float(RIG_VIDEO_LATENCY_S if video_latency_s is None else video_latency_s),
-                   video_jitter_s=float(RIG_VIDEO_JITTER_S if video_jitter_s is None else video_jitter_s))
-
-
 def _child(argv: list[str]) -> int:
     import argparse
     import dataclasses
@@ -235,46 +216,32 @@ def _child(argv: list[str]) -> int:
         sys.stdout.flush()
 
     try:
-        from mocap.bridge import Bridge
-        from sim.faults import load_profile
-        from sim.mock_tello import MockTello
+        from sim.mock_tello import RIG_VIDEO_JITTER_S, RIG_VIDEO_LATENCY_S, MockConfig
         from sim.motive import MotiveFaults, SimulatedMotive
-        from sim.twin import MotionParams, Twin
-        from tello_npe.arena import load_arena
-        from tello_npe.camera import load_camera
+        from sim.rig import Rig, RigSpec
         from tello_npe.flight.summary import obstacles_to_json
 
-        arena = load_arena(args.arena)
-        profile = load_profile(args.faults, seed=args.seed) if args.faults else None
-        camera = load_camera(args.camera) if args.camera else None
-        twin = Twin(arena, seed=args.seed, motion=MotionParams().varied(profile.drone) if profile else None,
-                    camera=camera)
-        goal = args.goal if args.goal in arena.goals else None
-        layout = twin.reset(seed=args.seed, goal=goal)
-        surprise = ()
-        if args.surprise:
-            target = tuple(float(v) for v in args.target.split(",")) if args.target else None
-            layout, surprise = surprise_layout(arena, layout, args.surprise, args.seed, target)
-            layout = twin.reset(layout=layout)
-        mapped = len(layout.obstacles) - len(surprise)
-        lock = threading.RLock()
-        mock = MockTello(twin, mock_config(args.host, args.tello_port, camera, args.video_latency,
-                                           args.video_jitter, seed=args.seed),
-                         faults=profile.tello if profile else None, lock=lock).start()
+        def motive(poses, fault_section):
+            return SimulatedMotive(poses, address=args.host, command_port=0, rate_hz=120.0,
+                                   faults=MotiveFaults.from_dict(fault_section))
 
-        def poses():
-            with lock:
-                return twin.rigid_body_poses()
+        endpoint = f"tcp/{args.host}:{_free_tcp_port(args.host)}"
+        mock = MockConfig(host=args.host, port=args.tello_port,
+                          video_latency_s=RIG_VIDEO_LATENCY_S if args.video_latency is None else args.video_latency,
+                          video_jitter_s=RIG_VIDEO_JITTER_S if args.video_jitter is None else args.video_jitter)
+        target = tuple(float(v) for v in args.target.split(",")) if args.target else None
+        from tello_npe.arena import load_arena
 
-        motive = SimulatedMotive(poses, address=args.host, command_port=0, rate_hz=120.0,
-                                 faults=MotiveFaults.from_dict(dict(profile.motive) if profile else {})).start()
-        zport = _free_tcp_port(args.host)
-        endpoint = f"tcp/{args.host}:{zport}"
-        bridge = Bridge(args.host, command_port=motive.command_address[1], up_axis="y",
-                        zenoh_config="loopback", zenoh_listen=[endpoint], zenoh_connect=[]).start()
+        # the flight's goal body; a goal of its own (X,Y) or a body the arena has no goal for: the first goal
+        goal = args.goal if args.goal in load_arena(args.arena).goals else None
+        rig = Rig(RigSpec(arena=args.arena, seed=args.seed, goal=goal, faults=args.faults,
+                          surprise=args.surprise, target=target, camera=args.camera, mock=mock, motive=motive,
+                          bridge_listen=endpoint))
     except Exception as e:
         say({"error": f"{type(e).__name__}: {e}"})
         return 1
+    arena, twin, layout, lock, mock, motive = rig.arena, rig.twin, rig.layout, rig.lock, rig.mock, rig.motive
+    surprise, mapped = rig.surprise, rig.mapped_count
 
     truth = {"min_clearance": float("inf"), "min_wall_distance": float("inf"), "max_altitude": 0.0,
              "flew": False, "crash_position": None}
@@ -337,11 +304,8 @@ def _child(argv: list[str]) -> int:
                 say({"report": report()})
     finally:
         stop.set()
-        for closer in (bridge.stop, motive.stop, mock.close, twin.close):
-            try:
-                closer()
-            except Exception as e:  # keep closing the rest
-                print(f"simstack: {e}", file=sys.stderr)
+        for problem in rig.close():
+            print(f"simstack: {problem}", file=sys.stderr)
     return 0
 
 
