@@ -65,7 +65,7 @@ def synthetic_model_definitions(n_bodies: int) -> nn.ModelDefinitions:
 # --- parse cost ---------------------------------------------------------------------------
 
 
-def _time_per_call(fn, items, min_time: float = 0.5, repeats: int = 5) -> tuple[float, float]:
+def time_per_call(fn, items, min_time: float = 0.5, repeats: int = 5) -> tuple[float, float]:
     """(best, median) seconds per item over ``repeats`` passes of at least ``min_time``."""
     loops = 1
     while True:
@@ -87,7 +87,7 @@ def _time_per_call(fn, items, min_time: float = 0.5, repeats: int = 5) -> tuple[
     return min(per), statistics.median(per)
 
 
-def _natnet_pkg_parser():
+def natnet_pkg_parser():
     """A callable parsing one datagram with the `natnet` PyPI package, or None and why."""
     try:
         import natnet as pkg
@@ -114,6 +114,26 @@ def _natnet_pkg_parser():
     return (parse_with, version), None
 
 
+def misreading(parse, frames: list[bytes], v: tuple) -> str | None:
+    """How another parser misreads these frames against mocap.natnet's reading (None: it reads them alike)."""
+    for d in frames:
+        try:
+            got = parse(d)
+        except Exception as exc:
+            return f"raises {type(exc).__name__}: {exc}"
+        want = nn.parse_frame(d, v)
+        g = [(r.id_num, tuple(r.pos), tuple(r.rot)) for r in got.rigid_bodies]
+        w = [(r.id, r.position, r.orientation) for r in want.rigid_bodies]
+        if g != w:
+            return "decodes different rigid bodies (misreads this bitstream)"
+        sfx = got.suffix
+        if (sfx.stamp_transmit, sfx.param & 0xFFFF, sfx.tracked_models_changed) != \
+                (want.stamp_transmit, want.params & 0xFFFF, want.tracked_models_changed):
+            return (f"misreads the frame suffix: params {sfx.param} / models changed "
+                    f"{sfx.tracked_models_changed}, sent {want.params} / {want.tracked_models_changed}")
+    return None
+
+
 def bench_parse(capture: Path = DEFAULT_CAPTURE, min_time: float = 1.0) -> list[str]:
     lines = ["== parse cost per frame (CPython %s; best / median of 5 passes)" % sys.version.split()[0]]
     sets: list[tuple[str, tuple, list[bytes]]] = []
@@ -126,10 +146,10 @@ def bench_parse(capture: Path = DEFAULT_CAPTURE, min_time: float = 1.0) -> list[
         for n in (2, 5):
             sets.append((f"synthetic, bitstream {v[0]}.{v[1]}, {n} rigid bodies, {2 * n} labeled markers", v,
                          [nn.pack_frame(synthetic_frame(n, i, 2 * n), v) for i in range(64)]))
-    other, why = _natnet_pkg_parser()
+    other, why = natnet_pkg_parser()
     for label, v, frames in sets:
         ours = lambda d, v=v: nn.parse_frame(d, v)  # noqa: E731
-        best, med = _time_per_call(ours, frames, min_time)
+        best, med = time_per_call(ours, frames, min_time)
         lines.append(f"{label}: {len(frames)} frames")
         lines.append(f"  ours (mocap.natnet.parse_frame):   {best * 1e6:7.2f} us best, {med * 1e6:7.2f} us median")
         if other is None:
@@ -137,30 +157,11 @@ def bench_parse(capture: Path = DEFAULT_CAPTURE, min_time: float = 1.0) -> list[
             continue
         parse_with, version = other
         theirs = parse_with(v)
-        # check it decodes what we decode before timing it
-        problem = None
-        for d in frames:
-            try:
-                got = theirs(d)
-            except Exception as exc:
-                problem = f"raises {type(exc).__name__}: {exc}"
-                break
-            want = nn.parse_frame(d, v)
-            g = [(r.id_num, tuple(r.pos), tuple(r.rot)) for r in got.rigid_bodies]
-            w = [(r.id, r.position, r.orientation) for r in want.rigid_bodies]
-            if g != w:
-                problem = "decodes different rigid bodies (misreads this bitstream)"
-                break
-            sfx = got.suffix
-            if (sfx.stamp_transmit, sfx.param & 0xFFFF, sfx.tracked_models_changed) != \
-                    (want.stamp_transmit, want.params & 0xFFFF, want.tracked_models_changed):
-                problem = (f"misreads the frame suffix: params {sfx.param} / models changed "
-                           f"{sfx.tracked_models_changed}, sent {want.params} / {want.tracked_models_changed}")
-                break
+        problem = misreading(theirs, frames, v)  # checked before it is timed
         if problem:
             lines.append(f"  natnet {version} (PyPI): cannot parse these frames: {problem}")
             continue
-        best2, med2 = _time_per_call(theirs, frames, min_time)
+        best2, med2 = time_per_call(theirs, frames, min_time)
         lines.append(f"  natnet {version} (PyPI):              {best2 * 1e6:7.2f} us best, {med2 * 1e6:7.2f} us median"
                      f"   ({med2 / med:.1f}x ours)")
     return lines
@@ -300,9 +301,37 @@ class _MotiveProcess:
 
 def bench_latency(seconds: float = 10.0, rate_hz: float = 240.0, n_bodies: int = 2,
                   separate_process: bool = True, address: str = "127.0.0.12") -> list[str]:
+    """`measure_latency`'s figures as the lines `mocap.bench latency` prints."""
+    m = measure_latency(seconds, rate_hz, n_bodies, separate_process, address)
+    lat, warm = m["latency_ms"], m["warm_s"]
+    where = ("Motive stand-in, bridge and subscriber in 3 processes" if separate_process
+             else "Motive stand-in, bridge and subscriber in one process")
+    lines = [f"== bridge added latency: datagram received -> Zenoh subscriber ({where})",
+             f"   {rate_hz:.0f} Hz, {n_bodies} bodies, loopback TCP, {seconds:.0f} s after {warm:.0f} s warm-up"]
+    if not lat:
+        return lines + ["   no samples arrived"]
+    lines.append(f"   samples {len(lat)}  p50 {quantile(lat, 0.5):.3f} ms  p90 {quantile(lat, 0.9):.3f} ms  "
+                 f"p99 {quantile(lat, 0.99):.3f} ms  max {lat[-1]:.3f} ms")
+    proc_ms = m["bridge_ms"]
+    if proc_ms:
+        lines.append(f"   of which in the bridge (received -> {n_bodies} puts returned): "
+                     f"p50 {quantile(proc_ms, 0.5):.3f} ms  p99 {quantile(proc_ms, 0.99):.3f} ms")
+    status = m["status"]
+    lines.append(f"   frames sent {m['sent']}, bridge frames {status['frames']}, dropped {status['dropped_frames']}, "
+                 f"malformed {status['malformed_datagrams']}")
+    return lines
+
+
+def quantile(ordered: list[float], p: float) -> float:
+    """The p-quantile of a sorted list (nearest rank)."""
+    return ordered[min(len(ordered) - 1, int(round(p * (len(ordered) - 1))))]
+
+
+def measure_latency(seconds: float = 10.0, rate_hz: float = 240.0, n_bodies: int = 2,
+                    separate_process: bool = True, address: str = "127.0.0.12") -> dict:
     """Motive stand-in, bridge and subscriber each in their own process (as in the
     lab: Motive and the flight on other machines), or all in one with
-    ``separate_process=False``."""
+    ``separate_process=False``. Sorted latencies (ms) datagram -> subscriber and inside the bridge."""
     import zenoh
 
     from mocap import wire
@@ -348,23 +377,8 @@ def bench_latency(seconds: float = 10.0, rate_hz: float = 240.0, n_bodies: int =
         motive.stop()
     t_warm = min((t for _, t in arrivals), default=0) + int(warm * 1e9)
     lat = sorted((t - received[f]) / 1e6 for f, t in arrivals if f in received and t >= t_warm)
-    where = ("Motive stand-in, bridge and subscriber in 3 processes" if separate_process
-             else "Motive stand-in, bridge and subscriber in one process")
-    lines = [f"== bridge added latency: datagram received -> Zenoh subscriber ({where})",
-             f"   {rate_hz:.0f} Hz, {n_bodies} bodies, loopback TCP, {seconds:.0f} s after {warm:.0f} s warm-up"]
-    if not lat:
-        return lines + ["   no samples arrived"]
-    q = lambda p: lat[min(len(lat) - 1, int(round(p * (len(lat) - 1))))]  # noqa: E731
-    sent = motive.sent
-    lines.append(f"   samples {len(lat)}  p50 {q(0.5):.3f} ms  p90 {q(0.9):.3f} ms  p99 {q(0.99):.3f} ms  max {lat[-1]:.3f} ms")
-    proc_ms = sorted(v / 1e6 for v in processing)
-    if proc_ms:
-        pq = lambda p: proc_ms[min(len(proc_ms) - 1, int(round(p * (len(proc_ms) - 1))))]  # noqa: E731
-        lines.append(f"   of which in the bridge (received -> {n_bodies} puts returned): p50 {pq(0.5):.3f} ms  "
-                     f"p99 {pq(0.99):.3f} ms")
-    lines.append(f"   frames sent {sent}, bridge frames {status['frames']}, dropped {status['dropped_frames']}, "
-                 f"malformed {status['malformed_datagrams']}")
-    return lines
+    return {"latency_ms": lat, "bridge_ms": sorted(v / 1e6 for v in processing), "status": status,
+            "sent": motive.sent, "warm_s": warm}
 
 
 # --- fuzz ------------------------------------------------------------------------------------

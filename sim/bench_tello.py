@@ -186,6 +186,7 @@ def bench(args: argparse.Namespace) -> dict:
         "unreadable_stamps": bad,
         "latency_ms_p50": round(pct(0.5), 2),
         "latency_ms_p90": round(pct(0.9), 2),
+        "latency_ms_p99": round(pct(0.99), 2),
         "latency_ms_max": round(latencies[-1], 2) if latencies else None,
         "fps_delivered": round(len(latencies) / wall, 2),
         "mock_cpu_cores": round(cpu / wall, 3),
@@ -222,20 +223,24 @@ def _release_reader() -> None:
     enc.close()
 
 
-def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m sim.bench_tello", description=__doc__.splitlines()[0])
+def parse_arguments(argv: list[str] | None = None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="tello-npe bench tello", description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=10.0, help="measurement window")
     ap.add_argument("--warmup", type=float, default=2.0, help="seconds after takeoff before measuring")
-    ap.add_argument("--fps", type=int, default=30)
-    ap.add_argument("--video-size", type=_size, default=(960, 720))
-    ap.add_argument("--render-size", type=_size, default=(320, 240))
-    ap.add_argument("--encoder-threads", type=int, default=1)
-    ap.add_argument("--arena", default="lab")
+    ap.add_argument("--fps", type=int, default=30, help="the mock's video frame rate")
+    ap.add_argument("--video-size", type=_size, default=(960, 720), help="video sent, WxH")
+    ap.add_argument("--render-size", type=_size, default=(320, 240), help="size the twin renders at, WxH")
+    ap.add_argument("--encoder-threads", type=int, default=1, help="x264 threads in the mock")
+    ap.add_argument("--arena", default="lab", help="arena name or .toml")
     ap.add_argument("--yaw", type=int, default=30, help="rc yaw (clockwise) while measuring, -100..100")
     ap.add_argument("--host", default="127.0.0.5", help="the mock's address (127.0.0.2-9)")
     ap.add_argument("--json", action="store_true", help="print one JSON object")
     ap.add_argument("--serve", default=None, help=argparse.SUPPRESS)  # internal: run the mock child
-    args = ap.parse_args(argv)
+    return ap.parse_args(argv)
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_arguments(argv)
     if args.serve:
         return serve(args)
     r = bench(args)

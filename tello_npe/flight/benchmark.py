@@ -1,7 +1,7 @@
 """Flight benchmarks, measured on real `tello-npe fly --sim` flights (each its own process):
 
-    python -m tello_npe.flight.benchmark latency --model models/NAME.onnx [--flights 3]
-    python -m tello_npe.flight.benchmark success --model models/NAME.onnx --seeds 20 [--arena lab --goal box]
+    tello-npe bench flight latency --model models/NAME.onnx [--flights 3]
+    tello-npe bench flight success --model models/NAME.onnx --seeds 20 [--arena lab --goal box]
         [--surprise N] [--video-latency S]
     (--reference instead of --model: the hand-written goal seeker of tello_npe.flight.reference_policy)
 
@@ -145,15 +145,19 @@ def success(model: str, seeds: int, arena: str, goal: str, out_dir: Path, first_
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m tello_npe.flight.benchmark", description=__doc__.splitlines()[0])
-    parser.add_argument("what", choices=("latency", "success"))
-    parser.add_argument("--model")
-    parser.add_argument("--reference", action="store_true", help="use the hand-written goal seeker")
-    parser.add_argument("--arena", default="lab")
-    parser.add_argument("--goal", default="box")
-    parser.add_argument("--flights", type=int, default=3)
-    parser.add_argument("--seeds", type=int, default=20)
-    parser.add_argument("--first-seed", type=int, default=0)
+    parser = argparse.ArgumentParser(prog="tello-npe bench flight", description=__doc__.splitlines()[0],
+                                     formatter_class=argparse.RawDescriptionHelpFormatter,
+                                     epilog="\n".join(__doc__.splitlines()[7:24]))
+    parser.add_argument("what", choices=("latency", "success"),
+                        help="latency: decision latency over whole flights; success: seeded flights judged by the twin")
+    parser.add_argument("--model", help="the policy to fly (.onnx with its card)")
+    parser.add_argument("--reference", action="store_true",
+                        help="fly the hand-written goal seeker instead of --model (a check of the rig, not a policy)")
+    parser.add_argument("--arena", default="lab", help="arena name or .toml (default lab)")
+    parser.add_argument("--goal", default="box", help="the goal body or X,Y (default box)")
+    parser.add_argument("--flights", type=int, default=3, help="latency: how many flights (default 3)")
+    parser.add_argument("--seeds", type=int, default=20, help="success: how many seeded flights (default 20)")
+    parser.add_argument("--first-seed", type=int, default=0, help="success: the first seed (default 0)")
     parser.add_argument("--config", default=None, help="a flight.toml passed to every flight (`fly --config`)")
     parser.add_argument("--surprise", type=int, default=0, metavar="N",
                         help="success: N boxes per flight that the supervisor does not know (`fly --sim --surprise`)")
