@@ -41,23 +41,28 @@ from __future__ import annotations
 import json
 import random
 import zlib
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Any
 
-from tello_npe.tomlfile import read_toml
+from tello_npe.tomlfile import dataclass_from_table, read_toml, within
 
 
 class FaultProfileError(ValueError):
     """A fault profile that cannot be used; the message names the source and key."""
 
 
+_PROBABILITY = within(0, 1)  # a fraction of events, or the chance of one
+_AFTER = within(0, 3600, "s")  # a time after an event, or a duration: within an hour-long test
+_SEED = within(0, None)
+
+
 @dataclass(frozen=True)
 class Window:
     """A time window: starts ``after_s`` after its event, lasts ``duration_s`` (0 = forever)."""
 
-    after_s: float = 0.0
-    duration_s: float = 0.0
+    after_s: float = field(default=0.0, metadata=_AFTER)
+    duration_s: float = field(default=0.0, metadata=_AFTER)
 
     def active(self, elapsed: float | None) -> bool:
         if elapsed is None or elapsed < self.after_s:
@@ -67,14 +72,15 @@ class Window:
 
 @dataclass(frozen=True)
 class VideoFreeze(Window):
-    mode: str = "stall"  # "stall": no datagrams at all; "repeat": the same picture keeps coming
+    # "stall": no datagrams at all; "repeat": the same picture keeps coming
+    mode: str = field(default="stall", metadata={"choices": ("stall", "repeat")})
 
 
 @dataclass(frozen=True)
 class BatterySag:
-    after_s: float = 0.0      # after `command`
-    percent: float = 0.0      # sudden drop of this many percent at after_s
-    per_minute: float = 0.0   # plus this many percent per minute from then on
+    after_s: float = field(default=0.0, metadata=_AFTER)  # after `command`
+    percent: float = field(default=0.0, metadata=within(0, 100, "%"))  # sudden drop of this many percent at after_s
+    per_minute: float = field(default=0.0, metadata=within(0, 100, "%/min"))  # plus this many percent a minute
 
     def offset(self, elapsed: float | None) -> float:
         if elapsed is None or elapsed < self.after_s or (self.percent <= 0 and self.per_minute <= 0):
@@ -84,17 +90,17 @@ class BatterySag:
 
 @dataclass(frozen=True)
 class TelloFaults:
-    """What goes wrong between the client and the mock Tello. All off by default."""
+    """What goes wrong between the client and the mock Tello (the `[tello]` table). All off by default."""
 
-    seed: int = 0
-    drop_commands: float = 0.0
-    reply_delay_s: float = 0.0
-    reply_jitter_s: float = 0.0
+    seed: int = field(default=0, metadata=_SEED)
+    drop_commands: float = field(default=0.0, metadata=_PROBABILITY)
+    reply_delay_s: float = field(default=0.0, metadata=within(0, 10, "s"))  # beyond djitellopy's 7 s timeout
+    reply_jitter_s: float = field(default=0.0, metadata=within(0, 10, "s"))
     error_commands: tuple[str, ...] = ()
-    error_rate: float = 1.0
+    error_rate: float = field(default=1.0, metadata=_PROBABILITY)
     error_reply: str = "error"
-    drop_state: float = 0.0
-    drop_video: float = 0.0
+    drop_state: float = field(default=0.0, metadata=_PROBABILITY)
+    drop_video: float = field(default=0.0, metadata=_PROBABILITY)
     video_freeze: VideoFreeze | None = None
     battery_sag: BatterySag | None = None
     link_loss: Window | None = None
@@ -106,12 +112,12 @@ class TelloFaults:
 
 @dataclass(frozen=True)
 class DroneVariation:
-    """How the twin's drone differs from the default motion model; None keeps the default."""
+    """How the twin's drone differs from the default motion model (the `[drone]` table); None keeps the default."""
 
-    speed_per_unit: float | None = None  # m/s per rc unit (a, b)
-    vertical_per_unit: float | None = None  # m/s per rc unit (c)
-    yaw_rate_per_unit_deg: float | None = None  # deg/s per rc unit (d)
-    tau_horizontal: float | None = None  # s
+    speed_per_unit: float | None = field(default=None, metadata=within(0.001, 0.2, "m/s"))  # per rc unit (a, b)
+    vertical_per_unit: float | None = field(default=None, metadata=within(0.001, 0.1, "m/s"))  # per rc unit (c)
+    yaw_rate_per_unit_deg: float | None = field(default=None, metadata=within(0.05, 10, "deg/s"))  # per rc unit (d)
+    tau_horizontal: float | None = field(default=None, metadata=within(0.01, 5, "s"))
 
     def overrides(self) -> dict[str, float]:
         return {f.name: getattr(self, f.name) for f in fields(self) if getattr(self, f.name) is not None}
@@ -166,97 +172,39 @@ BUILTIN: dict[str, dict[str, Any]] = {
     },
 }
 
-_TOP_KEYS = {"seed", "description", "name"}
-_SECTIONS = {"tello", "motive", "drone"}
 
+@dataclass(frozen=True)
+class _ProfileFile:
+    """A profile's top level: its keys and sections."""
 
-def _num(src: str, key: str, value: Any, lo: float | None = None, hi: float | None = None) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise FaultProfileError(f"{src}: {key} must be a number, got {value!r}")
-    v = float(value)
-    if (lo is not None and v < lo) or (hi is not None and v > hi):
-        raise FaultProfileError(f"{src}: {key} = {v} is outside [{lo}, {hi}]")
-    return v
-
-
-def _table(src: str, key: str, value: Any, cls: type, lo: float = 0.0, hi: float | None = None) -> Any:
-    """A table of numbers (and a video freeze's `mode`) into dataclass `cls`; each number within [lo, hi]."""
-    if not isinstance(value, dict):
-        raise FaultProfileError(f"{src}: {key} must be a table, got {value!r}")
-    names = {f.name for f in fields(cls)}
-    kwargs: dict[str, Any] = {}
-    for k, v in value.items():
-        if k not in names:
-            raise FaultProfileError(f"{src}: unknown key {key}.{k} (known: {', '.join(sorted(names))})")
-        if k == "mode":
-            if v not in ("stall", "repeat"):
-                raise FaultProfileError(f"{src}: {key}.mode must be 'stall' or 'repeat', got {v!r}")
-            kwargs[k] = v
-        else:
-            kwargs[k] = _num(src, f"{key}.{k}", v, lo, hi)
-    return cls(**kwargs)
+    seed: int = field(default=0, metadata=_SEED)  # the default seed for every section
+    description: str = ""
+    name: str | None = None
+    tello: dict = field(default_factory=dict)  # read with the profile's seed, by parse_tello
+    drone: DroneVariation = field(default_factory=DroneVariation)
+    motive: dict | None = None  # read by sim/motive.py (MotiveFaults.from_dict)
 
 
 def parse_tello(section: dict[str, Any], src: str, seed: int) -> TelloFaults:
-    """Validate a [tello] section into ``TelloFaults``."""
-    if not isinstance(section, dict):
-        raise FaultProfileError(f"{src}: [tello] must be a table")
-    names = {f.name for f in fields(TelloFaults)}
-    kw: dict[str, Any] = {"seed": seed}
-    for key, value in section.items():
-        where = f"tello.{key}"
-        if key not in names:
-            raise FaultProfileError(f"{src}: unknown key {where} (known: {', '.join(sorted(names))})")
-        if key in ("drop_commands", "drop_state", "drop_video", "error_rate"):
-            kw[key] = _num(src, where, value, 0.0, 1.0)
-        elif key in ("reply_delay_s", "reply_jitter_s"):
-            kw[key] = _num(src, where, value, 0.0, 60.0)
-        elif key == "seed":
-            kw[key] = int(_num(src, where, value))
-        elif key == "error_commands":
-            if isinstance(value, str) or not all(isinstance(c, str) and c.strip() for c in value):
-                raise FaultProfileError(f"{src}: {where} must be a list of command names, got {value!r}")
-            kw[key] = tuple(c.strip() for c in value)
-        elif key == "error_reply":
-            if not isinstance(value, str) or not value:
-                raise FaultProfileError(f"{src}: {where} must be a non-empty string")
-            kw[key] = value
-        elif key == "video_freeze":
-            kw[key] = _table(src, where, value, VideoFreeze)
-        elif key == "battery_sag":
-            kw[key] = _table(src, where, value, BatterySag)
-        elif key == "link_loss":
-            kw[key] = _table(src, where, value, Window)
-    return TelloFaults(**kw)
+    """Validate a [tello] table into ``TelloFaults``; its seed is the profile's unless it sets its own."""
+    faults = dataclass_from_table(TelloFaults, section, src, "[tello] ", FaultProfileError,
+                                  base=TelloFaults(seed=seed))
+    if not all(c.strip() for c in faults.error_commands):
+        raise FaultProfileError(f"{src}: [tello] key 'error_commands' must be a list of command names, got "
+                                f"{section['error_commands']!r}")
+    if not faults.error_reply:
+        raise FaultProfileError(f"{src}: [tello] key 'error_reply' must be a non-empty string, got ''")
+    return replace(faults, error_commands=tuple(c.strip() for c in faults.error_commands))
 
 
 def parse_profile(data: dict[str, Any], src: str, name: str | None = None) -> FaultProfile:
     """Validate a profile given as a dict (as loaded from TOML/JSON)."""
     if not isinstance(data, dict):
-        raise FaultProfileError(f"{src}: a fault profile must be a table/object")
-    for key in data:
-        if key not in _TOP_KEYS and key not in _SECTIONS:
-            raise FaultProfileError(
-                f"{src}: unknown key {key!r} (top level takes {sorted(_TOP_KEYS)} and sections {sorted(_SECTIONS)})")
-    seed = int(_num(src, "seed", data.get("seed", 0)))
-    desc = data.get("description", "")
-    if not isinstance(desc, str):
-        raise FaultProfileError(f"{src}: description must be a string")
-    tello = parse_tello(data.get("tello", {}), src, seed)
-    drone = parse_drone(data.get("drone", {}), src)
-    sections = {}
-    for k in _SECTIONS - {"tello", "drone"}:
-        if k in data:
-            if not isinstance(data[k], dict):
-                raise FaultProfileError(f"{src}: [{k}] must be a table")
-            sections[k] = dict(data[k])
-    return FaultProfile(name=name or str(data.get("name", src)), description=desc, seed=seed,
-                        tello=tello, drone=drone, sections=sections)
-
-
-def parse_drone(section: dict[str, Any], src: str) -> DroneVariation:
-    """Validate a [drone] section into ``DroneVariation`` (every value a positive number)."""
-    return _table(src, "drone", section, DroneVariation, lo=1e-6, hi=100.0)
+        raise FaultProfileError(f"{src}: a fault profile must be a table/object, got {data!r}")
+    f = dataclass_from_table(_ProfileFile, data, src, "", FaultProfileError)
+    sections = {"motive": dict(f.motive)} if f.motive is not None else {}
+    return FaultProfile(name=name or f.name or src, description=f.description, seed=f.seed,
+                        tello=parse_tello(f.tello, src, f.seed), drone=f.drone, sections=sections)
 
 
 def load_profile(name_or_path: str | Path | None, seed: int | None = None) -> FaultProfile:
@@ -278,6 +226,8 @@ def load_profile(name_or_path: str | Path | None, seed: int | None = None) -> Fa
                 data = json.loads(path.read_text(encoding="utf-8"))
             except json.JSONDecodeError as e:
                 raise FaultProfileError(f"{src}: invalid JSON at line {e.lineno} column {e.colno}: {e.msg}") from None
+            except (OSError, UnicodeDecodeError, RecursionError) as e:
+                raise FaultProfileError(f"{src}: cannot be read as JSON: {e}") from None
         else:
             data = read_toml(path, FaultProfileError)
     if seed is not None:

@@ -42,36 +42,26 @@ from typing import Callable
 
 from mocap import natnet as nn
 from mocap.frames import from_world
+from tello_npe.tomlfile import dataclass_from_table, within
 
 PoseFn = Callable[[], dict]
 
 
 @dataclass
 class MotiveFaults:
-    """What can go wrong with the simulated Motive; times relative to start()."""
+    """What can go wrong with the simulated Motive; times relative to start(). A fault profile's `[motive]`."""
 
-    tracking_lost_ms: float = 0.0         # a window of lost tracking, this long...
-    tracking_lost_after_s: float = 0.0    # ...starting this long after start()
-    tracking_lost_bodies: tuple = ()      # names; empty = every body
-    drop_frames: float = 0.0              # fraction of frames never sent
-    jitter_ms: float = 0.0                # each frame sent 0..jitter_ms late (uniform)
-    seed: int = 0
+    tracking_lost_ms: float = field(default=0.0, metadata=within(0, 60_000, "ms"))  # a window of lost tracking...
+    tracking_lost_after_s: float = field(default=0.0, metadata=within(0, 3600, "s"))  # ...starting this long in
+    tracking_lost_bodies: tuple[str, ...] = ()  # names; empty = every body
+    drop_frames: float = field(default=0.0, metadata=within(0, 1))  # fraction of frames never sent
+    jitter_ms: float = field(default=0.0, metadata=within(0, 1000, "ms"))  # each frame sent 0..jitter_ms late
+    seed: int = field(default=0, metadata=within(0, None))
 
     @classmethod
-    def from_dict(cls, d: dict, source: str = "[motive]") -> "MotiveFaults":
-        known = {f for f in cls.__dataclass_fields__}
-        for key in d:
-            if key not in known:
-                raise ValueError(f"{source}: unknown key {key!r} (known: {sorted(known)})")
-        kw = dict(d)
-        if "tracking_lost_bodies" in kw:
-            kw["tracking_lost_bodies"] = tuple(kw["tracking_lost_bodies"])
-        faults = cls(**kw)
-        if not 0.0 <= faults.drop_frames <= 1.0:
-            raise ValueError(f"{source}: drop_frames must be in [0, 1], got {faults.drop_frames}")
-        if faults.jitter_ms < 0 or faults.tracking_lost_ms < 0 or faults.tracking_lost_after_s < 0:
-            raise ValueError(f"{source}: times must be >= 0")
-        return faults
+    def from_dict(cls, d: dict, source: str = "fault profile") -> "MotiveFaults":
+        """The faults of a `[motive]` table; a bad key or value raises ValueError naming `source` and the key."""
+        return dataclass_from_table(cls, d, source, "[motive] ", ValueError)
 
 
 @dataclass

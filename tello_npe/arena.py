@@ -11,16 +11,15 @@ is wrong, before anything flies. The schema is documented in docs/arenas.md.
 
 from __future__ import annotations
 
-import difflib
 import math
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any, Union
 
 import numpy as np
 
 from tello_npe.geometry import clearance as _clearance, horizontal_nearest_point
-from tello_npe.tomlfile import read_toml
+from tello_npe.tomlfile import dataclass_from_table, read_toml, within
 
 ARENA_DIR = Path(__file__).with_name("arenas")
 BUILTIN_ARENAS = ("simple", "complex", "lab")
@@ -95,20 +94,22 @@ class Generator:
     walls: "WallSpec | None" = None  # interior walls with a gap each, placed before the pieces
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, kw_only=True)
 class WallSpec:
     """Interior walls across the room (along y), each with one gap to fly through (`[layout.walls]`)."""
 
-    count: int
-    x_min: float  # walls stand at x drawn in x_min..x_max, at least `spacing` apart
-    x_max: float
-    spacing: float
-    gap_min: float  # m, the opening's width
-    gap_max: float
-    thickness: float = 0.2
-    height: float = 2.5
-    yaw_max: float = 0.0  # rad: each wall turned by up to this either way
-    gap_margin: float = 0.0  # m: the gap's edges keep at least this far from the region's sides
+    count: int = field(metadata=within(0, 50))
+    x_min: float = field(metadata=within(-500, 500, "m"))  # walls stand at x drawn in x_min..x_max,
+    x_max: float = field(metadata=within(-500, 500, "m"))
+    spacing: float = field(default=2.0, metadata=within(0, 100, "m"))  # at least this far apart
+    gap_min: float = field(metadata=within(0.1, 20, "m"))  # m, the opening's width
+    gap_max: float = field(metadata=within(0.1, 20, "m"))
+    thickness: float = field(default=0.2, metadata=within(0.01, 5, "m"))
+    height: float = field(default=2.5, metadata=within(0.1, 20, "m"))
+    # rad (TOML `yaw_max_deg`): each wall turned by up to this either way
+    yaw_max: float = field(default=0.0, metadata=within(0, 90, "deg", degrees=True))
+    # m: the gap's edges keep at least this far from the region's sides
+    gap_margin: float = field(default=0.0, metadata=within(0, 20, "m"))
 
 
 @dataclass(frozen=True)
@@ -311,168 +312,163 @@ def reachable(arena: Arena, layout: Layout, altitude: float = DEFAULT_ALTITUDE,
 
 
 # ---------------------------------------------------------------- loading
+#
+# Each table of an arena file is a dataclass below (WallSpec is its own): its keys, types and ranges
+# (`tomlfile.within`). Errors read `FILE: [TABLE] key 'KEY' ...`; the n-th [[obstacles]] table is
+# `[[obstacles]] #n`, counted from 1 as in the file.
 
-class _Table:
-    """A TOML table that remembers where it is, so every error names its key."""
-
-    def __init__(self, data: dict, where: str, source: str):
-        self.data, self.where, self.source = data, where, source
-        self.used: set[str] = set()
-
-    def key(self, name: str) -> str:
-        return f"{self.where}.{name}" if self.where else name
-
-    def fail(self, name: str, problem: str) -> ArenaError:
-        return ArenaError(f"{self.source}: key '{self.key(name)}': {problem}")
-
-    def get(self, name: str, default: Any = ..., kind=None):
-        self.used.add(name)
-        if name not in self.data:
-            if default is ...:
-                # A misspelt key is the likelier mistake: name it before calling the real one missing.
-                unused = [k for k in self.data if k not in self.used]
-                close = difflib.get_close_matches(name, unused, n=1, cutoff=0.6)
-                if close:
-                    raise self.fail(close[0], f"unknown key (did you mean '{name}'?)")
-                raise self.fail(name, "missing")
-            return default
-        value = self.data[name]
-        if kind is float:
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise self.fail(name, f"expected a number, got {value!r}")
-            if not math.isfinite(value):
-                raise self.fail(name, f"expected a finite number, got {value!r}")
-            return float(value)
-        if kind is int:
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise self.fail(name, f"expected an integer, got {value!r}")
-            return value
-        if kind is str and not isinstance(value, str):
-            raise self.fail(name, f"expected a string, got {value!r}")
-        return value
-
-    def number(self, name, default: Any = ..., minimum=None, positive=False):
-        v = self.get(name, default, float)
-        if v is None:
-            return v
-        if positive and v <= 0:
-            raise self.fail(name, f"must be positive, got {v}")
-        if minimum is not None and v < minimum:
-            raise self.fail(name, f"must be at least {minimum}, got {v}")
-        return v
-
-    def vector(self, name, n, default: Any = ..., positive=False):
-        v = self.get(name, default)
-        if v is default and default is not ...:
-            return v
-        if not isinstance(v, list) or len(v) != n or not all(
-                isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v):
-            raise self.fail(name, f"expected {n} numbers, got {v!r}")
-        if positive and any(x <= 0 for x in v):
-            raise self.fail(name, f"sizes must be positive, got {v!r}")
-        return tuple(float(x) for x in v)
-
-    def table(self, name, required=True) -> "_Table | None":
-        self.used.add(name)
-        if name not in self.data:
-            if required:
-                raise self.fail(name, "missing table")
-            return None
-        value = self.data[name]
-        if not isinstance(value, dict):
-            raise self.fail(name, "expected a table")
-        return _Table(value, self.key(name), self.source)
-
-    def done(self):
-        unknown = sorted(set(self.data) - self.used)
-        if unknown:
-            raise self.fail(unknown[0], f"unknown key (known here: {', '.join(sorted(self.used))})")
+MAX_ARENA_SIZE = (100.0, 100.0, 20.0)
+"""The largest room, m: the free-space grid (0.2 m cells) of a larger one takes gigabytes (4 x 4 km: 2.98 GiB)."""
+_COORD = within(-500, 500, "m")  # any point of an arena, from the mocap origin
+_COLOR = within(0, 1)  # RGB
+_SHAPES = ("cylinder", "box")
 
 
-def _color(t: _Table, name: str, default=None):
-    c = t.vector(name, 3, default)
-    if c is not None and c is not default and not all(0.0 <= x <= 1.0 for x in c):
-        raise t.fail(name, f"colour components must be in 0..1, got {c!r}")
-    return c
+@dataclass(frozen=True)
+class _Bounds:
+    min: tuple[float, float, float] = field(metadata=_COORD)
+    max: tuple[float, float, float] = field(metadata=_COORD)
 
 
-def _obstacle(t: _Table) -> Obstacle:
-    shape = t.get("shape", kind=str)
-    color = _color(t, "color", None)
-    if shape == "cylinder":
-        x, y = t.vector("position", 2)
-        o: Obstacle = Cylinder(x, y, t.number("radius", positive=True),
-                               t.number("height", positive=True), color)
-    elif shape == "box":
-        x, y = t.vector("position", 2)
-        size = t.vector("size", 3, positive=True)
-        o = Box(x, y, size, math.radians(t.number("yaw_deg", 0.0)), color,
-                kind=t.get("kind", "box", str))
-    else:
-        raise t.fail("shape", f"unknown shape {shape!r} (known: cylinder, box)")
-    t.done()
-    return o
+@dataclass(frozen=True)
+class _Start:
+    position: tuple[float, float] = field(metadata=_COORD)
+    yaw: float = field(default=0.0, metadata=within(-180, 180, "deg", degrees=True))
+    jitter: float = field(default=0.0, metadata=within(0, 5, "m"))
 
 
-def _generator(t: _Table) -> Generator:
-    kind = t.get("generator", kind=str)
-    if kind not in ("cylinders", "furniture"):
-        raise t.fail("generator", f"unknown generator {kind!r} (known: cylinders, furniture)")
-    gen = dict(
-        kind=kind,
-        count=t.get("count", kind=int),
-        region_min=t.vector("region_min", 2),
-        region_max=t.vector("region_max", 2),
-        min_spacing=t.number("min_spacing", 0.0, minimum=0.0),
-        keep_clear=t.number("keep_clear", 1.0, minimum=0.0),
-    )
-    if gen["count"] < 0:
-        raise t.fail("count", f"must not be negative, got {gen['count']}")
-    if any(a >= b for a, b in zip(gen["region_min"], gen["region_max"])):
-        raise t.fail("region_max", "must be greater than region_min on each axis")
-    if kind == "cylinders":
-        gen["radius"] = t.number("radius", positive=True)
-        gen["height"] = t.number("height", positive=True)
-    else:
-        count_max = t.get("count_max", None, int)
-        if count_max is not None and count_max < gen["count"]:
-            raise t.fail("count_max", f"must be at least count ({gen['count']}), got {count_max}")
-        gen["count_max"] = count_max
-        pieces_table = t.table("pieces")
-        pieces = []
-        for name in pieces_table.data:
-            p = pieces_table.table(name)
-            shape = p.get("shape", "box", str)
-            if shape not in ("box", "cylinder"):
-                raise p.fail("shape", f"unknown shape {shape!r} (known: box, cylinder)")
-            lo = p.vector("size_min", 3, positive=True)
-            hi = p.vector("size_max", 3, positive=True)
-            if any(a > b for a, b in zip(lo, hi)):
-                raise p.fail("size_max", "must be at least size_min on each axis")
-            pieces.append(dict(name=name, shape=shape, weight=p.number("weight", 1.0, positive=True),
-                               size_min=lo, size_max=hi, color=_color(p, "color", None)))
-            p.done()
-        if not pieces:
-            raise t.fail("pieces", "a furniture generator needs at least one piece")
-        gen["pieces"] = tuple(pieces)
-        w = t.table("walls", required=False)
-        if w is not None:
-            spec = dict(count=w.get("count", kind=int), x_min=w.number("x_min"), x_max=w.number("x_max"),
-                        spacing=w.number("spacing", 2.0, minimum=0.0), gap_min=w.number("gap_min", positive=True),
-                        gap_max=w.number("gap_max", positive=True), thickness=w.number("thickness", 0.2, positive=True),
-                        height=w.number("height", 2.5, positive=True),
-                        yaw_max=math.radians(w.number("yaw_max_deg", 0.0, minimum=0.0)),
-                        gap_margin=w.number("gap_margin", 0.0, minimum=0.0))
-            if spec["count"] < 0:
-                raise w.fail("count", f"must not be negative, got {spec['count']}")
-            if spec["x_min"] > spec["x_max"]:
-                raise w.fail("x_max", "must be at least x_min")
-            if spec["gap_min"] > spec["gap_max"]:
-                raise w.fail("gap_max", "must be at least gap_min")
-            w.done()
-            gen["walls"] = WallSpec(**spec)
-    t.done()
-    return Generator(**gen)
+@dataclass(frozen=True)
+class _GoalTable:
+    position: tuple[float, float, float] = field(metadata=_COORD)
+    radius: float = field(metadata=within(0.05, 10, "m"))
+    jitter: float = field(default=0.0, metadata=within(0, 5, "m"))
+    size: tuple[float, float, float] = field(default=(0.4, 0.4, 0.4), metadata=within(0.01, 5, "m"))
+
+
+@dataclass(frozen=True)
+class _CylinderTable:
+    shape: str = field(metadata={"choices": _SHAPES})
+    position: tuple[float, float] = field(metadata=_COORD)
+    radius: float = field(metadata=within(0.01, 50, "m"))
+    height: float = field(metadata=within(0.01, 20, "m"))
+    color: tuple[float, float, float] | None = field(default=None, metadata=_COLOR)
+
+
+@dataclass(frozen=True)
+class _BoxTable:
+    shape: str = field(metadata={"choices": _SHAPES})
+    position: tuple[float, float] = field(metadata=_COORD)
+    size: tuple[float, float, float] = field(metadata=within(0.01, 100, "m"))
+    yaw: float = field(default=0.0, metadata=within(-180, 180, "deg", degrees=True))
+    color: tuple[float, float, float] | None = field(default=None, metadata=_COLOR)
+    kind: str = "box"
+
+
+@dataclass(frozen=True, kw_only=True)
+class _PieceTable:
+    """One furniture piece; a cylinder's size is [diameter, (unused), height]."""
+
+    shape: str = field(default="box", metadata={"choices": ("box", "cylinder")})
+    weight: float = field(default=1.0, metadata=within(0.001, 1000))
+    size_min: tuple[float, float, float] = field(metadata=within(0.01, 20, "m"))
+    size_max: tuple[float, float, float] = field(metadata=within(0.01, 20, "m"))
+    color: tuple[float, float, float] | None = field(default=None, metadata=_COLOR)
+
+
+@dataclass(frozen=True, kw_only=True)
+class _LayoutTable:
+    generator: str = field(metadata={"choices": ("cylinders", "furniture")})
+    count: int = field(metadata=within(0, 500))
+    region_min: tuple[float, float] = field(metadata=_COORD)
+    region_max: tuple[float, float] = field(metadata=_COORD)
+    min_spacing: float = field(default=0.0, metadata=within(0, 20, "m"))
+    keep_clear: float = field(default=1.0, metadata=within(0, 20, "m"))
+
+
+@dataclass(frozen=True, kw_only=True)
+class _CylindersLayout(_LayoutTable):
+    radius: float = field(metadata=within(0.01, 10, "m"))
+    height: float = field(metadata=within(0.01, 20, "m"))
+
+
+@dataclass(frozen=True, kw_only=True)
+class _FurnitureLayout(_LayoutTable):
+    pieces: dict[str, _PieceTable]
+    count_max: int | None = field(default=None, metadata=within(0, 500))
+    walls: WallSpec | None = None
+
+
+@dataclass(frozen=True)
+class _Random:
+    obstacle_jitter: float = field(default=0.0, metadata=within(0, 5, "m"))
+
+
+@dataclass(frozen=True)
+class _Safety:
+    collision_clearance: float = field(default=0.5, metadata=within(0, 5, "m"))
+    geofence_margin: float = field(default=0.3, metadata=within(0, 5, "m"))
+
+
+@dataclass(frozen=True)
+class _Appearance:
+    floor_color: tuple[float, float, float] | None = field(default=None, metadata=_COLOR)
+    wall_color: tuple[float, float, float] | None = field(default=None, metadata=_COLOR)
+    obstacle_color: tuple[float, float, float] | None = field(default=None, metadata=_COLOR)
+
+
+@dataclass(frozen=True)
+class _ArenaFile:
+    name: str
+    bounds: _Bounds
+    start: _Start
+    goals: dict[str, _GoalTable]
+    description: str = ""
+    obstacles: list = field(default_factory=list)  # of tables, read by their shape
+    random: _Random = field(default_factory=_Random)
+    layout: dict | None = None  # read by its generator
+    safety: _Safety = field(default_factory=_Safety)
+    appearance: _Appearance = field(default_factory=_Appearance)
+
+
+def _obstacle(item: Any, where: str, source: str) -> Obstacle:
+    """One [[obstacles]] table, read as its shape's table."""
+    if not isinstance(item, dict):
+        raise ArenaError(f"{source}: {where}must be a table, got {item!r}")
+    t = dataclass_from_table(_BoxTable if item.get("shape") == "box" else _CylinderTable, item, source, where,
+                             ArenaError)
+    if isinstance(t, _BoxTable):
+        return Box(*t.position, t.size, t.yaw, t.color, kind=t.kind)
+    return Cylinder(*t.position, t.radius, t.height, t.color)
+
+
+def _generator(table: dict, source: str) -> Generator:
+    """The [layout] table, read as its generator's table; the values checked against each other."""
+    where = "[layout] "
+    t = dataclass_from_table(_FurnitureLayout if table.get("generator") == "furniture" else _CylindersLayout,
+                             table, source, where, ArenaError)
+    if any(a >= b for a, b in zip(t.region_min, t.region_max)):
+        raise ArenaError(f"{source}: {where}key 'region_max' must be greater than region_min on each axis, got "
+                         f"{list(t.region_max)} vs {list(t.region_min)}")
+    common = dict(kind=t.generator, count=t.count, region_min=t.region_min, region_max=t.region_max,
+                  min_spacing=t.min_spacing, keep_clear=t.keep_clear)
+    if isinstance(t, _CylindersLayout):
+        return Generator(**common, radius=t.radius, height=t.height)
+    if t.count_max is not None and t.count_max < t.count:
+        raise ArenaError(f"{source}: {where}key 'count_max' must be at least count ({t.count}), got {t.count_max}")
+    for name, p in t.pieces.items():
+        if any(a > b for a, b in zip(p.size_min, p.size_max)):
+            raise ArenaError(f"{source}: [layout.pieces.{name}] key 'size_max' must be at least size_min on each "
+                             f"axis, got {list(p.size_max)} vs {list(p.size_min)}")
+    if not t.pieces:
+        raise ArenaError(f"{source}: {where}key 'pieces': a furniture generator needs at least one piece")
+    w = t.walls
+    if w is not None and w.x_min > w.x_max:
+        raise ArenaError(f"{source}: [layout.walls] key 'x_max' must be at least x_min ({w.x_min:g}), got {w.x_max:g}")
+    if w is not None and w.gap_min > w.gap_max:
+        raise ArenaError(f"{source}: [layout.walls] key 'gap_max' must be at least gap_min ({w.gap_min:g}), got "
+                         f"{w.gap_max:g}")
+    pieces = tuple({"name": name, **asdict(p)} for name, p in t.pieces.items())
+    return Generator(**common, pieces=pieces, count_max=t.count_max, walls=w)
 
 
 def _inside(point, lo, hi) -> bool:
@@ -481,92 +477,52 @@ def _inside(point, lo, hi) -> bool:
 
 def parse_arena(data: dict, source: str = "<memory>") -> Arena:
     """Build and validate an Arena from parsed TOML (`source` names it in errors)."""
-    root = _Table(data, "", source)
-    name = root.get("name", kind=str)
-    description = root.get("description", "", str)
-    b = root.table("bounds")
-    lo, hi = np.array(b.vector("min", 3)), np.array(b.vector("max", 3))
+    f = dataclass_from_table(_ArenaFile, data, source, "", ArenaError)
+    lo, hi = np.array(f.bounds.min), np.array(f.bounds.max)
     if np.any(lo >= hi):
-        raise b.fail("max", f"must exceed bounds.min on every axis ({list(lo)} vs {list(hi)})")
-    b.done()
-
-    s = root.table("start")
-    start_xy = s.vector("position", 2)
-    start_yaw = math.radians(s.number("yaw_deg", 0.0))
-    start_jitter = s.number("jitter", 0.0, minimum=0.0)
-    s.done()
-    if not _inside(start_xy, lo[:2], hi[:2]):
-        raise s.fail("position", f"start {list(start_xy)} is outside the bounds")
-
-    goals_table = root.table("goals")
+        raise ArenaError(f"{source}: [bounds] key 'max' must exceed min on every axis, got {list(hi)} vs {list(lo)}")
+    size = " x ".join(f"{v:g}" for v in hi - lo)
+    if np.any(hi - lo > MAX_ARENA_SIZE):
+        raise ArenaError(f"{source}: [bounds] key 'max': the room is {size} m, larger than the largest arena, "
+                         f"{' x '.join(f'{v:g}' for v in MAX_ARENA_SIZE)} m (its free-space grid would not fit in "
+                         "memory)")
+    if 2 * f.safety.geofence_margin >= float(np.min(hi - lo)):
+        raise ArenaError(f"{source}: [safety] key 'geofence_margin' = {f.safety.geofence_margin:g} m leaves no "
+                         f"geofence inside the bounds ({size} m): it must be below half the smallest side, "
+                         f"{float(np.min(hi - lo)) / 2:g} m")
+    if not _inside(f.start.position, lo[:2], hi[:2]):
+        raise ArenaError(f"{source}: [start] key 'position': start {list(f.start.position)} is outside the bounds")
+    if not f.goals:
+        raise ArenaError(f"{source}: key 'goals': at least one goal is needed")
     goals: dict[str, Goal] = {}
-    for goal_name in goals_table.data:
-        g = goals_table.table(goal_name)
-        pos = g.vector("position", 3)
-        goal = Goal(goal_name, pos, g.number("radius", positive=True),
-                    g.number("jitter", 0.0, minimum=0.0),
-                    g.vector("size", 3, (0.4, 0.4, 0.4), positive=True))
-        g.done()
-        if not _inside(pos, lo, hi):
-            raise g.fail("position", f"goal {list(pos)} is outside the bounds")
-        goals[goal_name] = goal
-    if not goals:
-        raise root.fail("goals", "at least one goal is needed")
-
-    root.used.add("obstacles")
-    raw_obstacles = data.get("obstacles", [])
-    if not isinstance(raw_obstacles, list):
-        raise root.fail("obstacles", "expected an array of tables ([[obstacles]])")
-    obstacles = []
-    for i, item in enumerate(raw_obstacles):
-        if not isinstance(item, dict):
-            raise root.fail(f"obstacles[{i}]", "expected a table")
-        obstacles.append(_obstacle(_Table(item, f"obstacles[{i}]", source)))
-
-    r = root.table("random", required=False)
-    obstacle_jitter = 0.0
-    if r is not None:
-        obstacle_jitter = r.number("obstacle_jitter", 0.0, minimum=0.0)
-        r.done()
-
-    lay = root.table("layout", required=False)
-    generator = _generator(lay) if lay is not None else None
-    if generator is not None and not (_inside(generator.region_min, lo[:2], hi[:2]) and
-                                      _inside(generator.region_max, lo[:2], hi[:2])):
-        raise lay.fail("region_max" if _inside(generator.region_min, lo[:2], hi[:2]) else "region_min",
-                       f"the region {list(generator.region_min)} .. {list(generator.region_max)} is not inside the "
-                       f"bounds {list(lo[:2])} .. {list(hi[:2])}")
-
-    sa = root.table("safety", required=False)
-    collision_clearance, geofence_margin = 0.5, 0.3
-    if sa is not None:
-        collision_clearance = sa.number("collision_clearance", 0.5, minimum=0.0)
-        geofence_margin = sa.number("geofence_margin", 0.3, minimum=0.0)
-        sa.done()
-
-    look = root.table("appearance", required=False)
-    colors = {}
-    if look is not None:
-        for key in ("floor_color", "wall_color", "obstacle_color"):
-            c = _color(look, key, None)
-            if c is not None:
-                colors[key] = c
-        look.done()
-    root.done()
-
+    for name, g in f.goals.items():
+        if not _inside(g.position, lo, hi):
+            raise ArenaError(f"{source}: [goals.{name}] key 'position': goal {list(g.position)} is outside the bounds")
+        goals[name] = Goal(name, g.position, g.radius, g.jitter, g.size)
+    obstacles = [_obstacle(item, f"[[obstacles]] #{i + 1} ", source) for i, item in enumerate(f.obstacles)]
+    generator = _generator(f.layout, source) if f.layout is not None else None
+    if generator is not None:
+        for key in ("region_min", "region_max"):
+            if not _inside(getattr(generator, key), lo[:2], hi[:2]):
+                raise ArenaError(f"{source}: [layout] key '{key}': the region {list(generator.region_min)} .. "
+                                 f"{list(generator.region_max)} is not inside the bounds {list(lo[:2])} .. "
+                                 f"{list(hi[:2])}")
     for i, o in enumerate(obstacles):
+        where = f"[[obstacles]] #{i + 1} key 'position'"
         if not (lo[0] < o.x < hi[0] and lo[1] < o.y < hi[1]):  # a wall may touch the room's sides; its centre is in
-            raise ArenaError(f"{source}: key 'obstacles[{i}].position': the obstacle at {[o.x, o.y]} is not inside "
-                             f"the bounds {list(lo[:2])} .. {list(hi[:2])}: the map would lose it and the supervisor "
-                             "would not keep the drone off it")
-        for what, point in (("start", (*start_xy, 0.0)), *((f"goal '{k}'", v.position) for k, v in goals.items())):
+            raise ArenaError(f"{source}: {where}: the obstacle at {[o.x, o.y]} is not inside the bounds "
+                             f"{list(lo[:2])} .. {list(hi[:2])}: the map would lose it and the supervisor would not "
+                             "keep the drone off it")
+        for what, point in (("start", (*f.start.position, 0.0)),
+                            *((f"goal '{k}'", v.position) for k, v in goals.items())):
             if horizontal_nearest_point(point[0], point[1], o)[2] < 0 and point[2] <= o.height:
-                raise ArenaError(f"{source}: key 'obstacles[{i}]': {what} at {list(point)} is inside this obstacle")
-    return Arena(name=name, bounds_min=lo, bounds_max=hi, start_xy=start_xy, start_yaw=start_yaw,
-                 start_jitter=start_jitter, goals=goals, obstacles=tuple(obstacles),
-                 obstacle_jitter=obstacle_jitter, generator=generator,
-                 collision_clearance=collision_clearance, geofence_margin=geofence_margin,
-                 description=description, source=source, **colors)
+                raise ArenaError(f"{source}: {where}: {what} at {list(point)} is inside this obstacle")
+    colors = {k: v for k, v in asdict(f.appearance).items() if v is not None}
+    return Arena(name=f.name, bounds_min=lo, bounds_max=hi, start_xy=f.start.position, start_yaw=f.start.yaw,
+                 start_jitter=f.start.jitter, goals=goals, obstacles=tuple(obstacles),
+                 obstacle_jitter=f.random.obstacle_jitter, generator=generator,
+                 collision_clearance=f.safety.collision_clearance, geofence_margin=f.safety.geofence_margin,
+                 description=f.description, source=source, **colors)
 
 
 def arena_path(name_or_path: str | Path) -> Path:

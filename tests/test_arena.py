@@ -84,32 +84,58 @@ def test_layouts_are_seeded():
     assert a == b and a != c
 
 
-@pytest.mark.parametrize("change,key,problem", [
-    (('shape = "cylinder"', 'shape = "cone"'), "obstacles[0].shape", "unknown shape"),
-    (("size = [0.6, 0.6, 1.8]", "size = [0.6, -0.6, 1.8]"), "obstacles[1].size", "positive"),
-    (("position = [3.0, 0.0, 0.5]", "position = [9.0, 0.0, 0.5]"), "goals.box.position", "outside the bounds"),
-    (("position = [-3.0, 0.0]", "position = [-5.0, 0.0]"), "start.position", "outside the bounds"),
-    (("position = [0.0, 1.0]", "position = [3.0, 0.0]"), "obstacles[0]", "inside this obstacle"),
-    (("position = [0.0, 1.0]", "position = [-3.0, 0.2]"), "obstacles[0]", "start"),
-    (("radius = 0.5\n", ""), "obstacles[0].radius", "missing"),
-    (("[start]\n", "[start]\nyaw = 3\n"), "start.yaw", "unknown key"),
-    (("radius = 1.0", 'radius = "big"'), "goals.box.radius", "expected a number"),
+@pytest.mark.parametrize("change,where,problem", [
+    (('shape = "cylinder"', 'shape = "cone"'), "[[obstacles]] #1 key 'shape'",
+     "must be one of cylinder, box, got 'cone'"),
+    (("size = [0.6, 0.6, 1.8]", "size = [0.6, -0.6, 1.8]"), "[[obstacles]] #2 key 'size'",
+     "must be 3 numbers within 0.01..100 m, got [0.6, -0.6, 1.8]"),
+    (("position = [3.0, 0.0, 0.5]", "position = [9.0, 0.0, 0.5]"), "[goals.box] key 'position'", "outside the bounds"),
+    (("position = [-3.0, 0.0]", "position = [-5.0, 0.0]"), "[start] key 'position'", "outside the bounds"),
+    (("position = [0.0, 1.0]", "position = [3.0, 0.0]"), "[[obstacles]] #1 key 'position'", "inside this obstacle"),
+    (("position = [0.0, 1.0]", "position = [-3.0, 0.2]"), "[[obstacles]] #1 key 'position'", "start"),
+    (("radius = 0.5\n", ""), "[[obstacles]] #1 key 'radius'", "is missing"),
+    (("[start]\n", "[start]\nyaw = 3\n"), "[start] key 'yaw'", "angles in config files are degrees, write 'yaw_deg'"),
+    (("radius = 1.0", 'radius = "big"'), "[goals.box] key 'radius'", "must be a number, got 'big'"),
+    (("radius = 1.0", "radius = nan"), "[goals.box] key 'radius'", "must be a finite number, got nan"),
+    (("yaw_deg = 30.0", "yaw_deg = 400.0"), "[[obstacles]] #2 key 'yaw_deg'",
+     "must be within -180..180 deg, got 400.0"),
+    (("jitter = 0.3", "jitter = -0.3"), "[start] key 'jitter'", "must be within 0..5 m, got -0.3"),
+    (("obstacle_jitter = 0.2", "obstacle_jitter = inf"), "[random] key 'obstacle_jitter'", "must be a finite number"),
 ])
-def test_bad_arena_names_file_key_and_problem(tmp_path, change, key, problem):
+def test_bad_arena_names_file_key_and_problem(tmp_path, change, where, problem):
     path = write(tmp_path, GOOD.replace(*change, 1), "broken.toml")
     with pytest.raises(ArenaError) as err:
         load_arena(path)
     message = str(err.value)
-    assert "broken.toml" in message and f"'{key}" in message and problem in message
+    assert message.startswith(f"{path}: {where}") and problem in message and "\n" not in message
 
 
 def test_missing_table_and_bad_toml(tmp_path):
-    with pytest.raises(ArenaError, match=r"key 'bounds': missing table"):
+    with pytest.raises(ArenaError, match=r"arena.toml: key 'bounds' is missing"):
         load_arena(write(tmp_path, 'name = "x"\n'))
     with pytest.raises(ArenaError, match="not valid TOML"):
         load_arena(write(tmp_path, "name = \n"))
     with pytest.raises(ArenaError, match="no such arena file"):
         load_arena(tmp_path / "nope.toml")
+
+
+def test_a_room_too_large_for_the_free_space_grid_is_refused(tmp_path):
+    """4 x 4 km would ask for 2.98 GiB per free-space array: refused when read, before anything is allocated."""
+    text = GOOD.replace("min = [-4.0, -3.5, 0.0]", "min = [-400.0, -400.0, 0.0]").replace(
+        "max = [4.0, 3.5, 4.0]", "max = [400.0, 400.0, 4.0]")
+    with pytest.raises(ArenaError, match=r"arena.toml: \[bounds\] key 'max': the room is 800 x 800 x 4 m, larger "
+                                         r"than the largest arena, 100 x 100 x 20 m"):
+        load_arena(write(tmp_path, text))
+    with pytest.raises(ArenaError, match=r"\[bounds\] key 'max' must be 3 numbers within -500..500 m"):
+        load_arena(write(tmp_path, GOOD.replace("max = [4.0, 3.5, 4.0]", "max = [4000.0, 4000.0, 4.0]")))
+
+
+def test_a_geofence_margin_that_leaves_no_room_is_refused(tmp_path):
+    with pytest.raises(ArenaError, match=r"arena.toml: \[safety\] key 'geofence_margin' = 2 m leaves no geofence "
+                                         r"inside the bounds \(8 x 7 x 4 m\): it must be below half the smallest "
+                                         r"side, 2 m"):
+        load_arena(write(tmp_path, GOOD + "[safety]\ngeofence_margin = 2.0\n"))
+    assert load_arena(write(tmp_path, GOOD + "[safety]\ngeofence_margin = 1.9\n")).geofence_margin == 1.9
 
 
 def test_unreachable_goal_is_refused():
@@ -159,20 +185,29 @@ def test_walls_with_one_gap_each_and_clutter_of_random_density():
     assert len(counts) > 1 and shapes == {"box", "cylinder"}
 
 
-@pytest.mark.parametrize("change, key, problem", [
-    ({"count_max": 0}, "layout.count_max", "must be at least count"),
-    ({"walls": {"count": 1, "x_min": 0, "x_max": 1, "gap_min": 2, "gap_max": 1}}, "layout.walls.gap_max",
-     "must be at least gap_min"),
+@pytest.mark.parametrize("change, where, problem", [
+    ({"count_max": 0}, r"\[layout\] key 'count_max'", r"must be at least count \(1\), got 0"),
+    ({"walls": {"count": 1, "x_min": 0, "x_max": 1, "gap_min": 2, "gap_max": 1}}, r"\[layout.walls\] key 'gap_max'",
+     r"must be at least gap_min \(2\), got 1"),
+    ({"walls": {"count": 1, "x_min": 0, "x_max": 1, "gap_min": 1, "gap_max": 2, "yaw_max": 5}},
+     r"\[layout.walls\] key 'yaw_max':", "angles in config files are degrees, write 'yaw_max_deg'"),
+    ({"walls": {"count": 1, "x_min": 0, "x_max": 1, "gap_min": 1, "gap_max": 2, "yaw_max_deg": 120}},
+     r"\[layout.walls\] key 'yaw_max_deg'", r"must be within 0..90 deg, got 120"),
     ({"pieces": {"crate": {"shape": "cone", "size_min": [1, 1, 1], "size_max": [1, 1, 1]}}},
-     "layout.pieces.crate.shape", "unknown shape"),
+     r"\[layout.pieces.crate\] key 'shape'", "must be one of box, cylinder, got 'cone'"),
+    ({"pieces": {"crate": {"size_min": [1, 1, 1], "size_max": [1, 1, 1], "weight": 0}}},
+     r"\[layout.pieces.crate\] key 'weight'", "must be within 0.001..1000, got 0"),
+    ({"pieces": {}}, r"\[layout\] key 'pieces':", "a furniture generator needs at least one piece"),
+    ({"count": -1}, r"\[layout\] key 'count'", "must be within 0..500, got -1"),
+    ({"generator": "spheres"}, r"\[layout\] key 'generator'", "must be one of cylinders, furniture, got 'spheres'"),
 ])
-def test_generator_extensions_name_the_bad_key(change, key, problem):
+def test_generator_extensions_name_the_bad_key(change, where, problem):
     data = {"name": "w", "bounds": {"min": [-8, -3, 0], "max": [8, 3, 3]}, "start": {"position": [-7, 0]},
             "goals": {"g": {"position": [7, 0, 0.5], "radius": 0.8}},
             "layout": {"generator": "furniture", "count": 1, "region_min": [-5, -3], "region_max": [5, 3],
                        "pieces": {"crate": {"size_min": [0.4, 0.4, 1], "size_max": [0.8, 0.8, 2]}}}}
     data["layout"].update(change)
-    with pytest.raises(ArenaError, match=f"key '{key}': {problem}"):
+    with pytest.raises(ArenaError, match=f"^w.toml: {where} {problem}$"):
         parse_arena(data, "w.toml")
 
 
@@ -195,7 +230,7 @@ def _lab_like(**obstacle):
 
 
 def test_an_obstacle_outside_the_bounds_is_refused():
-    with pytest.raises(ArenaError, match=r"key 'obstacles\[0\].position': .* not inside the bounds"):
+    with pytest.raises(ArenaError, match=r"room.toml: \[\[obstacles\]\] #1 key 'position': .* not inside the bounds"):
         parse_arena(_lab_like(position=[0.9, 9.2]), "room.toml")
     with pytest.raises(ArenaError, match="not inside the bounds"):
         parse_arena(_lab_like(position=[-4.2, 0.0]), "room.toml")
@@ -206,7 +241,8 @@ def test_a_misspelt_required_key_is_named_before_the_missing_one():
     data = {"name": "r", "bounds": {"min": [-4, -3.5, 0], "max": [4, 3.5, 4]}, "start": {"position": [-3, 0]},
             "goals": {"box": {"position": [3, 0, 0.5], "radius": 1.0}},
             "obstacles": [{"shape": "cylinder", "position": [0, 1], "raduis": 0.3, "height": 1.0}]}
-    with pytest.raises(ArenaError, match=r"key 'obstacles\[0\].raduis': unknown key \(did you mean 'radius'\?\)"):
+    with pytest.raises(ArenaError,
+                       match=r"room.toml: \[\[obstacles\]\] #1 unknown key 'raduis' \(did you mean 'radius'\?\)"):
         parse_arena(data, "room.toml")
 
 
@@ -215,5 +251,5 @@ def test_a_generator_region_outside_the_bounds_is_refused():
             "goals": {"box": {"position": [3, 0, 0.5], "radius": 1.0}},
             "layout": {"generator": "cylinders", "count": 2, "region_min": [-2, -2], "region_max": [2, 9],
                        "radius": 0.3, "height": 1.0}}
-    with pytest.raises(ArenaError, match="key 'layout.region_max': the region"):
+    with pytest.raises(ArenaError, match=r"room.toml: \[layout\] key 'region_max': the region"):
         parse_arena(data, "room.toml")

@@ -205,20 +205,50 @@ def test_profile_file_toml_and_json_with_motive_section(tmp_path):
 
 
 @pytest.mark.parametrize("data,needle", [
-    ({"tello": {"drop_statez": 0.1}}, "tello.drop_statez"),
-    ({"tello": {"drop_state": 1.5}}, "tello.drop_state"),
-    ({"tello": {"drop_state": "a lot"}}, "tello.drop_state"),
-    ({"tello": {"video_freeze": {"after_s": 1, "mode": "melt"}}}, "tello.video_freeze.mode"),
-    ({"tello": {"link_loss": {"after": 1}}}, "tello.link_loss.after"),
-    ({"telo": {}}, "'telo'"),
-    ({"drone": {"speed": 0.03}}, "drone.speed"),
-    ({"drone": {"speed_per_unit": 0}}, "drone.speed_per_unit"),
-    ({"drone": 0.03}, "drone must be a table"),
+    ({"tello": {"drop_statez": 0.1}}, "[tello] unknown key 'drop_statez' (did you mean 'drop_state'?)"),
+    ({"tello": {"drop_state": 1.5}}, "[tello] key 'drop_state' must be within 0..1, got 1.5"),
+    ({"tello": {"drop_state": "a lot"}}, "[tello] key 'drop_state' must be a number, got 'a lot'"),
+    ({"tello": {"video_freeze": {"after_s": 1, "mode": "melt"}}},
+     "[tello.video_freeze] key 'mode' must be one of stall, repeat, got 'melt'"),
+    ({"tello": {"link_loss": {"after": 1}}}, "[tello.link_loss] unknown key 'after'"),
+    ({"telo": {}}, "unknown key 'telo' (did you mean 'tello'?)"),
+    ({"drone": {"speed": 0.03}}, "[drone] unknown key 'speed'"),
+    ({"drone": {"speed_per_unit": 0}}, "[drone] key 'speed_per_unit' must be within 0.001..0.2 m/s, got 0"),
+    ({"drone": 0.03}, "key 'drone' must be a table, got 0.03"),
+    # NaN, inf and probabilities above 1 are refused wherever they appear (TOML and JSON both read nan)
+    ({"drone": {"speed_per_unit": math.nan}}, "[drone] key 'speed_per_unit' must be a finite number, got nan"),
+    ({"drone": {"tau_horizontal": math.inf}}, "[drone] key 'tau_horizontal' must be a finite number, got inf"),
+    ({"tello": {"reply_delay_s": -math.inf}}, "[tello] key 'reply_delay_s' must be a finite number, got -inf"),
+    ({"tello": {"error_rate": 1.5}}, "[tello] key 'error_rate' must be within 0..1, got 1.5"),
+    ({"tello": {"drop_video": -0.1}}, "[tello] key 'drop_video' must be within 0..1, got -0.1"),
+    ({"tello": {"battery_sag": {"percent": 150}}},
+     "[tello.battery_sag] key 'percent' must be within 0..100 %, got 150"),
+    ({"tello": {"link_loss": {"duration_s": math.nan}}}, "[tello.link_loss] key 'duration_s' must be a finite number"),
+    ({"tello": {"link_loss": 5}}, "[tello] key 'link_loss' must be a table, got 5"),
+    ({"tello": {"error_commands": "takeoff"}}, "[tello] key 'error_commands' must be a list of strings, got 'takeoff'"),
+    ({"tello": {"error_commands": [" "]}}, "[tello] key 'error_commands' must be a list of command names"),
+    ({"tello": {"seed": 1.5}}, "[tello] key 'seed' must be a whole number, got 1.5"),
+    ({"seed": -1}, "key 'seed' must be >= 0, got -1"),
+    ({"motive": 3}, "key 'motive' must be a table, got 3"),
 ])
 def test_bad_profiles_name_the_source_and_key(data, needle):
     with pytest.raises(FaultProfileError) as e:
         parse_profile(data, "faults.toml")
-    assert "faults.toml" in str(e.value) and needle in str(e.value)
+    assert str(e.value).startswith("faults.toml: ") and needle in str(e.value) and "\n" not in str(e.value)
+
+
+def test_a_nan_in_a_profile_file_is_refused_with_the_file_and_key(tmp_path):
+    toml = tmp_path / "drone.toml"
+    toml.write_text("[drone]\nspeed_per_unit = nan\n")
+    with pytest.raises(FaultProfileError, match=r"drone.toml: \[drone\] key 'speed_per_unit' must be a finite number"):
+        load_profile(str(toml))
+    js = tmp_path / "p.json"
+    js.write_text('{"tello": {"drop_state": NaN}}')
+    with pytest.raises(FaultProfileError, match=r"p.json: \[tello\] key 'drop_state' must be a finite number"):
+        load_profile(str(js))
+    js.write_bytes(b"\xff\xfe{}")
+    with pytest.raises(FaultProfileError, match="p.json: cannot be read as JSON"):
+        load_profile(str(js))
 
 
 def test_drone_section_varies_the_twins_motion_and_nothing_else():

@@ -146,6 +146,24 @@ def test_faults_from_profile_section():
         MotiveFaults.from_dict({"drop": 0.1})
     with pytest.raises(ValueError, match="drop_frames"):
         MotiveFaults.from_dict({"drop_frames": 2})
+    assert MotiveFaults.from_dict({"tracking_lost_bodies": ["box"]}).tracking_lost_bodies == ("box",)
+
+
+@pytest.mark.parametrize("section, message", [
+    ({"drop_frame": 0.1}, "p.toml: [motive] unknown key 'drop_frame' (did you mean 'drop_frames'?)"),
+    ({"drop_frames": 1.5}, "p.toml: [motive] key 'drop_frames' must be within 0..1, got 1.5"),
+    ({"drop_frames": float("nan")}, "p.toml: [motive] key 'drop_frames' must be a finite number, got nan"),
+    ({"jitter_ms": -1}, "p.toml: [motive] key 'jitter_ms' must be within 0..1000 ms, got -1"),
+    ({"jitter_ms": float("inf")}, "p.toml: [motive] key 'jitter_ms' must be a finite number, got inf"),
+    ({"tracking_lost_ms": 9e4}, "p.toml: [motive] key 'tracking_lost_ms' must be within 0..60000 ms, got 90000.0"),
+    ({"tracking_lost_after_s": -2}, "p.toml: [motive] key 'tracking_lost_after_s' must be within 0..3600 s, got -2"),
+    ({"tracking_lost_bodies": "box"}, "p.toml: [motive] key 'tracking_lost_bodies' must be a list of strings"),
+    ({"seed": 1.0}, "p.toml: [motive] key 'seed' must be a whole number, got 1.0"),
+])
+def test_bad_motive_faults_name_the_source_and_key(section, message):
+    with pytest.raises(ValueError) as e:
+        MotiveFaults.from_dict(section, "p.toml")
+    assert str(e.value).startswith(message)
 
 
 def test_launcher_flags():
