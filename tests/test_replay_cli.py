@@ -109,6 +109,9 @@ def test_timeline_and_summary(flown, capsys):
     assert r["min_clearance_m"] == pytest.approx(0.2, abs=1e-6)
     assert r["decisions"] == 40 and r["latency_ms_p50"] == pytest.approx(1.45, abs=0.06)
     assert r["commands"] == {"rc": 40}
+    assert r["latency_ms_p50"] <= r["latency_ms_p90"] <= r["latency_ms_p99"] <= r["latency_ms_max"] == 1.9
+    assert r["command_rate_hz"] == pytest.approx(1 / 0.033, abs=0.01)  # one rc per frame, 33 ms apart
+    assert r["video_gaps"] == [] and r["battery_used_pct"] is None  # no Tello state in this log
 
 
 def test_text_report(flown, capsys):
@@ -116,6 +119,14 @@ def test_text_report(flown, capsys):
     assert cli.main(["replay", str(path)]) == 0
     out = capsys.readouterr().out
     assert "HOLDING     video stalled" in out and "outcome: success" in out and "min clearance 0.20 m" in out
+    # the summary in words, not Python dicts
+    assert "{" not in out and "'rc'" not in out
+    assert "loop         40 policy decisions at 30.3 Hz; 40 commands sent (40 rc); rc and hover at 30.3 Hz" in out
+    assert "goal at (2.00, 0.00, 0.50) m" in out
+    assert "latency      frame arrival to rc sent: median 1.4 ms, p90 1.8 ms, p99 1.9 ms, max 1.9 ms" in out
+    assert "clearance    0.20 m at the closest approach to a known obstacle" in out
+    assert "energy       n/a (no battery readings in the Tello state)" in out
+    assert "duration     4.0 s from the takeoff command to landed (the log spans 4.5 s); 0.2 s of it holding" in out
 
 
 def test_same_model_agrees_fully_on_exact_inputs(flown, capsys):

@@ -13,7 +13,15 @@ lossless `/observation/image` frames) are used; otherwise the observation is
 rebuilt from the logged camera JPEGs with the other model's preprocessing
 (close, not exact: JPEG is lossy), and the report says which.
 
-Works on logs cut short (SIGKILL): it reports what was flushed.
+`--plot [DIR]` draws the flight (tello_npe/flight/replay_plot.py: the trajectory on the arena's map and
+the time plots), `--video OUT.mp4` writes the camera frames with the policy's action, Q-values and the
+distance to the goal drawn over them (tello_npe/flight/replay_video.py), and `--twin` flies the logged
+commands open loop in the twin from the logged start and reports how far it ends up from the logged
+trajectory (sim/open_loop.py, imported in that branch only: flight code never loads PyBullet).
+
+Works on logs cut short (SIGKILL): it reports what was flushed. Mistakes (no such file, not a flight log,
+no camera frames for --video, an arena the log names that does not exist here for --twin) are one line on
+stderr and exit status 2.
 """
 
 from __future__ import annotations
@@ -28,6 +36,7 @@ import numpy as np
 
 from tello_npe.flight import log as flog
 from tello_npe.flight.log import FlightLogData, read_flight_log
+from tello_npe.flight.replay_plot import video_gaps
 from tello_npe.flight.summary import FlightSummary, min_clearance, obstacles_from_json, path_length, percentile
 
 TERMINAL = ("LANDED", "EMERGENCY")
@@ -37,6 +46,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("log", help="a flight log (flights/*.mcap)")
     parser.add_argument("--model", help="another exported policy (models/NAME.onnx, card beside it) to compare")
     parser.add_argument("--json", action="store_true", help="print the report as JSON")
+    parser.add_argument("--plot", nargs="?", const="", default=None, metavar="DIR",
+                        help="write PNGs of the flight (trajectory on the arena map, time plots; with --twin the "
+                             "twin comparison) next to the log, or into DIR")
+    parser.add_argument("--video", metavar="OUT.mp4",
+                        help="write the camera frames with the action, Q-values and distance to goal drawn over")
+    parser.add_argument("--twin", action="store_true",
+                        help="fly the logged commands open loop in the twin and report the position error against "
+                             "the logged trajectory (the sim-to-real gap; needs PyBullet)")
 
 
 def _t(ns: int, t0: int) -> float:
@@ -97,10 +114,18 @@ def analyse(data: FlightLogData) -> dict:
     for m in rcs:
         rc_kinds[m.data.get("kind", "?")] = rc_kinds.get(m.data.get("kind", "?"), 0) + 1
     span = _t(policy[-1].log_time, policy[0].log_time) if len(policy) > 1 else 0.0
+    sent = [m.log_time for m in rcs if m.data.get("kind") in ("rc", "hover")]
+    sent_span = _t(sent[-1], sent[0]) if len(sent) > 1 else 0.0
+    battery = [float(b) for b in ((m.data.get("fields") or {}).get("bat") for m in data.topic(flog.TELLO_STATE))
+               if isinstance(b, (int, float)) and not isinstance(b, bool)]
+    frame_times = [_t(m.log_time, t0) for m in data.topic(flog.CAMERA)]
+    gaps = video_gaps(frame_times)
+    pct = (lambda q: None if not latencies else round(percentile(latencies, q), 3))  # noqa: E731
     report = {
         "log": str(data.path),
         "complete": data.complete,
         "cut_short": None if data.complete else data.error,
+        "damage": data.damage_note(),
         "twin": data.meta("flight", "twin"),
         "model": data.meta("flight", "model"),
         "arena": data.meta("flight", "arena"),
@@ -114,12 +139,19 @@ def analyse(data: FlightLogData) -> dict:
         "min_clearance_m": None if clearance is None else round(clearance, 3),
         "decisions": len(policy),
         "decision_rate_hz": round((len(policy) - 1) / span, 2) if span > 0 else None,
-        "latency_ms_p50": None if not latencies else round(percentile(latencies, 50), 3),
-        "latency_ms_p99": None if not latencies else round(percentile(latencies, 99), 3),
+        "latency_ms_p50": pct(50),
+        "latency_ms_p90": pct(90),
+        "latency_ms_p99": pct(99),
+        "latency_ms_max": None if not latencies else round(max(latencies), 3),
+        "command_rate_hz": round((len(sent) - 1) / sent_span, 2) if sent_span > 0 else None,
+        "battery_start_pct": battery[0] if battery else None,
+        "battery_end_pct": battery[-1] if battery else None,
+        "battery_used_pct": round(battery[0] - battery[-1], 3) if battery else None,
         "commands": rc_kinds,
         "events": events,
         "nonfinite_outputs": sum(1 for m in policy if m.data.get("finite") is False),
         "camera_frames": len(data.topic(flog.CAMERA)),
+        "video_gaps": [{"t": round(t, 3), "s": round(d, 3)} for t, d in gaps],
     }
     return report
 
@@ -211,43 +243,175 @@ def agreement(data: FlightLogData, policy) -> dict:
             "forward": rate(0), "lateral": rate(1), "both": rate(2)}
 
 
+def _times(n: int) -> str:
+    return "once" if n == 1 else "twice" if n == 2 else f"{n} times"
+
+
+def _ms(v) -> str:
+    return "n/a" if v is None else f"{v:.1f} ms"
+
+
+def summary_lines(report: dict) -> list[str]:
+    """The flight in words: outcome, duration, distance, energy, clearance, events, loop rate, latency, video."""
+    r = report
+    out = [f"  outcome      {r['outcome'] or 'unknown'}"]
+    landed = bool(r["timeline"]) and r["timeline"][-1]["state"] in TERMINAL
+    dur = (f"{r['flight_duration_s']:.1f} s from the takeoff command to "
+           f"{r['timeline'][-1]['state'].lower() if landed else 'the end of the log'}"
+           if r["flight_duration_s"] else "no takeoff in this log")
+    out.append(f"  duration     {dur} (the log spans {r['log_duration_s']:.1f} s)"
+               + (f"; {r['holding_s']:.1f} s of it holding" if r["holding_s"] else ""))
+    out.append(f"  distance     {r['distance_m']:.2f} m flown (mocap path, airborne part)")
+    if r.get("battery_start_pct") is None:
+        out.append("  energy       n/a (no battery readings in the Tello state)")
+    else:
+        used = r["battery_used_pct"]
+        rate = (f", {used / r['flight_duration_s'] * 60:.1f} %/min of flight"
+                if r["flight_duration_s"] and used > 0 else "")
+        out.append(f"  energy       battery {r['battery_start_pct']:g} % at the start, {r['battery_end_pct']:g} % at "
+                   f"the end: {used:g} % used{rate}")
+    out.append("  clearance    " + ("n/a (the log knows no obstacles)" if r["min_clearance_m"] is None else
+                                    f"{r['min_clearance_m']:.2f} m at the closest approach to a known obstacle"))
+    events = r.get("events") or {}
+    out.append("  events       " + (", ".join(f"{k} {_times(v)}" for k, v in sorted(events.items()))
+                                    if events else "none"))
+    rate = "" if r["decision_rate_hz"] is None else f" at {r['decision_rate_hz']:.1f} Hz"
+    kinds = r.get("commands") or {}
+    sent = sum(kinds.values())
+    what = ", ".join(f"{n} {k}" for k, n in sorted(kinds.items(), key=lambda kv: (-kv[1], kv[0])))
+    crate = "" if r.get("command_rate_hz") is None else f"; rc and hover at {r['command_rate_hz']:.1f} Hz"
+    out.append(f"  loop         {r['decisions']} policy decisions{rate}; {sent} commands sent"
+               + (f" ({what}){crate}" if sent else ""))
+    if r["latency_ms_p50"] is None:
+        out.append("  latency      n/a (no policy decision reached the drone)")
+    else:
+        out.append(f"  latency      frame arrival to rc sent: median {_ms(r['latency_ms_p50'])}, "
+                   f"p90 {_ms(r.get('latency_ms_p90'))}, p99 {_ms(r['latency_ms_p99'])}, "
+                   f"max {_ms(r.get('latency_ms_max'))}")
+    gaps = r.get("video_gaps") or []
+    video = f"{r['camera_frames']} camera frames"
+    if gaps:
+        longest = max(gaps, key=lambda g: g["s"])
+        video += (f"; {len(gaps)} gap{'s' if len(gaps) > 1 else ''} in the video, the longest {longest['s']:.2f} s "
+                  f"from {longest['t']:.2f} s")
+    elif r["camera_frames"]:
+        video += "; no gap in the video"
+    if r["nonfinite_outputs"]:
+        video += f"; {r['nonfinite_outputs']} non-finite policy outputs"
+    out.append(f"  video        {video}")
+    return out
+
+
+def twin_lines(t: dict) -> list[str]:
+    st = t["error"]
+    cm = (lambda v: "n/a" if v is None else f"{100 * v:.1f} cm")  # noqa: E731
+    lines = [f"twin, open loop ({t['commands']} logged commands flown in a twin of arena {t['arena']} from the first "
+             f"pose, {t['samples']} poses over {t['duration_s']:.1f} s):",
+             f"  position error mean {cm(st['mean_m'])}, max {cm(st['max_m'])}"
+             + ("" if st["max_at_s"] is None else f" (at {st['max_at_s'] + t['offset_s']:.1f} s)")
+             + f", at the end {cm(st['end_m'])} (horizontal {cm(st['end_horizontal_m'])}, "
+               f"vertical {cm(st['end_vertical_m'])})",
+             f"  the twin's drone ended {t['phase']}" + (f" ({t['crash']})" if t.get("crash") else "")]
+    lines += [f"  note: {n}" for n in t.get("notes", [])]
+    return lines
+
+
 def format_report(report: dict) -> str:
     lines = [f"flight log {report['log']}" + ("" if report["complete"] else f" (cut short: {report['cut_short']})")]
-    lines.append(f"  {'twin' if report['twin'] else 'real drone'}, arena {report['arena']}, goal {report['goal']}, "
-                 f"model {report['model']}")
+    goal = report["goal"]
+    if isinstance(goal, (list, tuple)):
+        goal = "at (" + ", ".join(f"{float(v):.2f}" for v in goal) + ") m"
+    lines.append(f"  {'in the twin (fly --sim)' if report['twin'] else 'real drone'}, arena {report['arena']}, "
+                 f"goal {goal}, model {report['model']}")
     lines.append("timeline:")
     for row in report["timeline"]:
         lines.append(f"  {row['t']:8.2f} s  {row['state']:<11} {row['reason']}")
-    s = FlightSummary(report["outcome"], report["flight_duration_s"], report["distance_m"],
-                      report["min_clearance_m"], report["log"])
-    lines.append(s.line())
-    lat = ("n/a" if report["latency_ms_p50"] is None
-           else f"p50 {report['latency_ms_p50']:.2f} ms, p99 {report['latency_ms_p99']:.2f} ms")
-    rate = "n/a" if report["decision_rate_hz"] is None else f"{report['decision_rate_hz']:.1f} Hz"
-    lines.append(f"decisions: {report['decisions']} at {rate}; decision latency {lat}; holding "
-                 f"{report['holding_s']:.1f} s; commands {report['commands']}; non-finite outputs "
-                 f"{report['nonfinite_outputs']}; camera frames {report['camera_frames']}")
-    if report.get("events"):
-        lines.append("supervisor events: " + ", ".join(f"{k} x{v}" for k, v in sorted(report["events"].items())))
+    lines.append("summary:")
+    lines += summary_lines(report)
     if "agreement" in report:
         a = report["agreement"]
         pct = (lambda v: "n/a" if v is None else f"{100 * v:.1f}%")
         lines.append(f"other policy {a['model']} on {a['decisions']} decisions ({a['observations']}): agrees with "
                      f"the logged action forward {pct(a['forward'])}, lateral {pct(a['lateral'])}, "
                      f"both {pct(a['both'])}" + (f"; {a['skipped']} skipped (frames missing)" if a["skipped"] else ""))
+    if "twin_replay" in report:
+        lines += twin_lines(report["twin_replay"])
+    for path in report.get("outputs", []):
+        lines.append(f"wrote {path}")
+    s = FlightSummary(report["outcome"], report["flight_duration_s"], report["distance_m"],
+                      report["min_clearance_m"], report["log"])
+    lines.append(s.line())
     return "\n".join(lines)
+
+
+def _fail(message: str) -> int:
+    print(f"tello-npe replay: {message}", file=sys.stderr)
+    return 2
+
+
+def load_log_arena(data: FlightLogData):
+    """The arena the log names: its source file where that exists here, else the name (a built-in arena).
+    Raises ArenaError (one line) when neither exists."""
+    from tello_npe.arena import ArenaError, load_arena
+
+    name, source = data.meta("flight", "arena"), data.meta("flight", "arena_source")
+    if isinstance(source, str) and source and Path(source).is_file():
+        return load_arena(source)
+    if not isinstance(name, str) or not name:
+        raise ArenaError(f"{data.path}: the log names no arena")
+    try:
+        return load_arena(name)
+    except ArenaError as e:
+        where = f" (flown from {source})" if source else ""
+        raise ArenaError(f"{data.path}: the log's arena '{name}'{where} does not exist here: {e}") from None
+
+
+def _twin_report(data: FlightLogData, arena, result) -> dict:
+    poses = data.topic(flog.pose_topic(data.meta("flight", "drone", "tello1") or "tello1"))
+    t0 = min(m.log_time for msgs in data.messages.values() for m in msgs)
+    st = result.stats
+    return {"arena": arena.name, "commands": result.commands, "samples": st["samples"],
+            "duration_s": round(st["duration_s"], 3), "offset_s": round((poses[0].log_time - t0) / 1e9, 3),
+            "start": result.start, "phase": result.phase, "crash": result.crash, "notes": result.notes,
+            "error": {k: (round(v, 4) if isinstance(v, float) else v) for k, v in st.items()
+                      if k not in ("samples", "duration_s")}}
 
 
 def run(args: argparse.Namespace) -> int:
     path = Path(args.log)
     if not path.exists():
-        print(f"tello-npe replay: {path}: no such file", file=sys.stderr)
-        return 2
+        return _fail(f"{path}: no such file")
+    if path.is_dir():
+        return _fail(f"{path}: a directory, not a flight log")
     try:
         data = read_flight_log(path)
     except flog.FlightLogError as e:
-        print(f"tello-npe replay: {e}", file=sys.stderr)
-        return 2
+        return _fail(str(e))
+    except OSError as e:
+        return _fail(f"{path}: {e.strerror or e}")
+    plot_dir = None
+    if args.plot is not None:
+        plot_dir = Path(args.plot) if args.plot else None
+        if plot_dir is not None and plot_dir.exists() and not plot_dir.is_dir():
+            return _fail(f"--plot {plot_dir}: exists and is not a directory")
+    video = Path(args.video) if args.video else None
+    if video is not None:
+        if video.suffix.lower() != ".mp4":
+            return _fail(f"--video {video}: the output must be an .mp4 file")
+        if video.is_dir():
+            return _fail(f"--video {video}: a directory, not a file")
+        if not data.topic(flog.CAMERA):
+            return _fail(f"{path}: the log has no camera frames ({flog.CAMERA}): nothing to make a video of")
+    arena = None
+    if args.twin or args.plot is not None:
+        from tello_npe.arena import ArenaError
+
+        try:
+            arena = load_log_arena(data)
+        except ArenaError as e:
+            if args.twin:
+                return _fail(f"--twin: {e}")
+            print(f"tello-npe replay: {e}; the map shows the log's obstacles without the room", file=sys.stderr)
     report = analyse(data)
     if args.model:
         from tello_npe.policy.runtime import ModelCardError, Policy
@@ -255,11 +419,49 @@ def run(args: argparse.Namespace) -> int:
         try:
             policy = Policy.load(args.model)
         except ModelCardError as e:
-            print(f"tello-npe replay: {e}", file=sys.stderr)
-            return 2
+            return _fail(str(e))
         report["agreement"] = agreement(data, policy)
+    twin_result = None
+    if args.twin:
+        try:
+            from sim.open_loop import replay_log  # PyBullet: only here, never on the flight's import path
+        except ImportError as e:
+            return _fail(f"--twin needs the twin (pip install -e '.[sim]'): {e}")
+        try:
+            twin_result = replay_log(data, arena)
+        except ValueError as e:
+            return _fail(f"--twin: {path}: {e}")
+        report["twin_replay"] = _twin_report(data, arena, twin_result)
+    outputs: list[str] = []
+    try:
+        if args.plot is not None:
+            try:
+                from tello_npe.flight.replay_plot import plot_flight
+
+                outputs += [str(p) for p in plot_flight(data, plot_dir, arena, twin_result)]
+            except ImportError as e:
+                return _fail(f"--plot needs matplotlib (pip install matplotlib): {e}")
+        if video is not None:
+            from tello_npe.flight.replay_video import write_video
+            from tello_npe.flight.replay_plot import series
+
+            try:
+                written = write_video(data, video, goal=series(data, arena).goal)
+            except ValueError as e:
+                return _fail(str(e))
+            except ImportError as e:
+                return _fail(f"--video needs PyAV (pip install av): {e}")
+            report["video"] = written
+            outputs.append(str(video))
+    except OSError as e:
+        return _fail(f"cannot write {e.filename or ''}: {e.strerror or e}")
+    if outputs:
+        report["outputs"] = outputs
     if args.json:
         print(json.dumps(report, indent=2, default=lambda v: None if isinstance(v, float) and math.isnan(v) else v))
     else:
         print(format_report(report))
+    if data.damage:  # what was shown is less than the file holds
+        print(f"tello-npe replay: {data.damage_note()}", file=sys.stderr)
+        return 1
     return 0
