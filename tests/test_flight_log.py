@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 import time
 
 import numpy as np
@@ -149,3 +150,70 @@ def test_sigkill_leaves_a_readable_log_missing_at_most_its_last_second(tmp_path)
     assert killed_at - rcs[-1].log_time < 1_000_000_000, (killed_at - rcs[-1].log_time) / 1e9
     cams = data.topic(flog.CAMERA)
     assert cams and flog.decode_jpeg(cams[-1].data).shape == (120, 160, 3)
+
+
+# -- damaged logs: a bad chunk is skipped and reading goes on --------------------------------------------------
+
+SAMPLE = Path(__file__).resolve().parents[1] / "flights" / "example-lab.mcap"
+
+
+def _chunk_offsets(data: bytes) -> list[int]:
+    out, pos = [], 8
+    while pos + 9 <= len(data):
+        length = int.from_bytes(data[pos + 1:pos + 9], "little")
+        if data[pos] == 0x06:
+            out.append(pos)
+        pos += 9 + length
+    return out
+
+
+def _damaged_copy(tmp_path, flip_at: int, bit: int = 0x10) -> Path:
+    data = bytearray(SAMPLE.read_bytes())
+    data[flip_at] ^= bit
+    out = tmp_path / "damaged.mcap"
+    out.write_bytes(bytes(data))
+    return out
+
+
+def test_one_flipped_bit_in_a_chunk_skips_that_chunk_only(tmp_path):
+    whole = read_flight_log(SAMPLE)
+    chunks = _chunk_offsets(SAMPLE.read_bytes())
+    middle = chunks[len(chunks) // 2]
+    data = read_flight_log(_damaged_copy(tmp_path, middle + 200))
+    n_whole, n = (sum(len(v) for v in d.messages.values()) for d in (whole, data))
+    assert data.complete and data.error is None  # the footer, after the damage, was still read
+    assert len(data.damage) == 1 and data.damage[0].offset == middle
+    assert 0.8 * n_whole < n < n_whole
+    assert "1 damaged record(s) skipped" in data.damage_note() and f"{middle:,}" in data.damage_note()
+
+
+def test_a_damaged_length_field_resumes_at_the_next_chunk(tmp_path):
+    chunks = _chunk_offsets(SAMPLE.read_bytes())
+    data = read_flight_log(_damaged_copy(tmp_path, chunks[2] + 6, bit=0x40))  # the length now points past the end
+    assert data.complete and len(data.damage) == 1
+    assert data.damage[0].offset == chunks[2] and data.damage[0].offset + data.damage[0].length == chunks[3]
+    assert "length points past the end" in data.damage[0].what
+
+
+def test_a_cut_off_log_is_not_damage(tmp_path):
+    cut = tmp_path / "cut.mcap"
+    raw = SAMPLE.read_bytes()
+    cut.write_bytes(raw[: len(raw) // 2])
+    data = read_flight_log(cut)
+    assert not data.complete and data.error == "file ends inside a record" and data.damage == []
+
+
+@pytest.mark.parametrize("command", ["replay", "calibrate"])
+def test_replay_and_calibrate_say_what_they_skipped_and_exit_non_zero(command, tmp_path):
+    import subprocess
+    import sys
+
+    chunks = _chunk_offsets(SAMPLE.read_bytes())
+    path = _damaged_copy(tmp_path, chunks[len(chunks) // 2] + 200)
+    p = subprocess.run([sys.executable, "-m", "tello_npe.cli", command, str(path)], capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 1, p.stderr
+    assert "damaged record(s) skipped" in p.stderr and "Traceback" not in p.stderr
+    clean = subprocess.run([sys.executable, "-m", "tello_npe.cli", command, str(SAMPLE)], capture_output=True,
+                           text=True, timeout=120)
+    assert clean.returncode == 0 and "damaged" not in clean.stderr

@@ -88,12 +88,14 @@ def segments_of(data: flog.FlightLogData, drone: str | None = None) -> list[Segm
 
 def calibrate(paths: list[str | Path], drone: str | None = None) -> dict:
     """Fit the logs together; the result as plain data (fits, suggested settings, the scale they flew with)."""
-    segments, flown_with, seconds = [], [], 0.0
+    segments, flown_with, seconds, damage = [], [], 0.0, []
     for path in paths:
         path = Path(path)
         if not path.exists():
             raise CalibrationError(f"{path}: no such file")
         data = flog.read_flight_log(path)
+        if data.damage:
+            damage.append(data.damage_note())
         segs = segments_of(data, drone)
         segments += segs
         seconds += sum(float(s.rc_times[-1] - s.rc_times[0]) for s in segs)
@@ -114,7 +116,8 @@ def calibrate(paths: list[str | Path], drone: str | None = None) -> dict:
     return {"logs": [str(p) for p in paths], "airborne_seconds": round(seconds, 2),
             "fits": {k: f.to_dict() for k, f in fits.items()}, "horizontal_per_unit": horizontal,
             "warning": warning, "suggested_flight_settings": suggested,
-            "flown_with_rc_speed_per_unit": known[0] if known and all(v == known[0] for v in known) else None}
+            "flown_with_rc_speed_per_unit": known[0] if known and all(v == known[0] for v in known) else None,
+            "damage": damage}
 
 
 def _fmt(f: dict, axis: str) -> str:
@@ -149,5 +152,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"tello-npe calibrate: {e}", file=sys.stderr)
         return 2
     print(json.dumps(result, indent=2) if args.json else report_text(result))
-    return 0 if result["horizontal_per_unit"] is not None else 1
+    for note in result["damage"]:  # the fit used less than the logs hold: say so, and do not pass it as whole
+        print(f"tello-npe calibrate: {note}", file=sys.stderr)
+    return 0 if result["horizontal_per_unit"] is not None and not result["damage"] else 1
 

@@ -339,6 +339,18 @@ class LoggedMessage:
     sequence: int = 0
 
 
+@dataclass(frozen=True)
+class Damage:
+    """A record of the log that could not be read and was skipped (a flipped bit, a torn write)."""
+
+    offset: int
+    """byte offset of the record in the file"""
+    length: int
+    """bytes skipped"""
+    what: str
+    """the record's kind and what was wrong with it"""
+
+
 @dataclass
 class FlightLogData:
     path: Path
@@ -346,6 +358,20 @@ class FlightLogData:
     messages: dict[str, list[LoggedMessage]] = field(default_factory=dict)
     complete: bool = False  # the footer was read: the writer closed the file
     error: str | None = None  # why reading stopped early (a cut-off file)
+    damage: list = field(default_factory=list)  # Damage: records skipped because they could not be read
+
+    @property
+    def skipped_bytes(self) -> int:
+        return sum(d.length for d in self.damage)
+
+    def damage_note(self) -> str | None:
+        """One line on what was skipped, or None when every record read."""
+        if not self.damage:
+            return None
+        first = self.damage[0]
+        return (f"{self.path}: {len(self.damage)} damaged record(s) skipped, {self.skipped_bytes:,} of "
+                f"{self.path.stat().st_size:,} bytes (first at byte offset {first.offset:,}: {first.what}); "
+                "the rest of the log was read")
 
     def topic(self, name: str) -> list[LoggedMessage]:
         return self.messages.get(name, [])
@@ -371,32 +397,91 @@ class FlightLogError(ValueError):
     """A file that is not a flight log at all (not MCAP, or cut before its first record)."""
 
 
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def _parse_record(opcode: int, content: bytes) -> list:
+    """The records one MCAP record holds (a chunk holds many), parsed by mcap's own record readers."""
+    import io
+
+    from mcap.data_stream import ReadDataStream
+    from mcap.opcode import Opcode
+    from mcap.records import Channel, Chunk, Footer, Header, Message, Metadata, Schema
+    from mcap.stream_reader import breakup_chunk
+
+    stream = ReadDataStream(io.BytesIO(content))
+    if opcode == Opcode.CHUNK:
+        return breakup_chunk(Chunk.read(stream), validate_crc=True)
+    if opcode == Opcode.MESSAGE:
+        return [Message.read(stream, len(content))]
+    readers = {Opcode.SCHEMA: Schema, Opcode.CHANNEL: Channel, Opcode.METADATA: Metadata, Opcode.FOOTER: Footer,
+               Opcode.HEADER: Header}
+    reader = readers.get(opcode)
+    return [reader.read(stream)] if reader is not None else []  # indexes and statistics: not needed here
+
+
+def _next_chunk(data: bytes, start: int) -> int | None:
+    """Where the next record that reads as a chunk begins after `start` (after a record whose length field
+    itself was damaged), or None."""
+    from mcap.opcode import Opcode
+
+    i = data.find(bytes([Opcode.CHUNK]), start)
+    while i != -1:
+        if i + 9 <= len(data):
+            length = int.from_bytes(data[i + 1:i + 9], "little")
+            if i + 9 + length <= len(data):
+                try:
+                    _parse_record(Opcode.CHUNK, data[i + 9:i + 9 + length])
+                    return i
+                except Exception:
+                    pass
+        i = data.find(bytes([Opcode.CHUNK]), i + 1)
+    return None
+
+
 def iter_flight_log(path: str | Path, decode: bool = True) -> Iterator[tuple[str, Any]]:
     """Records in file order as ("metadata", (name, dict)), ("message", LoggedMessage), or finally
-    ("end", (complete, error)). Stops quietly at a cut-off record."""
+    ("end", (complete, error, damage)). A cut-off tail ends the reading quietly (`error` says so); a damaged
+    record in the middle (a chunk whose CRC fails, a length field that points nowhere) is skipped and listed
+    in `damage`, and reading goes on with the next record that reads."""
     from mcap.records import Channel, Footer, Message, Metadata, Schema
-    from mcap.stream_reader import StreamReader
 
     path = Path(path)
+    if path.is_dir():
+        raise FlightLogError(f"{path}: a directory, not a flight log")
+    data = path.read_bytes()
+    if not data.startswith(MCAP_MAGIC):
+        raise FlightLogError(f"{path}: not a readable MCAP file (it does not begin with the MCAP magic bytes)")
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
     decoders: dict[int, Any] = {}
-    complete, error = False, None
-    with open(path, "rb") as f:
-        reader = StreamReader(f, validate_crcs=True)
-        records = reader.records
-        first = True
-        while True:
-            try:
-                record = next(records)
-            except StopIteration:
+    complete, error, damage = False, None, []
+    pos, first = len(MCAP_MAGIC), True
+    while pos < len(data) and not complete:
+        if pos + 9 > len(data):
+            error = "file ends inside a record"
+            break
+        opcode, length = data[pos], int.from_bytes(data[pos + 1:pos + 9], "little")
+        end = pos + 9 + length
+        if end > len(data):
+            resume = _next_chunk(data, pos + 1)
+            if resume is None:  # the last record was cut short (the flight was killed, the disk filled)
+                error = "file ends inside a record"
                 break
-            except Exception as e:  # a cut-off or damaged tail
-                if first:
-                    raise FlightLogError(f"{path}: not a readable MCAP file ({type(e).__name__}: {e})") from None
-                error = f"{type(e).__name__}: {e}" if str(e) else type(e).__name__
-                break
-            first = False
+            damage.append(Damage(pos, resume - pos, f"record 0x{opcode:02x}: its length points past the end"))
+            pos = resume
+            continue
+        try:
+            records = _parse_record(opcode, data[pos + 9:end])
+        except Exception as e:
+            if first:
+                raise FlightLogError(f"{path}: not a readable MCAP file ({type(e).__name__}: {e})") from None
+            damage.append(Damage(pos, end - pos, f"record 0x{opcode:02x}: {type(e).__name__}: {e}"))
+            pos = end
+            continue
+        first = False
+        pos = end
+        for record in records:
             if isinstance(record, Schema):
                 schemas[record.id] = record
             elif isinstance(record, Channel):
@@ -407,15 +492,15 @@ def iter_flight_log(path: str | Path, decode: bool = True) -> Iterator[tuple[str
                 channel = channels.get(record.channel_id)
                 if channel is None:
                     continue
-                data: Any = record.data
+                value: Any = record.data
                 if decode:
-                    data = _decode(channel, schemas.get(channel.schema_id), record.data, decoders)
-                yield "message", LoggedMessage(channel.topic, record.log_time, data, record.sequence)
+                    value = _decode(channel, schemas.get(channel.schema_id), record.data, decoders)
+                yield "message", LoggedMessage(channel.topic, record.log_time, value, record.sequence)
             elif isinstance(record, Footer):
                 complete = True
     if not complete and error is None:
         error = "file ends without a footer"
-    yield "end", (complete, error)
+    yield "end", (complete, error, damage)
 
 
 def _decode(channel, schema, data: bytes, cache: dict) -> Any:
@@ -451,7 +536,7 @@ def read_flight_log(path: str | Path, topics: set[str] | None = None) -> FlightL
             if topics is None or value.topic in topics:
                 out.messages.setdefault(value.topic, []).append(value)
         else:
-            out.complete, out.error = value
+            out.complete, out.error, out.damage = value
     return out
 
 
