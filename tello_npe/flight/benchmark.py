@@ -175,6 +175,14 @@ def main(argv: list[str] | None = None) -> int:
         model = str(build(out_dir / "reference-goal-seeker.onnx"))
     if not model:
         parser.error("--model or --reference")
+    from tello_npe.policy.runtime import ModelCardError, Policy, resolve_model
+
+    model = str(resolve_model(model))
+    try:
+        Policy(model)  # a model fly would refuse is refused here, before any flight
+    except ModelCardError as e:
+        print(f"tello-npe bench flight: {e}", file=sys.stderr)
+        return 2
     if args.what == "latency":
         result = latency(model, args.flights, args.arena, args.goal, out_dir, args.config)
     else:
@@ -188,6 +196,10 @@ def main(argv: list[str] | None = None) -> int:
     print(text)
     if args.json:
         Path(args.json).write_text(text + "\n")
+    if args.what == "latency" and not result["decisions"]:
+        print("tello-npe bench flight: no decision was logged: the flights did not fly (see their logs above)",
+              file=sys.stderr)
+        return 1
     return 0
 
 
