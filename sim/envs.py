@@ -59,7 +59,7 @@ class TelloNPEEnv(gym.Env):
                  teacher_escape: str = "goal", camera: CameraParams | None = None,
                  randomization: Randomization | None = None,
                  surprise: int = 0, canonical: CameraParams | None = None, reproject: bool = True,
-                 render_mode: str | None = None, seed: int | None = None):
+                 render_frames: bool = True, render_mode: str | None = None, seed: int | None = None):
         self.arena = arena if isinstance(arena, Arena) else load_arena(arena)
         self.image_size, self.frame_stack = image_size, frame_stack
         self.max_steps, self.step_seconds, self.max_speed = max_steps, step_seconds, max_speed
@@ -89,6 +89,9 @@ class TelloNPEEnv(gym.Env):
         # The policy sees through the canonical camera: frames of any other are re-projected into it.
         self.canonical = canonical or CameraParams()
         self.reproject = reproject  # False: frames as the camera takes them (a policy from before re-projection)
+        # False: no frame is rendered and the image observation stays black (for an observation that does not read
+        # the camera: sim/ppo_env.py's laser scan); it halves a step's time.
+        self.render_frames = bool(render_frames)
         self._view: CanonicalView | None = None
         self.camera = camera or CameraParams()
         self.randomization = randomization or NOMINAL
@@ -188,6 +191,8 @@ class TelloNPEEnv(gym.Env):
     def _picture(self) -> np.ndarray:
         """The observation's frame: rendered by the episode's camera, re-projected into the canonical one (with
         the camera as a calibration would believe it) when they differ, then the picture's conditions."""
+        if not self.render_frames:
+            return np.zeros((self.image_size, self.image_size, 3), np.uint8)
         if self._view is None:
             frame = self.twin.render(self.image_size, self.image_size)
         else:  # rendered at twice the size, so that the re-projection has detail to spare

@@ -19,6 +19,10 @@ One algorithm, three methods (REFERENCE.md §1):
 - Frames are stored once in `FrameReplay`; brightness and noise
   augmentation (and the left-right mirror) happen when a batch is sampled.
 
+A fourth method, `ppo`, is no D3QN: the search-and-rescue seed's baseline (REFERENCE.md §2),
+Stable-Baselines3 PPO on its laser (or our camera) observation and one of its three rewards, no teacher
+(tello_npe/learn/ppo.py; sim/ppo_env.py has the observations and the reward formulas).
+
 A recipe is a TOML file of `Settings` fields (tello_npe/configs/train/NAME.toml,
 `--config NAME` or a path); flags given on the command line override it, and
 without `--config` the shipped policy's recipe (`shipped`, the `Settings`
@@ -78,7 +82,8 @@ class Settings:
     method: str = "imitation"
     """imitation: alpha held at 0, imitation of the APF teacher alone (DAgger-style: the teacher acts first, then
     labels the states the student flies into; no TD term); npe: NPE-DRL, alpha_start .. alpha_cap mixes in the TD
-    term; d3qn: alpha fixed at 1, no teacher"""
+    term; d3qn: alpha fixed at 1, no teacher; ppo: Stable-Baselines3 PPO on the search-and-rescue seed's
+    observation and rewards (observation, ppo_reward, ppo_*), no teacher (tello_npe/learn/ppo.py)"""
     arena: str = "simple,complex,complex,lab,rooms,rooms,corridor,columns"
     """arena name or TOML path; several separated by commas are trained in turn, episode by episode (rooms,
     corridor, columns: generated room families, a new layout every episode)"""
@@ -106,7 +111,7 @@ class Settings:
     goal_hidden: int = 64
     """units of the goal-vector layer"""
     hidden: str = "256,256"
-    """units of the layers after the concatenation"""
+    """units of the layers after the concatenation (method ppo: of the policy's and of the value's layers each)"""
 
     max_steps: int = 200
     """episode time limit in steps (the paper: 200 in training)"""
@@ -198,6 +203,32 @@ class Settings:
     """probability that a sampled transition is replaced by its left-right mirror image (image flipped, goal
     bearing, lateral levels and the teacher's lateral velocity negated: tello_npe.learn.mirror); 0: never"""
 
+    observation: str = "camera"
+    """method ppo: what the policy sees: camera (the image stack and the goal vector, as every method) or laser
+    (a simulated 2-D range scan, odometry and the distance and bearing to the goal: sim/ppo_env.py)"""
+    ppo_reward: str = "simple"
+    """method ppo: the seed's reward (formulas in sim/ppo_env.py): simple (+1 at the goal, -1 on a collision, else
+    0), risk-seeker (+1, -0.1, else 0) or heuristic ((1000 - steps) at the goal, -10000 on a collision, else minus
+    the distance in m plus an attraction near the goal minus a repulsion near obstacles)"""
+    laser_rays: int = 36
+    """method ppo, observation laser: rays of the scan, spread evenly over laser_fov_deg"""
+    laser_fov_deg: float = 360.0
+    """method ppo, observation laser: field of view of the scan, degrees centred on the heading (0 < fov <= 360)"""
+    laser_range: float = 10.0
+    """method ppo, observation laser: m a ray reads at most (also what a ray that hits nothing reads)"""
+    laser_noise_std: float = 0.0
+    """method ppo, observation laser: m, std of Gaussian noise on the rays that return"""
+    ppo_rollout_steps: int = 2048
+    """method ppo: environment steps per rollout, each followed by an update round (SB3's n_steps)"""
+    ppo_epochs: int = 10
+    """method ppo: passes over each rollout per update round, in minibatches of batch_size (SB3's n_epochs)"""
+    ppo_clip_range: float = 0.2
+    """method ppo: the clipped objective's epsilon, a fraction of the probability ratio"""
+    ppo_gae_lambda: float = 0.95
+    """method ppo: lambda of the generalised advantage estimate (per step)"""
+    ppo_ent_coef: float = 0.0
+    """method ppo: weight of the entropy bonus in the loss (SB3's ent_coef; the seed logs the entropy loss)"""
+
     threads: int = 1
     """torch intra-op threads; 1 is as fast as 2 on the shared 2-core machine and never stalls under load"""
     bf16: bool = False
@@ -211,7 +242,7 @@ class Settings:
     eval_every: int = 300
     """episodes between greedy validation runs (best.pt keeps the best); 0 = none"""
     eval_episodes: int = 10
-    """validation episodes per arena"""
+    """validation episodes per arena (method ppo: also the final evaluation's, on tello-npe eval's layouts)"""
     success_window: int = 50
     """episodes in the recent success rate"""
     log_every: float = 60.0
@@ -251,8 +282,9 @@ def highest_alpha(schedule: AlphaSchedule) -> float:
 ALPHA_KEYS = ("alpha_start", "alpha_increment", "alpha_interval", "alpha_cap")
 """Method npe's alpha schedule; the other methods hold alpha fixed and leave these at their defaults."""
 
-CHOICES = {"method": ["imitation", "npe", "d3qn"], "randomization": ["nominal", "training", "stress"],
-           "td_loss": ["mse", "huber"], "teacher_escape": list(ESCAPE_SIDES), "imitation_targets": ["level", "fuzzy"]}
+CHOICES = {"method": ["imitation", "npe", "d3qn", "ppo"], "randomization": ["nominal", "training", "stress"],
+           "td_loss": ["mse", "huber"], "teacher_escape": list(ESCAPE_SIDES), "imitation_targets": ["level", "fuzzy"],
+           "observation": ["camera", "laser"], "ppo_reward": ["simple", "risk-seeker", "heuristic"]}
 """The values a text setting may take."""
 
 LIMITS = {
@@ -265,10 +297,21 @@ LIMITS = {
     "teacher_act_end": "0..1", "teacher_act_steps": ">=0", "brightness_low": ">0", "brightness_high": ">0",
     "noise_std": ">=0", "mirror_augment": "0..1", "threads": ">=1", "checkpoint_every": ">=1", "eval_every": ">=0",
     "eval_episodes": ">=1", "success_window": ">=1", "log_every": ">=0",
+    "laser_rays": ">=1", "laser_fov_deg": ">0", "laser_range": ">0", "laser_noise_std": ">=0",
+    "ppo_rollout_steps": ">=2", "ppo_epochs": ">=1", "ppo_clip_range": ">0", "ppo_gae_lambda": "0..1",
+    "ppo_ent_coef": ">=0",
 }
 """The range of each number setting: >0, >=N, or LOW..HIGH (both included)."""
 
-ADDED_SETTINGS = {"randomization": "nominal", "camera": "", "surprise": 0, "init_from": ""}
+LASER_KEYS = ("laser_rays", "laser_fov_deg", "laser_range", "laser_noise_std")
+"""The laser scan of method ppo's laser observation; unread by the camera observation."""
+
+PPO_KEYS = ("observation", "ppo_reward", *LASER_KEYS, "ppo_rollout_steps", "ppo_epochs", "ppo_clip_range",
+            "ppo_gae_lambda", "ppo_ent_coef")
+"""Method ppo's settings; the other methods leave them at their defaults (what they do: the camera, no PPO)."""
+
+ADDED_SETTINGS = {"randomization": "nominal", "camera": "", "surprise": 0, "init_from": "",
+                  **{key: f.default for key, f in Settings.__dataclass_fields__.items() if key in PPO_KEYS}}
 """Settings added after some kept runs were trained, and the value that is what the code did before them."""
 
 DELETED_SETTINGS = {
@@ -293,6 +336,13 @@ DEFAULT_CONFIG = "shipped"
 D3QN_DEFAULTS = dict(teacher_act_start=0.0, teacher_act_end=0.0, eps_start=1.0, eps_steps=20_000)
 """`--method d3qn` over a recipe of another method is D3QN without the teacher: it never acts, and exploration
 starts from epsilon 1 (flags given still override these)."""
+
+
+PPO_DEFAULTS = dict(learning_rate=3e-4, batch_size=64, max_grad_norm=0.5, hidden="64,64", init_from="",
+                    teacher_act_start=0.0, teacher_act_end=0.0)
+"""`--method ppo` over a recipe of another method is Stable-Baselines3's PPO as it comes (its learning rate,
+minibatch, gradient clip and 64,64 layers), from random weights, and the teacher never acts (flags given still
+override these)."""
 
 
 class ConfigError(ValueError):
@@ -363,6 +413,7 @@ def check_settings(s: Settings, where) -> None:
                 held = 0 if s.method == "imitation" else 1
                 raise ConfigError(f"{where(key, 'method')}: {key} {getattr(s, key)!r}, but the alpha schedule is "
                                   f"method npe's: {s.method} holds alpha at {held}")
+    _check_ppo(s, where)
     if s.brightness_high < s.brightness_low:
         raise ConfigError(f"{where('brightness_high', 'brightness_low')}: brightness_high {s.brightness_high:g} "
                           f"must not be below brightness_low {s.brightness_low:g}")
@@ -387,6 +438,35 @@ def check_settings(s: Settings, where) -> None:
         raise ConfigError(f"{where('camera')}: {s.camera}: file not found")
     if s.init_from and not resolve_model(s.init_from).is_file():
         raise ConfigError(f"{where('init_from')}: {s.init_from}: file not found")
+
+
+def _check_ppo(s: Settings, where) -> None:
+    """Method ppo's settings against the method and the observation."""
+    if s.method != "ppo":
+        for key in PPO_KEYS:
+            if getattr(s, key) != getattr(Settings, key):
+                raise ConfigError(f"{where(key, 'method')}: {key} {getattr(s, key)!r} is method ppo's, but the method "
+                                  f"is {s.method}")
+        return
+    if s.observation != "laser":
+        for key in LASER_KEYS:
+            if getattr(s, key) != getattr(Settings, key):
+                raise ConfigError(f"{where(key, 'observation')}: {key} {getattr(s, key)!r} is the laser's, but the "
+                                  f"observation is {s.observation}")
+    if s.laser_fov_deg > 360.0:
+        raise ConfigError(f"{where('laser_fov_deg')}: laser_fov_deg must lie in (0, 360], got {s.laser_fov_deg!r}")
+    if s.init_from:
+        raise ConfigError(f"{where('init_from', 'method')}: init_from {s.init_from!r} is an exported Q-network, "
+                          "which cannot start a PPO policy: method ppo starts from random weights (init_from = \"\")")
+    if s.teacher_act_start > 0.0 or s.teacher_act_end > 0.0:
+        raise ConfigError(f"{where('teacher_act_start', 'teacher_act_end', 'method')}: method ppo is on-policy and "
+                          f"has no teacher, but the teacher would act (teacher_act_start {s.teacher_act_start:g}, "
+                          f"teacher_act_end {s.teacher_act_end:g}): set both to 0")
+    if s.batch_size > s.ppo_rollout_steps:
+        raise ConfigError(f"{where('batch_size', 'ppo_rollout_steps')}: method ppo: a minibatch of {s.batch_size} "
+                          f"is more than a rollout of {s.ppo_rollout_steps} steps")
+    if s.bf16:
+        raise ConfigError(f"{where('bf16', 'method')}: method ppo runs in float32 (bf16 is the D3QN learner's)")
 
 
 def load_config(name_or_path: str) -> tuple[Path, dict]:
@@ -470,6 +550,8 @@ def resolve_settings(config: str | None = None, given: dict | None = None,
         origin = {**{k: str(path) for k in values}, **origin}
         if given.get("method") == "d3qn" and values.get("method") != "d3qn":
             s = dataclasses.replace(s, **D3QN_DEFAULTS)
+        if given.get("method") == "ppo" and values.get("method") != "ppo":
+            s = dataclasses.replace(s, **PPO_DEFAULTS)
         s = dataclasses.replace(s, **given)
         builtin = path.resolve().parent == CONFIG_DIR
         record = {"name": path.stem, "path": f"tello_npe/configs/train/{path.name}" if builtin else str(path),
@@ -503,7 +585,7 @@ def _given(args: argparse.Namespace) -> dict:
 # -- the environment ----------------------------------------------------------------------------
 
 
-def make_env(arena: str, s: Settings, max_steps: int | None = None):
+def make_env(arena: str, s: Settings, max_steps: int | None = None, render_frames: bool = True):
     from sim.envs import TelloNPEEnv  # PyBullet and the twin load only for training and evaluation
 
     from sim.randomize import PRESETS as WORLDS
@@ -514,7 +596,8 @@ def make_env(arena: str, s: Settings, max_steps: int | None = None):
     return TelloNPEEnv(arena=arena, image_size=s.image_size, frame_stack=s.frame_stack,
                        camera=load_camera(s.camera) if s.camera else None, randomization=WORLDS[s.randomization],
                        max_steps=max_steps or s.max_steps, step_seconds=s.step_seconds, max_speed=s.max_speed,
-                       frame_spacing=s.frame_spacing, teacher_escape=s.teacher_escape, surprise=s.surprise)
+                       frame_spacing=s.frame_spacing, teacher_escape=s.teacher_escape, surprise=s.surprise,
+                       render_frames=render_frames)
 
 
 def env_description(env, s: Settings) -> dict:
@@ -726,7 +809,13 @@ def _save_checkpoint(out: Path, learner: Learner, state: dict, rng: np.random.Ge
 def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: bool = False,
           config: dict | None = None) -> dict:
     """Train; returns the final progress record (also in out/run.json). `config` is what the record says of the
-    recipe (`resolve_settings`)."""
+    recipe (`resolve_settings`). Method ppo is tello_npe.learn.ppo's (no resume)."""
+    if s.method == "ppo":
+        if resume:
+            raise ValueError("method ppo: a PPO run does not resume; start a new run")
+        from tello_npe.learn.ppo import train_ppo
+
+        return train_ppo(s, out, command, quiet=quiet, config=config)
     out.mkdir(parents=True, exist_ok=True)
     torch.set_num_threads(max(1, s.threads))
     import cv2
@@ -951,6 +1040,10 @@ def run(args: argparse.Namespace) -> int:
                       file=sys.stderr)
                 return 2
             base = from_record(json.loads(record_path.read_text())["settings"], str(record_path))
+            if base.method == "ppo":
+                print(f"error: {record_path}: method ppo: a PPO run does not resume; start a new run",
+                      file=sys.stderr)
+                return 2
         s, config = resolve_settings(args.config, _given(args), base)
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
