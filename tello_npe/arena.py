@@ -471,6 +471,11 @@ def _generator(table: dict, source: str) -> Generator:
     return Generator(**common, pieces=pieces, count_max=t.count_max, walls=w)
 
 
+def _xy(point) -> str:
+    """[x, y] as a user wrote it (plain numbers, not numpy's reprs)."""
+    return "[" + ", ".join(f"{float(v):g}" for v in point[:2]) + "]"
+
+
 def _inside(point, lo, hi) -> bool:
     return all(a <= p <= b for p, a, b in zip(point, lo, hi))
 
@@ -504,14 +509,13 @@ def parse_arena(data: dict, source: str = "<memory>") -> Arena:
     if generator is not None:
         for key in ("region_min", "region_max"):
             if not _inside(getattr(generator, key), lo[:2], hi[:2]):
-                raise ArenaError(f"{source}: [layout] key '{key}': the region {list(generator.region_min)} .. "
-                                 f"{list(generator.region_max)} is not inside the bounds {list(lo[:2])} .. "
-                                 f"{list(hi[:2])}")
+                raise ArenaError(f"{source}: [layout] key '{key}': the region {_xy(generator.region_min)} .. "
+                                 f"{_xy(generator.region_max)} is not inside the bounds {_xy(lo)} .. {_xy(hi)}")
     for i, o in enumerate(obstacles):
         where = f"[[obstacles]] #{i + 1} key 'position'"
         if not (lo[0] < o.x < hi[0] and lo[1] < o.y < hi[1]):  # a wall may touch the room's sides; its centre is in
-            raise ArenaError(f"{source}: {where}: the obstacle at {[o.x, o.y]} is not inside the bounds "
-                             f"{list(lo[:2])} .. {list(hi[:2])}: the map would lose it and the supervisor would not "
+            raise ArenaError(f"{source}: {where}: the obstacle at {_xy((o.x, o.y))} is not inside the bounds "
+                             f"{_xy(lo)} .. {_xy(hi)}: the map would lose it and the supervisor would not "
                              "keep the drone off it")
         for what, point in (("start", (*f.start.position, 0.0)),
                             *((f"goal '{k}'", v.position) for k, v in goals.items())):

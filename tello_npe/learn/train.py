@@ -234,7 +234,7 @@ class Settings:
     bf16: bool = False
     """run the training passes of the networks in bfloat16 (torch.autocast on the CPU); the weights, Adam and the
     losses stay float32, and acting, validation and the export are float32. Off: on an AVX2 CPU without AVX-512
-    or AMX (this AMD EPYC) an update takes 62 ms with it against 10.1 ms without (scripts/bench_update.py, 6x
+    or AMX (this AMD EPYC) an update takes 62 ms with it against 10.1 ms without (tello-npe bench update, 6x
     slower); on an AMX machine it was 13% faster and made students no better. The nominal recipe sets it, to
     reproduce its model"""
     checkpoint_every: int = 25
