@@ -7,6 +7,16 @@ exact map from Motive's y-up) and publishes it on
 Bodies whose tracking is lost are published with the tracking-valid flag
 clear. Health goes on ``mocap/status`` every ``status_interval`` seconds.
 
+Each put carries an attachment (:func:`mocap.wire.attachment`): a random
+stream id for this run and, with the local profile, a signature made with
+the per-user credentials file's key (:mod:`mocap.credentials`) that the
+flight's :class:`mocap.pose_source.PoseSource` checks. At most
+``max_bodies_per_frame`` rigid bodies of one frame are published, each id
+once (the rest are counted in ``bodies_over_cap`` / ``duplicate_bodies``),
+so one datagram cannot turn into an unbounded number of puts. ``None`` or
+``"loopback"`` as the Zenoh config means the listening local profile
+``loopback-bridge`` (:func:`mocap.zenoh_config.bridge_spec`).
+
 Use it in-process (the flight's ``--sim`` mode, tests) as::
 
     with Bridge("127.0.0.1", zenoh_config="loopback") as bridge:
@@ -19,7 +29,9 @@ from __future__ import annotations
 
 import argparse
 import collections
+import json
 import logging
+import os
 import signal
 import threading
 import time
@@ -49,8 +61,11 @@ class Bridge:
                  zenoh_config=None, session=None, zenoh_listen: list[str] | None = None,
                  zenoh_connect: list[str] | None = None, bitstream: str | None = None,
                  echo_interval: float = 1.0, keepalive_interval: float = 1.0,
-                 status_interval: float = 1.0,
+                 status_interval: float = 1.0, max_bodies_per_frame: int = 64, credentials="auto",
                  on_published: Callable[[nn.FrameOfData, int], None] | None = None):
+        """``credentials``: the key poses are signed with: ``"auto"`` (the per-user file with the local
+        profile, i.e. ``zenoh_config`` None or ``"loopback"``; none for a session, a zenoh.Config or another
+        profile), ``None``, ``True``, a path or a ``mocap.credentials.Credentials``."""
         if up_axis not in ("y", "z"):
             raise ValueError(f"up axis must be 'y' or 'z', not {up_axis!r}")
         self.up_axis = up_axis
@@ -75,7 +90,14 @@ class Bridge:
         self.skipped_unnamed = 0
         self.nonfinite_poses = 0  # rigid bodies whose pose held a NaN or infinity: not published
         self.publish_errors = 0
+        self.max_bodies_per_frame = max_bodies_per_frame
+        self.bodies_over_cap = 0     # rigid bodies past max_bodies_per_frame in one frame: not published
+        self.duplicate_bodies = 0    # a rigid-body id listed again in the same frame: not published again
         self.bodies: dict[str, dict] = {}
+        self._credentials_spec = credentials
+        self.credentials = None
+        self._key: bytes | None = None
+        self.stream_id = os.urandom(wire.STREAM_ID_SIZE)
         self._wall_minus_mono = time.time_ns() - time.monotonic_ns()
         self.client = NatNetClient(server, multicast=multicast, local_address=local_address,
                                    command_port=command_port, data_port=data_port,
@@ -89,12 +111,29 @@ class Bridge:
     def start(self) -> "Bridge":
         import zenoh
 
-        if self._session is None:
-            from mocap.zenoh_config import load_config
+        from mocap.zenoh_config import AUTO, bridge_spec, load_config, resolve_credentials
 
-            cfg = self._zenoh_spec if isinstance(self._zenoh_spec, zenoh.Config) else load_config(
-                self._zenoh_spec, listen=self._zenoh_listen, connect=self._zenoh_connect)
-            self._session = zenoh.open(cfg)
+        spec = self._zenoh_spec
+        if self._session is None and not isinstance(spec, zenoh.Config):
+            spec = bridge_spec(spec)
+            self.credentials = resolve_credentials(spec, self._credentials_spec)
+        elif self._credentials_spec != AUTO:
+            self.credentials = resolve_credentials(None, self._credentials_spec)
+        self._key = None if self.credentials is None else self.credentials.pose_key
+        if self._session is None:
+            cfg = spec if isinstance(spec, zenoh.Config) else load_config(
+                spec, listen=self._zenoh_listen, connect=self._zenoh_connect, credentials=self.credentials)
+            try:
+                self._session = zenoh.open(cfg)
+            except Exception as exc:       # zenoh.ZError: most often the listening port is taken
+                try:
+                    listen = json.loads(cfg.get_json("listen/endpoints"))
+                except Exception:
+                    listen = "?"
+                raise RuntimeError(f"cannot open the Zenoh session (listening on {listen}): {exc}. If another "
+                                   "program holds that endpoint the bridge will not share it: stop that "
+                                   "program, or give another endpoint with --zenoh-listen (see SECURITY.md)"
+                                   ) from exc
             self._own_session = True
         try:
             self._status_pub = self._session.declare_publisher(
@@ -165,7 +204,17 @@ class Bridge:
         capture_wall = capture_mono + self._wall_minus_mono
         base_flags = (wire.FLAG_FROM_YUP if self.up_axis == "y" else 0) | (wire.FLAG_CLOCK_SYNCED if synced else 0)
         up = self.up_axis
-        for rb in frame.rigid_bodies:
+        key, sid = self._key, self.stream_id
+        bodies = frame.rigid_bodies
+        if len(bodies) > self.max_bodies_per_frame:
+            self.bodies_over_cap += len(bodies) - self.max_bodies_per_frame
+            bodies = bodies[:self.max_bodies_per_frame]
+        seen = set()
+        for rb in bodies:
+            if rb.id in seen:
+                self.duplicate_bodies += 1
+                continue
+            seen.add(rb.id)
             name = names.get(rb.id)
             if name is None:
                 self.skipped_unnamed += 1
@@ -178,7 +227,8 @@ class Bridge:
                 self.nonfinite_poses += 1
                 continue
             try:
-                self._publisher(name).put(payload)
+                kexpr = wire.pose_key(name)
+                self._publisher(name).put(payload, attachment=wire.attachment(sid, kexpr, payload, key))
                 self.published += 1
             except Exception as exc:
                 self.publish_errors += 1
@@ -235,6 +285,13 @@ class Bridge:
             "dropped_frames": st.dropped_frames,
             "malformed_datagrams": st.malformed,
             "unexpected_datagrams": st.unexpected,
+            "foreign_datagrams": st.foreign,
+            "last_foreign": st.last_foreign,
+            "unsolicited_models": st.unsolicited,
+            "out_of_order": st.out_of_order,
+            "bodies_over_cap": self.bodies_over_cap,
+            "duplicate_bodies": self.duplicate_bodies,
+            "signed": self._key is not None,
             "last_error": st.last_error,
             "published": self.published,
             "publish_errors": self.publish_errors,
@@ -253,7 +310,9 @@ class Bridge:
             self.last_status = status
             try:
                 if self._status_pub is not None:
-                    self._status_pub.put(wire.encode_status(status))
+                    payload = wire.encode_status(status)
+                    self._status_pub.put(payload, attachment=wire.attachment(
+                        self.stream_id, wire.STATUS_KEY, payload, self._key))
             except Exception as exc:
                 log.warning("status publish: %s", exc)
 
@@ -266,7 +325,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--multicast", action="store_true",
                         help="receive frames on the multicast group (Motive's 'Multicast' transmission)")
     parser.add_argument("--zenoh", default=None, metavar="CONFIG",
-                        help="Zenoh config: loopback (default), production-bridge, or a .json5 path")
+                        help="Zenoh config: loopback (default: listen on 127.0.0.1:7447, log in with the "
+                             "per-user credentials file, sign poses), production-bridge, or a .json5 path")
     parser.add_argument("--up-axis", choices=("y", "z"), default="y",
                         help="the up axis Motive streams (its Streaming > Up Axis setting; default y)")
     parser.add_argument("--local-address", default="",
@@ -319,7 +379,7 @@ def run(args: argparse.Namespace) -> int:
                 print(f"[bridge] connected={s['connected']} bitstream={s['bitstream']} "
                       f"rate={s['frame_rate'] or 0:.1f}Hz latency_p50={lat.get('p50', float('nan')):.2f}ms "
                       f"dropped={s['dropped_frames']} malformed={s['malformed_datagrams']} "
-                      f"bodies={sorted(s['bodies'])}", flush=True)
+                      f"foreign={s['foreign_datagrams']} bodies={sorted(s['bodies'])}", flush=True)
             if t_end is not None and time.monotonic() >= t_end:
                 break
     finally:

@@ -21,6 +21,20 @@ What it does, in order:
 A datagram that does not parse is counted in ``stats.malformed`` and skipped.
 Frames are handed to ``on_frame(frame, received_ns)`` on the receive thread,
 with ``received_ns`` from ``time.monotonic_ns()`` taken right after recvfrom.
+
+Only the server is listened to: a frame must come from the server's address
+(any port: Motive's data socket is 1511 for multicast, the command socket or
+another for unicast), any other message from the server's command address
+(address and port the connect went to). Everything else is counted in
+``stats.foreign`` (the sender in ``stats.last_foreign``) and skipped. Model
+definitions are taken only as the answer to a request: one per request sent,
+within ``MODEL_REPLY_WINDOW_S`` of it (others count as ``stats.unsolicited``). A frame
+whose number does not advance on the last one (by at most ``REORDER_WINDOW``
+frames, within ``RESTART_AFTER_S`` of it) is late and is not handed on
+(``stats.out_of_order``): what the bridge publishes per body always advances,
+which is what lets the flight tell two interleaved streams apart
+(mocap/pose_checks.py). A larger step back is Motive restarting its count.
+Spoofed source addresses are not detected here (see SECURITY.md).
 """
 
 from __future__ import annotations
@@ -39,6 +53,11 @@ from mocap import natnet as nn
 
 log = logging.getLogger("mocap.client")
 
+MODEL_REPLY_WINDOW_S = 5.0    # model definitions are taken this long after a request for them
+REORDER_WINDOW = 16           # frames: a step back at most this far (and soon) is a late frame, not a restart
+RESTART_AFTER_S = 0.5         # a step back after this long without frames is a restart
+_FRAME_ID = bytes((nn.NAT_FRAMEOFDATA, 0))
+
 
 @dataclass
 class ClientStats:
@@ -48,6 +67,9 @@ class ClientStats:
     dropped_frames: int = 0       # gaps in the frame numbers
     out_of_order: int = 0
     unexpected: int = 0           # well-formed but not for us (or before server info)
+    foreign: int = 0              # from an address that is not the server's: skipped unread
+    last_foreign: str = ""        # the last such sender, "address:port"
+    unsolicited: int = 0          # model definitions nobody asked for (skipped)
     model_requests: int = 0
     model_updates: int = 0
     echo_sent: int = 0
@@ -141,6 +163,10 @@ class NatNetClient:
         self._models_ready = threading.Event()
         self._next_model_request = 0.0
         self._models_wanted = True
+        self._model_requested_at: float | None = None
+        self._model_requests_pending = 0
+        self._last_frame_ns: int | None = None
+        self._server_ip: str | None = None
 
     # -- lifecycle ------------------------------------------------------------------
 
@@ -160,6 +186,10 @@ class NatNetClient:
         # no local address given: the one that routes to the server (loopback for a
         # local Motive), never every interface
         bind = self.local_address or route_address(self.server, self.command_port)
+        try:
+            self._server_ip = socket.gethostbyname(self.server)
+        except OSError:
+            self._server_ip = self.server
         cmd = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         cmd.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
         cmd.bind((bind, 0))
@@ -239,6 +269,8 @@ class NatNetClient:
                     if self._models_wanted and now >= self._next_model_request:
                         self._send(nn.pack_request_model_definitions())
                         self.stats.model_requests += 1
+                        self._model_requested_at = now
+                        self._model_requests_pending = min(self._model_requests_pending + 1, 4)
                         self._models_wanted = False
                         self._next_model_request = now + self.model_refresh_min_interval
                     if not self.multicast and self.keepalive_interval > 0 and now >= next_keepalive:
@@ -256,7 +288,7 @@ class NatNetClient:
                     recv = key.fileobj.recvfrom
                     while True:             # drain what is there
                         try:
-                            data, _addr = recv(65536)
+                            data, addr = recv(65536)
                         except (BlockingIOError, InterruptedError):
                             break
                         except OSError as exc:
@@ -264,13 +296,30 @@ class NatNetClient:
                                 return
                             self.stats.last_error = f"recv: {exc}"
                             break
-                        self._handle(data, mono_ns())
+                        self._handle(data, mono_ns(), addr)
         finally:
             sel.close()
 
-    def _handle(self, data: bytes, received_ns: int) -> None:
+    def from_server(self, data: bytes, addr) -> bool:
+        """Whether a datagram from ``addr`` may be read: a frame from the server's address, anything
+        else from its command address."""
+        if addr is None:
+            return True
+        ip = self._server_ip or self.server
+        if data[:2] == _FRAME_ID:
+            return addr[0] == ip
+        return addr[0] == ip and addr[1] == self.command_port
+
+    def _handle(self, data: bytes, received_ns: int, addr=None) -> None:
         st = self.stats
         st.datagrams += 1
+        if not self.from_server(data, addr):
+            st.foreign += 1
+            st.last_foreign = f"{addr[0]}:{addr[1]}"
+            if st.foreign in (1, 10, 100, 1000) or st.foreign % 10000 == 0:
+                log.warning("skipped %d datagram(s) not from the server %s, the last from %s",
+                            st.foreign, self.server, st.last_foreign)
+            return
         try:
             if len(data) >= 4 and data[0] == nn.NAT_FRAMEOFDATA and data[1] == 0:
                 if self.version is None:
@@ -297,6 +346,12 @@ class NatNetClient:
                 self._send(nn.pack_request("Bitstream,%d.%d" % self.requested_bitstream))
             self._connected.set()
         elif isinstance(msg, nn.ModelDefinitions):
+            asked = self._model_requested_at
+            if not self._model_requests_pending or asked is None \
+                    or time.monotonic() - asked > MODEL_REPLY_WINDOW_S:
+                st.unsolicited += 1         # nobody asked: it could rename the bodies
+                return
+            self._model_requests_pending -= 1
             self.models = msg
             self.names = msg.names_by_id()
             st.model_updates += 1
@@ -323,11 +378,15 @@ class NatNetClient:
         last = self.last_frame_number
         fn = frame.frame_number
         if last is not None:
-            if fn > last + 1:
-                st.dropped_frames += fn - last - 1
-            elif fn <= last:
-                st.out_of_order += 1
+            step = fn - last
+            if step > 1:
+                st.dropped_frames += step - 1
+            elif step <= 0 and -step <= REORDER_WINDOW and self._last_frame_ns is not None \
+                    and received_ns - self._last_frame_ns < RESTART_AFTER_S * 1e9:
+                st.out_of_order += 1        # late (or repeated): not handed on, the last one stays
+                return
         self.last_frame_number = fn
+        self._last_frame_ns = received_ns
         if frame.tracked_models_changed:
             self._models_wanted = True
         elif self.names is not None:

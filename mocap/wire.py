@@ -22,10 +22,21 @@ A body whose tracking is lost is still published, with the tracking-valid
 flag clear (Motive then repeats its last pose); a consumer must check
 :attr:`Pose.tracking_valid`. Decoding is strict: wrong size, unknown version
 or reserved bits set raise :class:`WireError`.
+
+Attachment (the Zenoh sample's attachment, poses and status alike) ::
+
+    0   4   b"TNP1"
+    4   8   stream id: random, one per bridge run (which source a pose came from)
+    12  16  optional: HMAC-SHA256(key, b"TNP1" + stream id + key expression + b"\\0" + payload)[:16]
+
+The 12-byte form names the source only; the 28-byte form also proves that the
+sender holds the key (``mocap.credentials``; the local profile signs). A
+consumer that has the key refuses anything without a valid tag.
 """
 
 from __future__ import annotations
 
+import hmac
 import json
 import math
 import struct
@@ -126,3 +137,43 @@ def decode_status(payload: bytes) -> dict:
         raise WireError(f"status version {d.get('version') if isinstance(d, dict) else None}, "
                         f"this reader knows {STATUS_VERSION}")
     return d
+
+
+# --- attachment: source id and authentication tag ------------------------------------------
+
+ATTACHMENT_MAGIC = b"TNP1"
+STREAM_ID_SIZE = 8
+TAG_SIZE = 16
+_UNSIGNED_SIZE = len(ATTACHMENT_MAGIC) + STREAM_ID_SIZE
+_SIGNED_SIZE = _UNSIGNED_SIZE + TAG_SIZE
+
+
+def _tag(key: bytes, head: bytes, key_expr: str, payload: bytes) -> bytes:
+    return hmac.digest(key, head + str(key_expr).encode() + b"\0" + payload, "sha256")[:TAG_SIZE]
+
+
+def attachment(stream_id: bytes, key_expr: str, payload: bytes, key: bytes | None = None) -> bytes:
+    """The attachment for one put: the stream id, and a tag over key and payload when ``key`` is given."""
+    if len(stream_id) != STREAM_ID_SIZE:
+        raise WireError(f"stream id is {STREAM_ID_SIZE} bytes, got {len(stream_id)}")
+    head = ATTACHMENT_MAGIC + stream_id
+    return head if key is None else head + _tag(key, head, key_expr, payload)
+
+
+def stream_id(att: bytes | None) -> bytes | None:
+    """The stream id an attachment names (not checked), or None."""
+    if att is None or len(att) not in (_UNSIGNED_SIZE, _SIGNED_SIZE) or not att.startswith(ATTACHMENT_MAGIC):
+        return None
+    return bytes(att[len(ATTACHMENT_MAGIC):_UNSIGNED_SIZE])
+
+
+def verify(key: bytes, key_expr: str, payload: bytes, att: bytes | None) -> bytes:
+    """The stream id of a correctly signed sample; :class:`WireError` for a missing or wrong tag."""
+    if att is None:
+        raise WireError("no attachment: unsigned")
+    if len(att) != _SIGNED_SIZE or not att.startswith(ATTACHMENT_MAGIC):
+        raise WireError(f"attachment of {len(att)} bytes is not a signed one")
+    head = bytes(att[:_UNSIGNED_SIZE])
+    if not hmac.compare_digest(bytes(att[_UNSIGNED_SIZE:]), _tag(key, head, key_expr, payload)):
+        raise WireError("bad signature")
+    return head[len(ATTACHMENT_MAGIC):]

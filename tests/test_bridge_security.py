@@ -159,3 +159,37 @@ def test_shipped_configs_are_safe_by_default():
     put_subjects = {s for p in acl["policies"] if set(p["rules"]) & put_rules for s in p["subjects"]}
     users = {s["id"]: s.get("usernames", []) for s in acl["subjects"]}
     assert [u for s in put_subjects for u in users[s]] == ["mocap-bridge"]
+
+
+def test_local_profiles_are_safe_by_default(tmp_path, monkeypatch):
+    """The one-machine profiles: the flight side connects only; the bridge listens on loopback only, refuses to
+    start on a taken port, and lets logged-in sessions subscribe but put nothing; both log in with the per-user
+    credentials file (and only they do: the production profiles keep their own settings)."""
+    import json
+
+    from mocap.credentials import ENV, load_or_create
+    from mocap.zenoh_config import bridge_spec
+
+    monkeypatch.setenv(ENV, str(tmp_path / "zenoh-credentials"))
+    creds = load_or_create()
+    flight = load_config("loopback")
+    assert json.loads(flight.get_json("listen/endpoints")) == []
+    bridge = load_config(bridge_spec("loopback"))
+    assert bridge_spec(None) == bridge_spec("loopback") == "loopback-bridge"
+    assert bridge_spec("production-bridge") == "production-bridge"
+    for cfg in (flight, bridge):
+        assert json.loads(cfg.get_json("mode")) == "peer"
+        assert json.loads(cfg.get_json("scouting/multicast/enabled")) is False
+        assert json.loads(cfg.get_json("scouting/gossip/enabled")) is False
+        assert json.loads(cfg.get_json("transport/link/protocols")) == ["tcp"]
+        for ep in json.loads(cfg.get_json("listen/endpoints")) + json.loads(cfg.get_json("connect/endpoints")):
+            assert ep.startswith("tcp/127.0.0.1:")
+        auth = json.loads(cfg.get_json("transport/auth/usrpwd"))
+        assert auth["user"] == creds.user and auth["password"] == creds.password
+        assert auth["dictionary_file"] == str(creds.path)
+    assert json.loads(bridge.get_json("listen/exit_on_failure")) is True
+    acl = json.loads(bridge.get_json("access_control"))
+    assert acl["enabled"] and acl["default_permission"] == "deny"
+    assert not [r for r in acl["rules"] if "put" in r["messages"] and "ingress" in r["flows"]]
+    for name in ("production-bridge", "production-client"):
+        assert json.loads(load_config(name).get_json("transport/auth/usrpwd/password")) == "CHANGE-ME"
