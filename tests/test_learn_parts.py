@@ -333,7 +333,8 @@ def test_the_default_recipe_is_shipped_and_the_settings_defaults_are_it():
     assert set(values) == {f.name for f in dataclasses.fields(Settings)} - {"seed"}
 
 
-@pytest.mark.parametrize("name", ["shipped", "nominal", "guided", "d3qn", "paper", "ppo"])
+@pytest.mark.parametrize("name", ["shipped", "nominal", "guided", "d3qn", "paper", "ppo", "bc", "d3qn_lfd",
+                                  "npe_paper"])
 def test_every_recipe_loads_and_says_what_it_trains(name):
     """Each file loads and checks, says in its header what it trains, its method and what it reproduces, and
     comments every key whose value differs from the default (the shipped recipe's)."""
@@ -395,7 +396,7 @@ def test_a_recipe_file_with_flags_over_it(tmp_path):
     ("arena = 3\n", "key 'arena' must be a string, got 3"),
     ("gamma = 1.5\n", "key 'gamma' must lie in [0, 1], got 1.5"),
     ("batch_size = 0\n", "key 'batch_size' must be >= 1, got 0"),
-    ("method = \"dqn\"\n", "key 'method' must be one of imitation, npe, d3qn, ppo, got 'dqn'"),
+    ("method = \"dqn\"\n", "key 'method' must be one of imitation, npe, d3qn, ppo, bc, d3qn-lfd, got 'dqn'"),
     ("method = \"npe\"\n", "key 'method': method npe, but alpha never rises above 0 (alpha_start 0, "
                            "alpha_increment 0, alpha_cap 0): that is method imitation"),
     ("alpha_increment = 0.05\nalpha_cap = 0.3\n", "key 'alpha_increment': method imitation holds alpha at 0, but "
@@ -419,7 +420,8 @@ def test_a_bad_recipe_is_refused_in_one_line_naming_file_and_key(tmp_path, capsy
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--config", "nope"], "--config nope: no such recipe (named: d3qn, guided, nominal, paper, ppo, shipped"),
+    (["--config", "nope"], "--config nope: no such recipe (named: bc, d3qn, d3qn_lfd, guided, nominal, npe_paper, "
+                           "paper, ppo, shipped"),
     (["--method", "npe"], "--method: method npe, but alpha never rises above 0 (alpha_start 0, alpha_increment 0, "
                           "alpha_cap 0): that is method imitation"),
     (["--alpha-cap", "0.3"], "--alpha-cap: alpha_cap 0.3, but the alpha schedule is method npe's: imitation holds "

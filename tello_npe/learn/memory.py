@@ -18,10 +18,20 @@ needed frame and its s' are still in the ring.
 
 Augmentation (brightness and Gaussian noise per frame) is applied when a
 batch is sampled, never to what is stored.
+
+Learning from demonstrations (method d3qn-lfd) keeps its replay in two
+partitions, `DemoReplay`: the teacher's demonstrations in a `FrameReplay`
+made with `overwrite=False` (sized to hold all of them, frozen once they are
+collected: a write after that, or one that would wrap, raises), and the
+agent's own transitions in an ordinary ring. Each minibatch draws a fixed
+share from the demonstrations (`demo_fraction`, rounded) and marks them in
+`Batch.demo`.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -41,13 +51,14 @@ class Batch:
     terminated: np.ndarray  # float32 (B,), 1 when s' is terminal (no bootstrap)
     positions: np.ndarray  # int64 (B,), absolute positions of s (for tests and debugging)
     teacher_velocity: np.ndarray | None = None  # float32 (B, 2): the teacher's continuous velocity of s, / max speed
+    demo: np.ndarray | None = None  # bool (B,): drawn from the demonstrations (DemoReplay); None: not partitioned
 
 
 class FrameReplay:
     """Ring of single uint8 frames with episode boundaries; see the module docstring."""
 
     def __init__(self, capacity: int, frame_shape: tuple[int, int, int], stack: int, goal_dim: int = 2,
-                 n_heads: int = 2, spacing: int = 1):
+                 n_heads: int = 2, spacing: int = 1, overwrite: bool = True):
         if spacing < 1:
             raise ValueError(f"FrameReplay: spacing {spacing} must be >= 1")
         self.span = (int(stack) - 1) * int(spacing) + 1  # frames from the oldest stacked one to the newest
@@ -69,10 +80,21 @@ class FrameReplay:
         self.next_pos = 0  # absolute position the next frame goes to
         self._episode_first = -1  # absolute position of the current episode's first frame
         self._open = False  # a frame is waiting for the step that leaves it
+        self.overwrite = bool(overwrite)  # False: a write that would wrap onto the oldest frame raises
+        self.frozen = False  # True after freeze(): no more writes
+        self.transitions_added = 0  # add_step calls so far (cheap; num_transitions() counts what is still valid)
 
     # -- writing -------------------------------------------------------------------------------
 
+    def freeze(self) -> None:
+        """No more writes: start_episode and add_step raise from now on (the demonstrations, once collected)."""
+        self.frozen = True
+
     def _write_frame(self, frame: np.ndarray, goal: np.ndarray) -> None:
+        if self.frozen:
+            raise RuntimeError("FrameReplay: frozen (the demonstrations are complete): nothing more is written")
+        if not self.overwrite and self.next_pos >= self.capacity:
+            raise RuntimeError(f"FrameReplay: full at {self.capacity} frames, and this memory is never overwritten")
         if frame.shape != self.frame_shape or frame.dtype != np.uint8:
             raise ValueError(f"FrameReplay: frame must be uint8 {self.frame_shape}, got {frame.dtype} {frame.shape}")
         slot = self.next_pos % self.capacity
@@ -99,6 +121,8 @@ class FrameReplay:
         """
         if not self._open:
             raise RuntimeError("FrameReplay: add_step before start_episode")
+        if self.frozen:
+            raise RuntimeError("FrameReplay: frozen (the demonstrations are complete): nothing more is written")
         slot = (self.next_pos - 1) % self.capacity
         self.actions[slot] = action
         self.teacher[slot] = teacher
@@ -107,6 +131,7 @@ class FrameReplay:
         self.terminated[slot] = bool(terminated)
         self._write_frame(next_frame, next_goal)
         self.has_next[slot] = True  # after the write: the s' slot is never the s slot (capacity > 1)
+        self.transitions_added += 1
 
     # -- reading -------------------------------------------------------------------------------
 
@@ -172,6 +197,61 @@ class FrameReplay:
             positions=pos,
             teacher_velocity=self.teacher_velocity[slots].copy(),
         )
+
+
+def concat_batches(batches: list[Batch]) -> Batch:
+    """One Batch of several, in order (their `demo` marks kept; a part without marks counts as not demonstrated)."""
+    if len(batches) == 1:
+        return batches[0]
+    out = {}
+    for f in dataclasses.fields(Batch):
+        parts = [getattr(b, f.name) for b in batches]
+        if f.name == "demo":
+            parts = [np.zeros(len(b.reward), bool) if d is None else d for b, d in zip(batches, parts)]
+        elif f.name == "teacher_velocity" and any(p is None for p in parts):
+            parts = [np.full((len(b.reward), b.teacher.shape[1]), np.nan, np.float32) if p is None else p
+                     for b, p in zip(batches, parts)]
+        out[f.name] = np.concatenate(parts)
+    return Batch(**out)
+
+
+class DemoReplay:
+    """The replay of learning from demonstrations: a demonstrations partition and the agent's own ring.
+
+    `demos` holds the teacher's demonstrations for the whole run: a `FrameReplay(overwrite=False)` (it refuses a
+    write that would wrap) that is frozen once collected, so no transition of it is ever overwritten. `agent` is
+    an ordinary ring of the agent's own transitions. A minibatch of B draws `demo_share(B)` transitions from the
+    demonstrations, uniformly, and the rest from the agent's ring, uniformly: round(demo_fraction * B) once the
+    agent's ring holds at least B transitions, all B before that (pre-training, the first self-play steps).
+    The drawn demonstrations are marked in `Batch.demo` (they come first).
+    """
+
+    def __init__(self, demos: FrameReplay, agent: FrameReplay, demo_fraction: float):
+        if demos.overwrite:
+            raise ValueError("DemoReplay: the demonstrations need a FrameReplay that is never overwritten "
+                             "(overwrite=False)")
+        if not 0.0 <= demo_fraction <= 1.0:
+            raise ValueError(f"DemoReplay: demo_fraction must lie in [0, 1], got {demo_fraction}")
+        self.demos, self.agent, self.demo_fraction = demos, agent, float(demo_fraction)
+
+    def demo_share(self, batch_size: int) -> int:
+        """How many of a minibatch of `batch_size` come from the demonstrations."""
+        if self.agent.transitions_added < batch_size:
+            return batch_size
+        return int(math.floor(self.demo_fraction * batch_size + 0.5))
+
+    def sample(self, batch_size: int, rng: np.random.Generator, need_next: bool = True) -> Batch:
+        n_demo = self.demo_share(batch_size)
+        parts = []
+        if n_demo > 0:
+            b = self.demos.sample(n_demo, rng, need_next)
+            b.demo = np.ones(n_demo, bool)
+            parts.append(b)
+        if batch_size - n_demo > 0:
+            b = self.agent.sample(batch_size - n_demo, rng, need_next)
+            b.demo = np.zeros(batch_size - n_demo, bool)
+            parts.append(b)
+        return concat_batches(parts)
 
 
 _NOISE_BANK_SIZE = 1 << 22

@@ -23,6 +23,13 @@ A fourth method, `ppo`, is no D3QN: the search-and-rescue seed's baseline (REFER
 Stable-Baselines3 PPO on its laser (or our camera) observation and one of its three rewards, no teacher
 (tello_npe/learn/ppo.py; sim/ppo_env.py has the observations and the reward formulas).
 
+Two methods learn from demonstrations collected up front, the teacher flying every step
+(tello_npe/learn/demonstrations.py says exactly what each does; `train_with_demonstrations` is their loop):
+`bc`, behaviour cloning (alpha 0 on that fixed set alone, no environment step after collection, no DAgger),
+and `d3qn-lfd`, DQfD-style (alpha 1 with a large-margin loss on the demonstrations, which stay in the replay's
+own never-overwritten partition: pre-training on them, then epsilon-greedy self-play without the teacher).
+`--method apf` is refused: the teacher needs no training (`tello-npe eval --method apf` measures it).
+
 A recipe is a TOML file of `Settings` fields (tello_npe/configs/train/NAME.toml,
 `--config NAME` or a path); flags given on the command line override it, and
 without `--config` the shipped policy's recipe (`shipped`, the `Settings`
@@ -63,10 +70,12 @@ import torch.nn.functional as F
 
 from tello_npe.apf import ESCAPE_SIDES
 from tello_npe.fuzzy import memberships
+from tello_npe.learn.demonstrations import (collect_demonstrations, demonstration_capacity, l2_penalty,
+                                            large_margin_loss)
 from tello_npe.learn.episodes import VALIDATION_SEED_BASE, run_episodes, train_layout_seed
 from tello_npe.learn.mirror import mirror_batch
 from tello_npe.learn.network import NetworkConfig, QNetwork
-from tello_npe.learn.memory import FrameReplay, augment_torch
+from tello_npe.learn.memory import DemoReplay, FrameReplay, augment_torch
 from tello_npe.learn.schedule import AlphaSchedule, linear
 from tello_npe.policy.runtime import resolve_model
 from tello_npe.tomlfile import read_toml, table_values
@@ -83,7 +92,12 @@ class Settings:
     """imitation: alpha held at 0, imitation of the APF teacher alone (DAgger-style: the teacher acts first, then
     labels the states the student flies into; no TD term); npe: NPE-DRL, alpha_start .. alpha_cap mixes in the TD
     term; d3qn: alpha fixed at 1, no teacher; ppo: Stable-Baselines3 PPO on the search-and-rescue seed's
-    observation and rewards (observation, ppo_reward, ppo_*), no teacher (tello_npe/learn/ppo.py)"""
+    observation and rewards (observation, ppo_reward, ppo_*), no teacher (tello_npe/learn/ppo.py); bc: behaviour
+    cloning, the teacher's demonstrations collected first (bc_demo_steps), then imitation (alpha 0) of that fixed
+    set alone; d3qn-lfd: DQfD-style learning from demonstrations (lfd_*, demo_fraction): TD plus a large-margin
+    loss on demonstrations kept in the replay for good, pre-training on them, then self-play without the teacher
+    (tello_npe/learn/demonstrations.py); apf is refused: the teacher needs no training (tello-npe eval --method
+    apf)"""
     arena: str = "simple,complex,complex,lab,rooms,rooms,corridor,columns"
     """arena name or TOML path; several separated by commas are trained in turn, episode by episode (rooms,
     corridor, columns: generated room families, a new layout every episode)"""
@@ -229,6 +243,36 @@ class Settings:
     ppo_ent_coef: float = 0.0
     """method ppo: weight of the entropy bonus in the loss (SB3's ent_coef; the seed logs the entropy loss)"""
 
+    bc_demo_steps: int = 30_000
+    """method bc: environment steps of teacher demonstrations collected before learning (the teacher flies every
+    step, on the run's arenas, world and training layouts; the last episode is cut at the count)"""
+    bc_updates: int = 1_000_000
+    """method bc: gradient steps on the demonstrations after collection (an upper bound when max_minutes ends the
+    run first)"""
+    demo_eval_updates: int = 10_000
+    """methods bc and d3qn-lfd: gradient steps between greedy validation runs (best.pt keeps the best) while
+    learning from the demonstrations alone (bc's learning, d3qn-lfd's pre-training), which have no episodes for
+    eval_every to count; 0 = none"""
+    lfd_demo_steps: int = 30_000
+    """method d3qn-lfd: environment steps of teacher demonstrations collected before pre-training (as bc's: the
+    same seed and count collect the same ones), kept for the whole run in the replay's own partition, never
+    overwritten"""
+    lfd_pretrain_updates: int = 10_000
+    """method d3qn-lfd: gradient steps on the demonstrations alone before the agent flies (DQfD's pre-training)"""
+    demo_fraction: float = 0.25
+    """method d3qn-lfd: fraction of each self-play minibatch drawn from the demonstrations (round(fraction x
+    batch_size), uniformly; the rest uniformly from the agent's own transitions; all of it while the agent's
+    part holds fewer than batch_size)"""
+    lfd_margin: float = 0.8
+    """method d3qn-lfd: margin l(a_E, a) of the large-margin loss, in Q units, for every level a other than the
+    demonstrated a_E, per head (DQfD: 0.8)"""
+    lfd_margin_weight: float = 1.0
+    """method d3qn-lfd: weight of the large-margin loss J_E (summed over both heads, mean over the batch's
+    demonstrations) against the TD term, whose weight is 1 (DQfD's lambda_2: 1)"""
+    lfd_l2: float = 1e-5
+    """method d3qn-lfd: weight of the L2 term, the sum of the squares of the online network's parameters, in the
+    loss (DQfD's lambda_3: 1e-5); 0 = none"""
+
     threads: int = 1
     """torch intra-op threads; 1 is as fast as 2 on the shared 2-core machine and never stalls under load"""
     bf16: bool = False
@@ -260,11 +304,15 @@ class Settings:
         return AlphaSchedule(self.alpha_start, self.alpha_increment, self.alpha_interval, self.alpha_cap)
 
     def alpha_schedule(self) -> AlphaSchedule:
-        if self.method == "d3qn":
+        if self.method in ("d3qn", "d3qn-lfd"):
             return AlphaSchedule.constant(1.0)
-        if self.method == "imitation":
+        if self.method in ("imitation", "bc"):
             return AlphaSchedule.constant(0.0)
         return self.npe_schedule()
+
+    def demo_steps(self) -> int:
+        """Environment steps of teacher demonstrations the method collects first (0: it collects none)."""
+        return {"bc": self.bc_demo_steps, "d3qn-lfd": self.lfd_demo_steps}.get(self.method, 0)
 
     def arenas(self) -> list[str]:
         return [a.strip() for a in self.arena.split(",") if a.strip()]
@@ -282,10 +330,14 @@ def highest_alpha(schedule: AlphaSchedule) -> float:
 ALPHA_KEYS = ("alpha_start", "alpha_increment", "alpha_interval", "alpha_cap")
 """Method npe's alpha schedule; the other methods hold alpha fixed and leave these at their defaults."""
 
-CHOICES = {"method": ["imitation", "npe", "d3qn", "ppo"], "randomization": ["nominal", "training", "stress"],
-           "td_loss": ["mse", "huber"], "teacher_escape": list(ESCAPE_SIDES), "imitation_targets": ["level", "fuzzy"],
+CHOICES = {"method": ["imitation", "npe", "d3qn", "ppo", "bc", "d3qn-lfd"],
+           "randomization": ["nominal", "training", "stress"], "td_loss": ["mse", "huber"],
+           "teacher_escape": list(ESCAPE_SIDES), "imitation_targets": ["level", "fuzzy"],
            "observation": ["camera", "laser"], "ppo_reward": ["simple", "risk-seeker", "heuristic"]}
 """The values a text setting may take."""
+
+REFUSED_METHODS = {"apf": "the teacher needs no training: tello-npe eval --method apf"}
+"""Methods --method accepts only to refuse them, in one line that says what to run instead."""
 
 LIMITS = {
     "episodes": ">=1", "seed": ">=0", "surprise": "0..5", "max_minutes": ">=0", "image_size": ">=8", "frame_stack": ">=1",
@@ -300,6 +352,9 @@ LIMITS = {
     "laser_rays": ">=1", "laser_fov_deg": ">0", "laser_range": ">0", "laser_noise_std": ">=0",
     "ppo_rollout_steps": ">=2", "ppo_epochs": ">=1", "ppo_clip_range": ">0", "ppo_gae_lambda": "0..1",
     "ppo_ent_coef": ">=0",
+    "bc_demo_steps": ">=1", "bc_updates": ">=0", "demo_eval_updates": ">=0", "lfd_demo_steps": ">=1",
+    "lfd_pretrain_updates": ">=0", "demo_fraction": "0..1", "lfd_margin": ">=0", "lfd_margin_weight": ">=0",
+    "lfd_l2": ">=0",
 }
 """The range of each number setting: >0, >=N, or LOW..HIGH (both included)."""
 
@@ -310,8 +365,21 @@ PPO_KEYS = ("observation", "ppo_reward", *LASER_KEYS, "ppo_rollout_steps", "ppo_
             "ppo_gae_lambda", "ppo_ent_coef")
 """Method ppo's settings; the other methods leave them at their defaults (what they do: the camera, no PPO)."""
 
+BC_KEYS = ("bc_demo_steps", "bc_updates")
+"""Method bc's settings."""
+
+LFD_KEYS = ("lfd_demo_steps", "lfd_pretrain_updates", "demo_fraction", "lfd_margin", "lfd_margin_weight", "lfd_l2")
+"""Method d3qn-lfd's settings."""
+
+DEMO_KEYS = ("demo_eval_updates",)
+"""Settings of both methods that learn from demonstrations (bc, d3qn-lfd)."""
+
+DEMO_METHODS = ("bc", "d3qn-lfd")
+"""The methods that collect the teacher's demonstrations first (tello_npe/learn/demonstrations.py)."""
+
 ADDED_SETTINGS = {"randomization": "nominal", "camera": "", "surprise": 0, "init_from": "",
-                  **{key: f.default for key, f in Settings.__dataclass_fields__.items() if key in PPO_KEYS}}
+                  **{key: f.default for key, f in Settings.__dataclass_fields__.items()
+                     if key in PPO_KEYS + BC_KEYS + LFD_KEYS + DEMO_KEYS}}
 """Settings added after some kept runs were trained, and the value that is what the code did before them."""
 
 DELETED_SETTINGS = {
@@ -336,6 +404,10 @@ DEFAULT_CONFIG = "shipped"
 D3QN_DEFAULTS = dict(teacher_act_start=0.0, teacher_act_end=0.0, eps_start=1.0, eps_steps=20_000)
 """`--method d3qn` over a recipe of another method is D3QN without the teacher: it never acts, and exploration
 starts from epsilon 1 (flags given still override these)."""
+
+LFD_DEFAULTS = dict(teacher_act_start=0.0, teacher_act_end=0.0)
+"""`--method d3qn-lfd` over a recipe of another method: the teacher flies the demonstrations only, never in
+self-play (flags given still override these, and check_settings refuses a teacher that acts)."""
 
 
 PPO_DEFAULTS = dict(learning_rate=3e-4, batch_size=64, max_grad_norm=0.5, hidden="64,64", init_from="",
@@ -383,6 +455,8 @@ def _limit_error(value, limit: str) -> str | None:
 def check_values(values: dict, where) -> None:
     """Choices and ranges of the given settings; `where(key)` names the file and key (or the flag)."""
     for key, value in values.items():
+        if key == "method" and value in REFUSED_METHODS:
+            raise ConfigError(f"{where(key)}: method {value}: {REFUSED_METHODS[value]}")
         if key in CHOICES and value not in CHOICES[key]:
             raise ConfigError(f"{where(key)} must be one of {', '.join(CHOICES[key])}, got {value!r}")
         if key in LIMITS and isinstance(value, (int, float)) and not isinstance(value, bool):
@@ -410,10 +484,11 @@ def check_settings(s: Settings, where) -> None:
     if s.method != "npe":
         for key in ALPHA_KEYS:
             if getattr(s, key) != getattr(Settings, key):
-                held = 0 if s.method == "imitation" else 1
+                held = 0 if s.method in ("imitation", "bc") else 1
                 raise ConfigError(f"{where(key, 'method')}: {key} {getattr(s, key)!r}, but the alpha schedule is "
                                   f"method npe's: {s.method} holds alpha at {held}")
     _check_ppo(s, where)
+    _check_demonstrations(s, where)
     if s.brightness_high < s.brightness_low:
         raise ConfigError(f"{where('brightness_high', 'brightness_low')}: brightness_high {s.brightness_high:g} "
                           f"must not be below brightness_low {s.brightness_low:g}")
@@ -467,6 +542,27 @@ def _check_ppo(s: Settings, where) -> None:
                           f"is more than a rollout of {s.ppo_rollout_steps} steps")
     if s.bf16:
         raise ConfigError(f"{where('bf16', 'method')}: method ppo runs in float32 (bf16 is the D3QN learner's)")
+
+
+def _check_demonstrations(s: Settings, where) -> None:
+    """The settings of methods bc and d3qn-lfd against the method."""
+    own = {"bc": BC_KEYS + DEMO_KEYS, "d3qn-lfd": LFD_KEYS + DEMO_KEYS}.get(s.method, ())
+    for key in BC_KEYS + LFD_KEYS + DEMO_KEYS:
+        if key not in own and getattr(s, key) != getattr(Settings, key):
+            owner = "d3qn-lfd's" if key in LFD_KEYS else "bc's" if key in BC_KEYS else "bc's and d3qn-lfd's"
+            raise ConfigError(f"{where(key, 'method')}: {key} {getattr(s, key)!r} is method {owner}, but the method "
+                              f"is {s.method}")
+    if s.method not in DEMO_METHODS:
+        return
+    key = "bc_demo_steps" if s.method == "bc" else "lfd_demo_steps"
+    if s.demo_steps() < s.batch_size:
+        raise ConfigError(f"{where(key, 'batch_size')}: method {s.method}: {s.demo_steps()} demonstrated steps are "
+                          f"fewer than one minibatch of {s.batch_size}")
+    if s.method == "d3qn-lfd" and (s.teacher_act_start > 0.0 or s.teacher_act_end > 0.0):
+        raise ConfigError(f"{where('teacher_act_start', 'teacher_act_end', 'method')}: method d3qn-lfd: the teacher "
+                          f"flies the demonstrations only (lfd_demo_steps), never in self-play, but it would act "
+                          f"(teacher_act_start {s.teacher_act_start:g}, teacher_act_end {s.teacher_act_end:g}): set "
+                          "both to 0")
 
 
 def load_config(name_or_path: str) -> tuple[Path, dict]:
@@ -528,7 +624,8 @@ def add_settings_arguments(parser: argparse.ArgumentParser, cls=Settings) -> Non
                                help=help_text)
         else:
             typ = {"int": int, "float": float, "str": str}.get(f.type if isinstance(f.type, str) else f.type.__name__)
-            kw = {"choices": CHOICES[f.name]} if f.name in CHOICES else {}
+            kw = {"choices": CHOICES[f.name] + (list(REFUSED_METHODS) if f.name == "method" else [])} \
+                if f.name in CHOICES else {}
             group.add_argument(flag, dest=f.name, type=typ, default=None, help=help_text, **kw)
 
 
@@ -552,6 +649,8 @@ def resolve_settings(config: str | None = None, given: dict | None = None,
             s = dataclasses.replace(s, **D3QN_DEFAULTS)
         if given.get("method") == "ppo" and values.get("method") != "ppo":
             s = dataclasses.replace(s, **PPO_DEFAULTS)
+        if given.get("method") == "d3qn-lfd" and values.get("method") != "d3qn-lfd":
+            s = dataclasses.replace(s, **LFD_DEFAULTS)
         s = dataclasses.replace(s, **given)
         builtin = path.resolve().parent == CONFIG_DIR
         record = {"name": path.stem, "path": f"tello_npe/configs/train/{path.name}" if builtin else str(path),
@@ -724,6 +823,16 @@ class Learner:
             if alpha < 1.0:
                 imitation = imitation + F.cross_entropy(q / s.imitation_temperature, targets[:, h])
         loss = alpha * td + (1.0 - alpha) * imitation if alpha < 1.0 else td
+        margin = None
+        if s.method == "d3qn-lfd":  # DQfD: + the large-margin loss on the demonstrations, per head, + L2
+            margin = torch.zeros(())
+            if batch.demo is not None and batch.demo.any():
+                shown = torch.from_numpy(np.asarray(batch.demo, dtype=bool))
+                for h, q in enumerate(q_all):
+                    margin = margin + large_margin_loss(q[shown], a[shown, h], s.lfd_margin)
+            loss = loss + s.lfd_margin_weight * margin
+            if s.lfd_l2 > 0:
+                loss = loss + s.lfd_l2 * l2_penalty(self.online)
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if s.max_grad_norm > 0:
@@ -732,8 +841,11 @@ class Learner:
         self.grad_steps += 1
         if self.grad_steps % s.target_update_interval == 0:
             self.target.load_state_dict(self.online.state_dict())
-        return {"loss": loss.item(), "td": td.item() if need_td else math.nan, "imitation": imitation.item(),
-                "alpha": alpha}
+        out = {"loss": loss.item(), "td": td.item() if need_td else math.nan, "imitation": imitation.item(),
+               "alpha": alpha}
+        if margin is not None:
+            out["margin"] = margin.item()
+        return out
 
 
 # -- curves -------------------------------------------------------------------------------------
@@ -745,6 +857,14 @@ every 25 episodes was 4% of a run's time"""
 CURVE_FIELDS = ["episode", "arena", "outcome", "return", "steps", "env_steps", "grad_steps", "wall_seconds",
                 "alpha", "epsilon", "loss", "td", "imitation", "success_recent", "validation_success"]
 
+DEMO_CURVE_FIELDS = CURVE_FIELDS + ["phase", "margin"]
+"""curves.csv of methods bc and d3qn-lfd: phase is demo (an episode the teacher flew), learn (bc) or pretrain
+(d3qn-lfd: a round of updates on the demonstrations, no episode: outcome empty) or self-play (d3qn-lfd: an
+episode the agent flew); margin is d3qn-lfd's large-margin term."""
+
+DEMO_ROUND_UPDATES = 1000
+"""Methods bc and d3qn-lfd: gradient steps on the demonstrations alone per curves.csv row and checkpoint."""
+
 
 def plot_curves(csv_path: Path, png_path: Path, window: int = 50) -> None:
     import matplotlib
@@ -755,6 +875,8 @@ def plot_curves(csv_path: Path, png_path: Path, window: int = 50) -> None:
     rows = list(csv.DictReader(open(csv_path)))
     if not rows:
         return
+    if "phase" in rows[0]:
+        return _plot_demo_curves(rows, csv_path, png_path, window)
     ep = np.array([int(r["episode"]) for r in rows])
     succ = np.array([r["outcome"] == "success" for r in rows], dtype=float)
     coll = np.array([r["outcome"] in ("collision", "out_of_bounds") for r in rows], dtype=float)
@@ -787,6 +909,50 @@ def plot_curves(csv_path: Path, png_path: Path, window: int = 50) -> None:
     plt.close(fig)
 
 
+def _plot_demo_curves(rows: list[dict], csv_path: Path, png_path: Path, window: int) -> None:
+    """curves.png of methods bc and d3qn-lfd: episodes (the teacher's, then the agent's) and updates apart."""
+    import matplotlib.pyplot as plt
+
+    number = lambda v: float(v) if v not in ("", "nan") else np.nan  # noqa: E731
+    episodes = [r for r in rows if r["outcome"]]
+    fig, axes = plt.subplots(2, 2, figsize=(10, 7))
+    roll = lambda v: np.array([v[max(0, i - window + 1): i + 1].mean() for i in range(len(v))])  # noqa: E731
+    for phase, who in (("demo", "the teacher"), ("self-play", "the agent")):  # each rolled on its own
+        part = [r for r in episodes if r["phase"] == phase]
+        if not part:
+            continue
+        ep = np.array([int(r["episode"]) for r in part])
+        succ = np.array([r["outcome"] == "success" for r in part], dtype=float)
+        coll = np.array([r["outcome"] in ("collision", "out_of_bounds") for r in part], dtype=float)
+        axes[0, 0].plot(ep, roll(succ), label=f"{who}: success ({window}-episode mean)")
+        axes[0, 0].plot(ep, roll(coll), label=f"{who}: collision / out of bounds")
+        axes[0, 1].plot(ep, roll(np.array([number(r["return"]) for r in part])), label=who)
+    axes[0, 0].set_ylim(-0.02, 1.02)
+    axes[0, 0].set_xlabel("episode")
+    axes[0, 0].legend(fontsize=8)
+    axes[0, 1].set_title("return (rolling mean)")
+    axes[0, 1].set_xlabel("episode")
+    updates = np.array([int(r["grad_steps"]) for r in rows])
+    for key in ("loss", "td", "imitation", "margin"):
+        values = np.array([number(r[key]) for r in rows])
+        if np.isfinite(values).any() and np.nanmax(np.abs(values)) > 0:
+            axes[1, 0].plot(updates, values, label=key)
+    axes[1, 0].set_yscale("log")
+    axes[1, 0].set_title("loss (per episode or round of updates)")
+    axes[1, 0].legend(fontsize=8)
+    val = [(int(r["grad_steps"]), float(r["validation_success"])) for r in rows if r["validation_success"] != ""]
+    if val:
+        axes[1, 1].plot(*zip(*val), "o-")
+    axes[1, 1].set_ylim(-0.02, 1.02)
+    axes[1, 1].set_title("greedy validation success")
+    for a in axes[1]:
+        a.set_xlabel("update")
+    fig.suptitle(csv_path.parent.name)
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=90)
+    plt.close(fig)
+
+
 # -- the loop -----------------------------------------------------------------------------------
 
 
@@ -806,6 +972,34 @@ def _save_checkpoint(out: Path, learner: Learner, state: dict, rng: np.random.Ge
     os.replace(out / "state.json.tmp", out / "state.json")
 
 
+def _set_threads(s: Settings) -> None:
+    torch.set_num_threads(max(1, s.threads))
+    import cv2
+
+    cv2.setNumThreads(max(1, s.threads))  # its own pool on every core otherwise: two runs side by side then fight
+    try:
+        torch.set_num_interop_threads(1)
+    except RuntimeError:  # only settable once per process, before any parallel work
+        pass
+
+
+def _start_from(learner: Learner, s: Settings, quiet: bool) -> None:
+    """init_from: the exported policy's network into the online and target networks."""
+    from tello_npe.learn.warm_start import load_onnx_member
+
+    member = load_onnx_member(resolve_model(s.init_from), learner.online, s.seed)
+    learner.target.load_state_dict(learner.online.state_dict())
+    if not quiet:
+        print(f"starting from {s.init_from} (member {member})", flush=True)
+
+
+def _note_unseen_edge(cfg: NetworkConfig, quiet: bool) -> None:
+    if cfg.unseen_edge_pixels and not quiet:
+        print(f"note: the convolutions never read the right {cfg.unseen_edge_pixels} columns and bottom "
+              f"{cfg.unseen_edge_pixels} rows of the {cfg.image_size} px image (kernels {cfg.conv_kernels}, strides "
+              f"{cfg.conv_strides}); --conv-kernels 8,5 --conv-strides 4,2 reads all of a 48 px image", flush=True)
+
+
 def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: bool = False,
           config: dict | None = None) -> dict:
     """Train; returns the final progress record (also in out/run.json). `config` is what the record says of the
@@ -816,32 +1010,22 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
         from tello_npe.learn.ppo import train_ppo
 
         return train_ppo(s, out, command, quiet=quiet, config=config)
+    if s.method in DEMO_METHODS:
+        if resume:
+            raise ValueError(f"method {s.method}: a run that learns from demonstrations does not resume (they live in "
+                             "memory only); start a new run")
+        return train_with_demonstrations(s, out, command, quiet=quiet, config=config)
     out.mkdir(parents=True, exist_ok=True)
-    torch.set_num_threads(max(1, s.threads))
-    import cv2
-
-    cv2.setNumThreads(max(1, s.threads))  # its own pool on every core otherwise: two runs side by side then fight
-    try:
-        torch.set_num_interop_threads(1)
-    except RuntimeError:  # only settable once per process, before any parallel work
-        pass
+    _set_threads(s)
     seed_everything(s.seed)
     rng = np.random.default_rng(s.seed)
     arenas = s.arenas()
     envs = {a: make_env(a, s) for a in arenas}
     learner = Learner(s)
     if s.init_from and not resume:
-        from tello_npe.learn.warm_start import load_onnx_member
-
-        member = load_onnx_member(resolve_model(s.init_from), learner.online, s.seed)
-        learner.target.load_state_dict(learner.online.state_dict())
-        if not quiet:
-            print(f"starting from {s.init_from} (member {member})", flush=True)
+        _start_from(learner, s, quiet)
     cfg = learner.online.config
-    if cfg.unseen_edge_pixels and not quiet:
-        print(f"note: the convolutions never read the right {cfg.unseen_edge_pixels} columns and bottom "
-              f"{cfg.unseen_edge_pixels} rows of the {cfg.image_size} px image (kernels {cfg.conv_kernels}, strides "
-              f"{cfg.conv_strides}); --conv-kernels 8,5 --conv-strides 4,2 reads all of a 48 px image", flush=True)
+    _note_unseen_edge(cfg, quiet)
     replay = FrameReplay(s.buffer_size, (3, cfg.image_size, cfg.image_size), cfg.frame_stack,
                          goal_dim=cfg.goal_dim, spacing=s.frame_spacing)
 
@@ -999,6 +1183,217 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
     return record
 
 
+def train_with_demonstrations(s: Settings, out: Path, command: str, quiet: bool = False,
+                              config: dict | None = None) -> dict:
+    """Methods bc and d3qn-lfd (tello_npe/learn/demonstrations.py says what each does): the teacher's
+    demonstrations first, then learning on them alone (bc; d3qn-lfd's pre-training), then (d3qn-lfd) self-play.
+    The run directory is every method's (run.json, curves.csv with a phase column, checkpoint.pt, best.pt,
+    policy.pt); it does not resume. Returns the final record."""
+    out.mkdir(parents=True, exist_ok=True)
+    _set_threads(s)
+    seed_everything(s.seed)
+    rng = np.random.default_rng(s.seed)
+    arenas = s.arenas()
+    envs = {a: make_env(a, s) for a in arenas}
+    learner = Learner(s)
+    if s.init_from:
+        _start_from(learner, s, quiet)
+    cfg = learner.online.config
+    _note_unseen_edge(cfg, quiet)
+    frame_shape = (3, cfg.image_size, cfg.image_size)
+    span = (cfg.frame_stack - 1) * s.frame_spacing + 1
+    demo_steps = s.demo_steps()
+    demos = FrameReplay(demonstration_capacity(demo_steps, span), frame_shape, cfg.frame_stack, goal_dim=cfg.goal_dim,
+                        spacing=s.frame_spacing, overwrite=False)
+    lfd = s.method == "d3qn-lfd"
+    agent = FrameReplay(s.buffer_size, frame_shape, cfg.frame_stack, goal_dim=cfg.goal_dim,
+                        spacing=s.frame_spacing) if lfd else None
+    sampler = DemoReplay(demos, agent, s.demo_fraction) if lfd else demos
+
+    state = {"episodes": 0, "env_steps": 0, "wall_seconds": 0.0, "best_validation": -1.0}
+    record = {
+        "method": s.method, "arena": s.arena, "seed": s.seed, "command": command, "config": config,
+        "settings": dataclasses.asdict(s), "network": cfg.to_dict(),
+        "env": env_description(next(iter(envs.values())), s), "torch": torch.__version__,
+        "demonstrations": {"steps": 0, "episodes": 0},
+    }
+
+    def write_record(status: str) -> None:
+        record["status"] = status
+        record["progress"] = {k: state[k] for k in ("episodes", "env_steps", "wall_seconds", "best_validation")}
+        record["progress"]["grad_steps"] = learner.grad_steps
+        (out / "run.json").write_text(json.dumps(record, indent=2) + "\n")
+
+    curves_path = out / "curves.csv"
+    curve_file = open(curves_path, "w", newline="")
+    curve_writer = csv.DictWriter(curve_file, DEMO_CURVE_FIELDS)
+    curve_writer.writeheader()
+    write_record("training")
+    recent = deque(maxlen=s.success_window)
+    t_start = time.monotonic()
+    t_log, t_plot = time.monotonic(), -math.inf
+    stop_reason = "done"
+
+    def over_time() -> bool:
+        return s.max_minutes > 0 and time.monotonic() - t_start > 60 * s.max_minutes
+
+    def say(text: str) -> None:
+        if not quiet:
+            print(f"{text} | {(time.monotonic() - t_start) / 60:.1f} min", flush=True)
+
+    def keep(row: dict) -> None:
+        state["wall_seconds"] = time.monotonic() - t_start
+        full = {k: "" for k in DEMO_CURVE_FIELDS}
+        full.update({"episode": state["episodes"], "env_steps": state["env_steps"], "grad_steps": learner.grad_steps,
+                     "wall_seconds": round(state["wall_seconds"], 2), "alpha": learner.alpha(learner.grad_steps),
+                     **row})
+        curve_writer.writerow(full)
+        curve_file.flush()
+
+    def validate_now(row: dict, after: str) -> None:
+        val = validate(learner, envs, s, state["episodes"])
+        row["validation_success"] = round(val, 4)
+        say(f"validation after {after}: success {val:.2f}")
+        if val >= state["best_validation"]:
+            state["best_validation"] = val
+            torch.save(learner.online.state_dict(), out / "best.pt")
+
+    def checkpoint() -> None:
+        nonlocal t_plot
+        _save_checkpoint(out, learner, state, rng)
+        write_record("training")
+        if time.monotonic() - t_plot >= PLOT_EVERY_SECONDS:
+            plot_curves(curves_path, out / "curves.png", s.success_window)
+            t_plot = time.monotonic()
+
+    def losses_row(losses: list[dict]) -> dict:
+        mean = lambda k: f"{np.mean([d[k] for d in losses]):.6g}" if losses else "nan"  # noqa: E731
+        return {"loss": mean("loss"), "td": mean("td"), "imitation": mean("imitation"),
+                "margin": mean("margin") if lfd else ""}
+
+    def demonstrated(r: dict) -> None:
+        nonlocal t_log
+        state["episodes"] += 1
+        state["env_steps"] += r["steps"]
+        recent.append(r["outcome"] == "success")
+        keep({"arena": Path(r["arena"]).stem, "outcome": r["outcome"], "return": round(r["return"], 4),
+              "steps": r["steps"], "epsilon": 0.0, "loss": "nan", "td": "nan", "imitation": "nan",
+              "margin": "nan" if lfd else "", "success_recent": round(float(np.mean(recent)), 4), "phase": "demo"})
+        if time.monotonic() - t_log >= s.log_every:
+            t_log = time.monotonic()
+            say(f"demonstrations: {state['env_steps']}/{demo_steps} steps, {state['episodes']} episodes, teacher "
+                f"success({len(recent)}) {np.mean(recent):.2f}")
+
+    def learn_alone(total: int, phase: str, need_next: bool) -> bool:
+        """`total` updates on the demonstrations alone, in rounds; False when the time ran out."""
+        nonlocal t_log
+        done = 0
+        while done < total:
+            losses = []
+            n = min(DEMO_ROUND_UPDATES, total - done)
+            for _ in range(n):
+                if over_time():
+                    break
+                losses.append(learner.update(sampler.sample(s.batch_size, rng, need_next), rng))
+            if losses:
+                before, done = done, done + len(losses)
+                row = {"phase": phase, **losses_row(losses)}
+                if s.demo_eval_updates and done // s.demo_eval_updates > before // s.demo_eval_updates:
+                    validate_now(row, f"{learner.grad_steps} updates ({phase})")
+                keep(row)
+                checkpoint()
+                if time.monotonic() - t_log >= s.log_every:
+                    t_log = time.monotonic()
+                    say(f"{phase}: {done}/{total} updates | loss {losses[-1]['loss']:.4f}")
+            if len(losses) < n:
+                return False
+        return True
+
+    try:
+        # 1. the teacher flies every step
+        summary = collect_demonstrations(envs, arenas, s.seed, demo_steps, demos, should_stop=over_time,
+                                         on_episode=demonstrated)
+        demos.freeze()
+        record["demonstrations"] = summary
+        write_record("training")
+        say(f"demonstrations: {summary['steps']} steps in {summary['episodes']} episodes, the teacher reached the "
+            f"goal in {summary['successes']} of {summary['complete']} complete ones")
+        if summary["steps"] < demo_steps:
+            stop_reason = "time limit"
+        # 2. learning on them alone: bc's whole learning, d3qn-lfd's pre-training
+        elif not learn_alone(s.bc_updates if not lfd else s.lfd_pretrain_updates, "pretrain" if lfd else "learn",
+                             need_next=lfd):
+            stop_reason = "time limit"
+        # 3. d3qn-lfd: self-play, the agent alone, epsilon-greedy; TD on all samples, the margin on the demonstrated
+        elif lfd:
+            recent.clear()
+            played, steps, last = 0, 0, {"loss": math.nan}
+            while played < s.episodes:
+                if over_time():
+                    stop_reason = "time limit"
+                    break
+                ep = state["episodes"]
+                arena = arenas[ep % len(arenas)]
+                env = envs[arena]
+                obs, info = env.reset(seed=train_layout_seed(s.seed, ep))
+                agent.start_episode(newest_frame(obs["image"]), obs["goal"])
+                ep_return, ep_steps, losses = 0.0, 0, []
+                while True:
+                    eps = linear(s.eps_start, s.eps_end, s.eps_steps, steps)
+                    if rng.random() < eps:
+                        action = rng.integers(0, cfg.n_levels, size=cfg.n_heads)
+                    else:
+                        action = learner.greedy(obs["image"], obs["goal"])
+                    obs, reward, terminated, truncated, info = env.step(action)
+                    # no teacher label: its own action where the teacher's goes, no velocity; no loss reads them
+                    agent.add_step(action, action, reward, newest_frame(obs["image"]), obs["goal"], terminated)
+                    ep_return += float(reward)
+                    ep_steps += 1
+                    steps += 1
+                    state["env_steps"] += 1
+                    if steps % s.train_frequency == 0:
+                        for _ in range(s.gradient_steps):
+                            last = learner.update(sampler.sample(s.batch_size, rng, True), rng)
+                            losses.append(last)
+                    if time.monotonic() - t_log >= s.log_every:
+                        t_log = time.monotonic()
+                        sr = np.mean(recent) if recent else float("nan")
+                        say(f"self-play ep {played}/{s.episodes} | success({len(recent)}) {sr:.2f} | loss "
+                            f"{last['loss']:.4f} | eps {eps:.2f} | {state['env_steps']} steps")
+                    if terminated or truncated:
+                        break
+                outcome = info.get("outcome") or ("timeout" if truncated else "unknown")
+                recent.append(outcome == "success")
+                played += 1
+                state["episodes"] += 1
+                row = {"arena": Path(arena).stem, "outcome": outcome, "return": round(ep_return, 4),
+                       "steps": ep_steps, "epsilon": round(eps, 4), "success_recent": round(float(np.mean(recent)), 4),
+                       "phase": "self-play", **losses_row(losses)}
+                if s.eval_every and played % s.eval_every == 0:
+                    validate_now(row, f"{played} self-play episodes")
+                keep(row)
+                if played % s.checkpoint_every == 0:
+                    checkpoint()
+    except KeyboardInterrupt:  # Ctrl-C: keep what was learned, marked as stopped
+        stop_reason = "interrupted"
+    finally:
+        curve_file.close()
+    record["demonstrations"]["steps"] = demos.transitions_added  # also when cut short by Ctrl-C
+    state["wall_seconds"] = time.monotonic() - t_start
+    _save_checkpoint(out, learner, state, rng)
+    torch.save(learner.online.state_dict(), out / "policy.pt")
+    write_record("finished" if stop_reason == "done" else f"stopped ({stop_reason})")
+    plot_curves(curves_path, out / "curves.png", s.success_window)
+    if learner.grad_steps < 1000:  # export.MIN_UPDATES
+        print(f"warning: {out} made {learner.grad_steps} updates: its network is barely trained and export will "
+              "refuse it without --allow-untrained", file=sys.stderr, flush=True)
+    if not quiet:
+        print(f"finished: {state['episodes']} episodes ({record['demonstrations'].get('episodes', 0)} demonstrated), "
+              f"{state['env_steps']} steps, {learner.grad_steps} updates in {state['wall_seconds'] / 60:.1f} min "
+              f"({stop_reason}); wrote {out}/policy.pt", flush=True)
+    return record
+
+
 def validate(learner: Learner, envs: dict, s: Settings, episodes_done: int) -> float:
     """Greedy success rate on fixed validation layouts (disjoint from training and from `tello-npe eval`)."""
     seeds = [VALIDATION_SEED_BASE + i for i in range(s.eval_episodes)]
@@ -1043,6 +1438,10 @@ def run(args: argparse.Namespace) -> int:
             if base.method == "ppo":
                 print(f"error: {record_path}: method ppo: a PPO run does not resume; start a new run",
                       file=sys.stderr)
+                return 2
+            if base.method in DEMO_METHODS:
+                print(f"error: {record_path}: method {base.method}: a run that learns from demonstrations does not "
+                      "resume (they live in memory only); start a new run", file=sys.stderr)
                 return 2
         s, config = resolve_settings(args.config, _given(args), base)
     except ConfigError as e:
