@@ -297,22 +297,20 @@ def test_lost_link_lands_and_keeps_trying(work):
 
 
 @pytest.mark.slow
-def test_non_finite_policy_output_hovers_is_recorded_and_lands(work):
+def test_a_model_that_outputs_nan_is_refused_before_takeoff(work):
+    """Preflight runs the model once on a synthetic observation: an all-NaN model never flies (a model that
+    turns NaN only in flight lands at once: tests/test_model_check.py)."""
     from tello_npe.flight.reference_policy import build
 
     nan_model = build(work["dir"] / "models" / "nan.onnx", nan=True)
     log_path = work["dir"] / "nan.mcap"
     code, out, err, twin = fly("--arena", work["open"], "--goal=3.0,0.0", "--model", str(nan_model),
                                "--log", str(log_path))
-    assert code == 1, err[-3000:]
+    assert code == 3, err[-3000:]
     data = read_flight_log(log_path)
-    assert "non-finite policy output" in reasons(data, "HOLDING")
-    assert reasons(data, "LANDING") == ["10 non-finite policy outputs in a row"]
-    pol = data.topic(flog.POLICY)
-    assert pol and all(m.data["finite"] is False for m in pol) and pol[0].data["q_forward"][0] == "nan"
-    assert not any(m.data["kind"] == "rc" for m in data.topic(flog.RC))  # never a non-finite command
-    assert data.summary["nonfinite_outputs"] >= 10
-    assert twin["phase"] == "landed" and not twin["crashed"]
+    assert "not finite" in data.summary["outcome"] and data.summary["outcome"].startswith("refused")
+    assert not any(m.data["kind"] in ("rc", "takeoff") for m in data.topic(flog.RC))
+    assert twin is not None and not twin["flew"]
 
 
 # -- signals -------------------------------------------------------------------------------------------

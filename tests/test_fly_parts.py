@@ -69,17 +69,63 @@ def test_config_file_has_both_tables(tmp_path):
     ("[flight]\nheading = 1\n", "[flight] key 'heading': angles in config files are degrees, write 'heading_deg'"),
     ("[flight]\nyaw_offset = 1\n", "write 'yaw_offset_deg'"),
     ("[flight]\nrc_yaw_rate_per_unit = 0.02\n", "write 'rc_yaw_rate_per_unit_deg'"),
-    ("[flight]\nrc_speed_per_unit = 0\n", "[flight] key 'rc_speed_per_unit' must be > 0"),
+    ("[flight]\nrc_speed_per_unit = 0\n", "[flight] key 'rc_speed_per_unit' must be within 0.001..0.2 m/s, got 0"),
     ("[flight]\naltitude = 'x'\n", "must be a number"),
     ("[fly]\nx = 1\n", "unknown table(s) ['fly']"),
     ("[supervisor]\nvideo_land_age = 0.1\n", "must not exceed 'video_land_age'"),
+    # each of these once flew (or crashed the loop): now one line naming the file and key, before takeoff
+    ("[flight]\nwatchdog = 0\n", "[flight] key 'watchdog' must be within 0.01..0.5 s, got 0"),
+    ("[flight]\nkp_altitude = -5\n", "[flight] key 'kp_altitude': not a flight setting any more"),
+    ("[flight]\ncamera_log_width = -5\n", "[flight] key 'camera_log_width' must be within 0..4096 px, got -5"),
+    ("[flight]\ngil_switch_interval = 0\n", "[flight] key 'gil_switch_interval' must be within 1e-06..0.1 s, got 0"),
+    ("[flight]\nrc_vertical_per_unit = -0.01\n", "[flight] key 'rc_vertical_per_unit' must be within 0.001..0.1 m/s"),
+    ("[flight]\nrc_yaw_rate_per_unit_deg = 90\n", "key 'rc_yaw_rate_per_unit_deg' must be within 0.05..10 deg/s"),
+    ("[flight]\nheading_deg = 270\n", "[flight] key 'heading_deg' must be within -180..180 deg, got 270"),
+    ("[flight]\njpeg_quality = 0\n", "[flight] key 'jpeg_quality' must be within 1..100, got 0"),
+    ("[flight]\ncamera_log_width = 240.5\n", "[flight] key 'camera_log_width' must be a whole number, got 240.5"),
+    ("[flight]\nstatus_interval = nan\n", "[flight] key 'status_interval' must be a finite number, got nan"),
+    ("[flight]\nlog_dir = 3\n", "[flight] key 'log_dir' must be a string, got 3"),
+    ("flight = 3\n", "key 'flight' must be a table"),
+    # the lab is 8 x 7 x 4 m: a 4 m margin leaves no geofence (the fence would be built, and fail, at takeoff)
+    ("[supervisor]\ngeofence_margin = 4.0\n", "[supervisor] key 'geofence_margin' = 4 m leaves no geofence inside "
+     "the arena 'lab' (8 x 7 x 4 m): it must be below half its smallest side, 2 m"),
+    ("[supervisor]\ngeofence_margin = 1.5\n", "[flight] key 'altitude' = 1 m is outside the geofence's heights "
+     "1.5..2.5 m"),
 ])
 def test_bad_config_names_file_and_key(tmp_path, text, message):
     p = tmp_path / "bad.toml"
     p.write_text(text)
     with pytest.raises(SupervisorConfigError) as e:
         load_config(str(p), LAB)
-    assert str(p) in str(e.value) and message in str(e.value)
+    assert str(e.value).startswith(f"{p}: ") and message in str(e.value) and "\n" not in str(e.value)
+
+
+def test_every_flight_setting_number_has_a_range_its_default_lies_in():
+    from dataclasses import fields
+
+    for f in fields(FlightSettings):
+        value = getattr(FlightSettings(), f.name)
+        if f.name == "log_dir":
+            continue
+        lo, hi = f.metadata["range"]
+        assert value is None or lo <= (math.degrees(value) if f.metadata.get("degrees") else value) <= hi, f.name
+
+
+def test_a_margin_larger_than_the_room_is_refused_by_fly_not_a_traceback(tmp_path, capsys):
+    """`tello-npe fly` answers a margin that leaves no geofence with its usage exit and one line, before takeoff."""
+    from tello_npe.flight.fly import EXIT_USAGE, add_arguments, run
+
+    p = tmp_path / "wide.toml"
+    p.write_text("[supervisor]\ngeofence_margin = 3.6\n")
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--arena", "lab", "--goal", "box", "--config", str(p), "--dry-run"])
+    assert run(args) == EXIT_USAGE
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == [f"tello-npe fly: {p}: [supervisor] key 'geofence_margin' = 3.6 m leaves no geofence inside the "
+                   "arena 'lab' (8 x 7 x 4 m): it must be below half its smallest side, 2 m"]
 
 
 def test_logged_stack_stamps_are_the_frames_the_stack_uses():

@@ -149,11 +149,29 @@ def test_drifting_out_of_the_fence_while_landing_spoils_a_success():
     assert d.state is State.LANDED and str(d.outcome) == "aborted: geofence breach while landing"
 
 
-def test_landing_confirmed_by_a_low_pose_after_settling():
+def _descend(s, t0: float, t1: float, tello_state: bool):
+    """Ticks every 0.1 s of a landing at 0.5 m/s from 1 m (a Tello lands at about that speed); the last decision."""
+    d, t = None, t0
+    while t <= t1 + 1e-9:
+        z = max(0.1, 1.0 - 0.5 * (t - t0))
+        extra = dict(tello_height=max(0.0, z - 0.1), tello_tof=z) if tello_state else {}
+        d = s.step(ok(round(t, 2), position=(-3.0, 0.0, z), **extra))
+        t += 0.1
+    return d
+
+
+def test_landing_confirmed_by_the_tellos_own_state_after_settling():
     s = airborne()
     s.step(ok(1.0, signals=("SIGTERM",)))
-    assert s.step(ok(1.5, position=(-3.0, 0.0, 0.1))).state is State.LANDING
-    assert s.step(ok(2.6, position=(-3.0, 0.0, 0.1))).state is State.LANDED
+    d = _descend(s, 1.1, 5.0, tello_state=True)
+    assert d.state is State.LANDED and "the Tello's state" in d.reason
+
+
+def test_a_low_pose_alone_is_no_landing():
+    """A drone that fell also ends low: without the Tello's word (its state or the land reply) it is not landed."""
+    s = airborne()
+    s.step(ok(1.0, signals=("SIGTERM",)))
+    assert _descend(s, 1.1, 5.0, tello_state=False).state is State.LANDING
 
 
 def test_landing_gives_up_waiting_after_the_timeout():
@@ -454,8 +472,16 @@ def test_config_from_toml(tmp_path):
     ("[supervisor]\npose_hold_age = 'x'\n", "key 'pose_hold_age' must be a number"),
     ("[supervisor]\npose_hold_age = 3.0\n", "'pose_hold_age' (3.0) must not exceed 'pose_land_age'"),
     ("[supervisor]\nmax_yaw_rate = 1.0\n", "write 'max_yaw_rate_deg'"),
-    ("[supervisor]\nprediction_horizon = 0\n", "'prediction_horizon' must be > 0"),
+    ("[supervisor]\nprediction_horizon = 0\n", "[supervisor] key 'prediction_horizon' must be within 0.05..5 s, got 0"),
     ("[supervisor\n", "not valid TOML"),
+    ("[supervisor]\npose_hold_age = nan\n", "[supervisor] key 'pose_hold_age' must be a finite number, got nan"),
+    ("[supervisor]\nmax_horizontal_speed = 50\n", "key 'max_horizontal_speed' must be within 0.05..5 m/s, got 50"),
+    ("[supervisor]\nmax_yaw_rate_deg = 720\n", "key 'max_yaw_rate_deg' must be within 1..360 deg/s, got 720"),
+    ("[supervisor]\nmin_battery_takeoff = 150\n", "key 'min_battery_takeoff' must be within 0..100 %, got 150"),
+    ("[supervisor]\ngeofence_margin = -0.1\n", "key 'geofence_margin' must be within 0..5 m, got -0.1"),
+    ("[supervisor]\nnonfinite_land_count = 2.5\n", "key 'nonfinite_land_count' must be a whole number, got 2.5"),
+    ("[supervisor]\nnonfinite_land_count = 0\n", "key 'nonfinite_land_count' must be within 1..1000, got 0"),
+    ("supervisor = 3\n", "[supervisor] must be a table, got 3"),
 ])
 def test_bad_config_names_file_and_key(tmp_path, text, message):
     path = tmp_path / "bad.toml"
@@ -468,6 +494,15 @@ def test_bad_config_names_file_and_key(tmp_path, text, message):
 def test_geofence_margin_must_leave_room():
     with pytest.raises(ValueError, match="leaves nothing"):
         Geofence.from_bounds((0, 0, 0), (1, 1, 1), 0.6)
+
+
+def test_every_setting_has_a_range_its_default_lies_in():
+    from dataclasses import fields
+
+    for f in fields(SupervisorConfig):
+        lo, hi = f.metadata["range"]
+        value = getattr(CFG, f.name)
+        assert lo <= (math.degrees(value) if f.metadata.get("degrees") else value) <= hi, f.name
 
 
 def test_a_stream_of_nan_poses_lands_by_the_pose_loss_rule():

@@ -55,9 +55,8 @@ import signal
 import sys
 import threading
 import time
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -66,93 +65,81 @@ from tello_npe.flight.supervisor import (Action, Decision, Geofence, Inputs, Sta
                                          SupervisorConfigError)
 from tello_npe.flight.log import FlightLogWriter
 from tello_npe.flight.summary import FlightSummary, PathMeter, obstacles_to_json, percentile
+from tello_npe.flight.tello_link import RC_HOLD_S
 from tello_npe.geometry import clearance, goal_vector, yaw_from_quaternion
 from tello_npe.observation import (DEFAULT_DISTANCE_SCALE, CanonicalView, TimedFrameStack, TimedStack, goal_features,
                                    preprocess_frame)
-from tello_npe.tomlfile import read_toml
+from tello_npe.tomlfile import dataclass_from_table, read_toml, within
 
 EXIT_SUCCESS, EXIT_ABORTED, EXIT_REFUSED, EXIT_USAGE = 0, 1, 3, 2
 
 
 @dataclass(frozen=True)
 class FlightSettings:
-    """How the loop runs (TOML table `[flight]` of `--config`). SI units; angles as `*_deg` in TOML."""
+    """How the loop runs (TOML table `[flight]` of `--config`). SI units; angles as `*_deg` in TOML.
 
-    rate_hz: float = 0.0
+    Each setting's range (`tomlfile.within`) is what a Tello flight can use: a value outside it is refused with
+    the file and key before takeoff (a 0 s watchdog would flood the drone with rc datagrams)."""
+
+    rate_hz: float = field(default=0.0, metadata=within(0, 60, "Hz"))
     """Decide at this rate over the newest frame (0: at every new video frame, the video rate)."""
-    altitude: float = 1.0
-    """Altitude held (m), as in training."""
-    heading: float | None = None
+    altitude: float = field(default=1.0, metadata=within(0.2, 10, "m"))
+    """Altitude held (m), as in training; it must lie inside the geofence, which `load_config` checks."""
+    heading: float | None = field(default=None, metadata=within(-180, 180, "deg", degrees=True))
     """Heading held (rad; TOML `heading_deg`); default: the yaw when the takeoff completes."""
-    yaw_offset: float = 0.0
+    yaw_offset: float = field(default=0.0, metadata=within(-180, 180, "deg", degrees=True))
     """Added to the drone's mocap yaw (rad; TOML `yaw_offset_deg`): the angle from its rigid body's x axis to the
     Tello's camera, when the body was not created with the nose along Motive's +x (docs/mocap.md)."""
-    rc_speed_per_unit: float = RcScale.speed_per_unit
+    rc_speed_per_unit: float = field(default=RcScale.speed_per_unit, metadata=within(0.001, 0.2, "m/s"))
     """How fast this drone flies per horizontal rc unit (m/s; rc a and b). The default is the paper's mapping
     (±1 m/s onto ±25 units); measure yours with `tello-npe calibrate FLIGHT.mcap` (docs/flight.md)."""
-    rc_vertical_per_unit: float = RcScale.vertical_per_unit
+    rc_vertical_per_unit: float = field(default=RcScale.vertical_per_unit, metadata=within(0.001, 0.1, "m/s"))
     """Climb rate per rc unit (m/s; rc c)."""
-    rc_yaw_rate_per_unit: float = RcScale.yaw_rate_per_unit
+    rc_yaw_rate_per_unit: float = field(default=RcScale.yaw_rate_per_unit,
+                                        metadata=within(0.05, 10, "deg/s", degrees=True))
     """Yaw rate per rc unit (rad/s; TOML `rc_yaw_rate_per_unit_deg` in deg/s; rc d)."""
-    watchdog: float = 0.05
+    watchdog: float = field(default=0.05, metadata=within(0.01, 0.5, "s"))
     """The loop wakes at least this often (s) when no frame arrives, so that stalls are noticed."""
-    status_interval: float = 0.25
+    status_interval: float = field(default=0.25, metadata=within(0.05, 60, "s"))
     """Seconds between status-line updates."""
     log_dir: str = "flights"
     """Where flight logs go."""
-    camera_log_width: int = 480
+    camera_log_width: int = field(default=480, metadata=within(0, 4096, "px"))
     """Camera frames are logged scaled down to this width (0: full size)."""
-    jpeg_quality: int = 80
+    jpeg_quality: int = field(default=80, metadata=within(1, 100))
     """JPEG quality of logged camera frames."""
-    log_flush_interval: float = 0.5
+    log_flush_interval: float = field(default=0.5, metadata=within(0.05, 10, "s"))
     """The log closes a chunk at least this often (s): a killed flight loses at most this much."""
-    failures_before_hand_landing: int = 5
+    failures_before_hand_landing: int = field(default=5, metadata=within(1, 100))
     """Consecutive loop failures (each already answered by a hover command) after which the loop stops trying and
     lands by hand: about 5 x (watchdog + 10 ms) = 0.3 s with the defaults."""
-    gil_switch_interval: float = 0.0001
+    gil_switch_interval: float = field(default=0.0001, metadata=within(1e-6, 0.1, "s"))
     """Python's thread switch interval during the flight (s; default 5 ms): short, so that the loop gets the
     GIL back quickly after onnxruntime and OpenCV release it, instead of waiting on the decoder, Zenoh and
     log threads."""
 
     @classmethod
     def from_dict(cls, data: dict, source: str) -> "FlightSettings":
-        known = {f.name for f in fields(cls)}
-        values: dict[str, Any] = {}
-        for key, value in data.items():
-            name = key[:-4] if key.endswith("_deg") else key
-            if name in _ANGLES and not key.endswith("_deg"):
-                raise SupervisorConfigError(f"{source}: [flight] key '{key}': angles in config files are degrees, "
-                                            f"write '{key}_deg'")
-            if name in _TRAINING_GAINS:
+        """Settings from a `[flight]` table; a key, value or range that cannot be used names `source` and the key."""
+        for key in data:
+            if key in _TRAINING_GAINS:
                 raise SupervisorConfigError(
                     f"{source}: [flight] key '{key}': not a flight setting any more: the altitude and heading hold "
-                    f"gains come from the training definition (tello_npe.actions.{_TRAINING_GAINS[name]}), so that "
+                    f"gains come from the training definition (tello_npe.actions.{_TRAINING_GAINS[key]}), so that "
                     "the policy flies the loop it was trained in; remove the key")
-            if name not in known:
-                raise SupervisorConfigError(f"{source}: [flight] unknown key '{key}'")
-            if name == "log_dir":
-                if not isinstance(value, str):
-                    raise SupervisorConfigError(f"{source}: [flight] key 'log_dir' must be a string")
-                values[name] = value
-                continue
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise SupervisorConfigError(f"{source}: [flight] key '{key}' must be a number, got {value!r}")
-            values[name] = math.radians(value) if key.endswith("_deg") else value
-            if name.startswith("rc_") and values[name] <= 0:
-                raise SupervisorConfigError(f"{source}: [flight] key '{key}' must be > 0, got {value!r}")
-        return cls(**values)
+        return dataclass_from_table(cls, data, source, "[flight] ", SupervisorConfigError)
 
     @property
     def rc_scale(self) -> RcScale:
         return RcScale(self.rc_speed_per_unit, self.rc_vertical_per_unit, self.rc_yaw_rate_per_unit)
 
 
-_ANGLES = ("heading", "yaw_offset", "rc_yaw_rate_per_unit")  # given in degrees in TOML, as `<name>_deg`
 _TRAINING_GAINS = {"kp_altitude": "ALTITUDE_GAIN", "kp_heading": "HEADING_GAIN"}  # removed settings -> their source
 
 
 def load_config(path: str | None, arena=None) -> tuple[SupervisorConfig, FlightSettings]:
-    """Settings from a TOML file; the geofence margin is the arena's unless the file sets one."""
+    """Settings from a TOML file; the geofence margin is the arena's unless the file sets one. With an arena, the
+    geofence its bounds and the margin leave must exist and hold the flight altitude."""
     default = SupervisorConfig() if arena is None else SupervisorConfig(geofence_margin=arena.geofence_margin)
     if path is None:
         return default, FlightSettings()
@@ -161,12 +148,33 @@ def load_config(path: str | None, arena=None) -> tuple[SupervisorConfig, FlightS
     unknown = set(data) - {"supervisor", "flight"}
     if unknown:
         raise SupervisorConfigError(f"{p}: unknown table(s) {sorted(unknown)} (known: [supervisor], [flight])")
+    for name in ("supervisor", "flight"):
+        if not isinstance(data.get(name, {}), dict):
+            raise SupervisorConfigError(f"{p}: key '{name}' must be a table [{name}], got {data[name]!r}")
     table = dict(data.get("supervisor", {}))
     if arena is not None and "geofence_margin" not in table:
         table["geofence_margin"] = arena.geofence_margin
     sup = SupervisorConfig.from_dict(table, str(p))
     flight = FlightSettings.from_dict(data.get("flight", {}), str(p))
+    if arena is not None:
+        _check_fence(sup, flight, arena, p)
     return sup, flight
+
+
+def _check_fence(sup: SupervisorConfig, flight: FlightSettings, arena, path: Path) -> None:
+    """Refuse a margin that leaves no geofence inside the arena (the arena's own margin is checked when the arena
+    is read), and an altitude outside the fence's heights, before anything flies."""
+    lo, hi = np.asarray(arena.bounds_min, dtype=float), np.asarray(arena.bounds_max, dtype=float)
+    size, margin = " x ".join(f"{v:g}" for v in hi - lo), sup.geofence_margin
+    if 2 * margin >= float(np.min(hi - lo)):
+        raise SupervisorConfigError(
+            f"{path}: [supervisor] key 'geofence_margin' = {margin:g} m leaves no geofence inside the arena "
+            f"{arena.name!r} ({size} m): it must be below half its smallest side, {float(np.min(hi - lo)) / 2:g} m")
+    low, high = lo[2] + margin, hi[2] - margin
+    if not low <= flight.altitude <= high:
+        raise SupervisorConfigError(
+            f"{path}: [flight] key 'altitude' = {flight.altitude:g} m is outside the geofence's heights "
+            f"{low:g}..{high:g} m (the arena {arena.name!r} is {size} m, geofence_margin {margin:g} m)")
 
 
 # -- goals ------------------------------------------------------------------------------------------
@@ -318,12 +326,14 @@ class Flight:
                  log_path: Path, metadata: dict, obstacles, body_radius: float, wake: threading.Event,
                  frames: FrameSlot, preflight_errors: tuple[str, ...] = (), quiet: bool = False,
                  stream=sys.stderr, clearance_obstacles=None, ground_truth=None, warnings: tuple[str, ...] = (),
-                 view: CanonicalView | None = None):
+                 view: CanonicalView | None = None, guard=None, hold_horizon: float | None = RC_HOLD_S):
         """`obstacles`: what the supervisor's keep-out knows (the arena file's, or the twin's mapped ones);
         `clearance_obstacles`: what the clearance is judged against (default the same; with `--sim`, everything
         the twin holds, surprises included). `ground_truth`: with `--sim`, a callable returning the twin's report
         (phase, crashed, crash_reason, collided_with), asked once the flight ends, before the log closes.
-        `warnings`: preflight warnings, written to the log as WARNING events."""
+        `warnings`: preflight warnings, written to the log as WARNING events. `guard`: the guard process's
+        `GuardLink` (tello_npe.flight.guard), told the state at every tick and at the end. `hold_horizon`: how
+        long a command may stay in force with nothing after it (the Tello's, `tello_link.RC_HOLD_S`)."""
         self.arena, self.goal_spec, self.link, self.poses, self.policy = arena, goal, link, poses, policy
         self.view = view  # the measured camera's frames re-projected into the policy's canonical camera
         self.model_error, self.cfg, self.settings, self.drone = model_error, supervisor_config, settings, drone
@@ -336,7 +346,9 @@ class Flight:
         self.rc_scale = settings.rc_scale
         fence = Geofence.from_bounds(arena.bounds_min, arena.bounds_max, supervisor_config.geofence_margin)
         self.supervisor = Supervisor(supervisor_config, fence, dry_run=dry_run, obstacles=obstacles,
-                                     body_radius=body_radius)
+                                     body_radius=body_radius, hold_horizon=hold_horizon)
+        self.guard = guard
+        self.policy_fault: str | None = None  # this tick's: the policy's output cannot be flown
         self.signals: list[str] = []
         self.fault: str | None = None
         self.latencies_ms: list[float] = []
@@ -414,7 +426,12 @@ class Flight:
         now = time.perf_counter()
         sensed = self._sense(now)
         velocity, record, t_frame, chw = self._think(now, sensed)
+        if self.guard is not None and self.guard.took_over and self.fault is None:
+            self.fault = f"the guard took over ({self.guard.took_over})"
+            self.log.event(self.ns(now), self.fault, "ERROR")
         decision = self.supervisor.step(self._inputs(now, sensed, velocity))
+        if self.guard is not None:  # the heartbeat: this process is alive and deciding (a few microseconds)
+            self.guard.beat(self.guard_mode(), decision.state.value)
         rc = self._execute(decision, sensed.state_age)
         t_sent = time.perf_counter()
         latency = None
@@ -477,12 +494,14 @@ class Flight:
 
     def _inputs(self, now: float, s: "Sensed", velocity) -> Inputs:
         """What the supervisor decides from."""
+        fault, self.policy_fault = self.policy_fault, None
+        tello = tello_readings(s.state)
         return Inputs(
             now=now, position=s.position, yaw=s.yaw, pose_age=s.pose_age, video_age=s.video_age,
             state_age=s.state_age, battery=self._battery, goal=s.goal, goal_radius=self.goal_spec.radius,
             goal_age=s.goal_age, velocity=velocity, signals=tuple(self.signals), fault=self.fault,
             model_error=self.model_error, preflight_errors=self.preflight_errors,
-            takeoff_result=self.link.takeoff_result, landed=self.link.land_confirmed)
+            takeoff_result=self.link.takeoff_result, landed=self.link.land_confirmed, policy_fault=fault, **tello)
 
     def _record(self, now: float, s: "Sensed", chw, decision: Decision, record, rc, t_sent: float,
                 latency) -> None:
@@ -544,10 +563,16 @@ class Flight:
                 self._goal_stack.push(t_frame, gf)  # no pose at that frame's arrival: this decision's own
             gf = self._goal_stack.stacked(t_frame)
         t0 = time.perf_counter()
-        act = self.policy.act(image, gf)
+        try:
+            act = self.policy.act(image, gf)
+        except ValueError as e:  # runtime.ModelOutputError: outputs unlike the card, no action can be read
+            self.policy_fault = str(e)
+            return None, None
         inference = (time.perf_counter() - t0) * 1e3
         self.inference_ms.append(inference)
         finite = bool(np.all(np.isfinite(act.q_forward)) and np.all(np.isfinite(act.q_lateral)))
+        if not finite:  # a model that answers NaN once is broken, not unlucky: the supervisor lands
+            self.policy_fault = "non-finite Q-values"
         heading = yaw if self._heading is None else self._heading
         forward, lateral = (act.forward, act.lateral) if finite else (HOVER_INDEX, HOVER_INDEX)
         vx, vy, vz, wz = command_velocity(forward, lateral, position[2], yaw, heading, altitude=self.settings.altitude,
@@ -585,8 +610,10 @@ class Flight:
             self.link.request_takeoff()
             return ("takeoff", ())
         if a is Action.LAND:
+            if d.command.stop_first:  # rc 0 first: whatever the Tello hears first when the link comes back
+                self.link.send_rc(0, 0, 0, 0)
             self.link.request_land()
-            return ("land", ())
+            return ("land", (0, 0, 0, 0) if d.command.stop_first else ())
         return None
 
     def _status(self, now, d: Decision, goal, position, pose_age, record) -> None:
@@ -651,6 +678,8 @@ class Flight:
                 signal.signal(s, h)
             if not self.supervisor.done and not self.dry_run:
                 self._last_resort()
+            if self.guard is not None:  # in the air still (a loop that failed, a landing never confirmed): it lands
+                self.guard.end(self.guard_mode(), self.supervisor.state.value)
             self._ask_ground_truth()
             summary = self.summary()
             truth = {} if self.truth is None else {"twin": self.truth}
@@ -671,6 +700,19 @@ class Flight:
                 t.state is State.FLYING for t in self.supervisor.transitions):
             return EXIT_SUCCESS  # a dry run that passed preflight and ran until stopped
         return EXIT_ABORTED
+
+    def guard_mode(self) -> str:
+        """What the guard is told: `air` while the drone may be in the air (a landing the Tello never confirmed
+        included), `emergency`, or `ground` (before takeoff, landed on the Tello's word, crashed, a dry run)."""
+        sup = self.supervisor
+        if sup.state is State.EMERGENCY:
+            return "emergency"
+        if self.dry_run or sup.state in (State.PREFLIGHT, State.CRASHED):
+            return "ground"
+        if sup.state is State.LANDED:
+            took_off = any(t.state is State.TAKING_OFF for t in sup.transitions)
+            return "air" if took_off and not sup.landing_confirmed else "ground"
+        return "air"
 
     def _ask_ground_truth(self) -> None:
         """With --sim: the twin's account of the flight; a crash becomes the flight's outcome and an ERROR event."""
@@ -731,13 +773,24 @@ class Flight:
     def summary(self):
         sup = self.supervisor
         start = next((t.time for t in sup.transitions if t.state in (State.TAKING_OFF, State.FLYING)), None)
-        end = next((t.time for t in sup.transitions if t.state in (State.LANDED, State.EMERGENCY)), None)
+        end = next((t.time for t in sup.transitions if t.state in (State.LANDED, State.CRASHED, State.EMERGENCY)),
+                   None)
         duration = 0.0 if start is None else (end if end is not None else time.perf_counter()) - start
         outcome = str(sup.outcome) if sup.outcome is not None else "aborted: the loop ended early"
         if self.collision is not None:
             outcome = f"{self.collision}; supervisor: {outcome}"
         closest = None if not self.obstacles or self.min_clearance == math.inf else self.min_clearance
-        return FlightSummary(outcome, duration, self.path.total, closest, str(self.log_path))
+        if sup.state is State.LANDED and sup.landing_confirmed:
+            landing = sup.reason
+        elif sup.state is State.CRASHED:
+            landing = "crashed"
+        elif sup.state is State.LANDED and any(t.state is State.LANDING for t in sup.transitions):
+            landing = "not confirmed by the Tello"
+        else:
+            landing = ""
+        crashed = sup.state is State.CRASHED or self.collision is not None
+        return FlightSummary(outcome, duration, self.path.total, closest, str(self.log_path), landing=landing,
+                             crashed=crashed)
 
 
 def canonical_view(camera, policy) -> CanonicalView | None:
@@ -827,6 +880,18 @@ def _stack_stamps(history: list[tuple[float, int]], t: float, depth: int, interv
     return out
 
 
+def tello_readings(state: dict | None) -> dict:
+    """The Tello's own height, floor distance (m) and vertical speed (m/s up) from a state packet, for the
+    supervisor (`Inputs.tello_height`, `tello_tof`, `tello_vz`); None where a field is missing or not a number.
+    SDK units: `h` and `tof` cm, `vgz` dm/s positive down."""
+    def number(key, scale):
+        v = (state or {}).get(key)
+        return float(v) * scale if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) \
+            else None
+
+    return {"tello_height": number("h", 0.01), "tello_tof": number("tof", 0.01), "tello_vz": number("vgz", -0.1)}
+
+
 # -- CLI --------------------------------------------------------------------------------------------
 
 
@@ -868,6 +933,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--force", action="store_true", help="with --log: overwrite an existing file")
     parser.add_argument("--sim-host", default="127.0.0.20", help=argparse.SUPPRESS)
     parser.add_argument("--quiet", action="store_true", help="no live status line")
+    parser.add_argument("--no-guard", action="store_true",
+                        help="fly without the guard process that lands the drone if this one dies or hangs "
+                             "(tello_npe.flight.guard; by default a flight without it is refused)")
 
 
 def _versions() -> dict:
@@ -993,7 +1061,7 @@ def run(args: argparse.Namespace) -> int:
 
     wake = threading.Event()
     frames = FrameSlot(wake)
-    link = poses = None
+    link = poses = guard = None
     flight = None
     preflight_errors: list[str] = []
     try:
@@ -1015,14 +1083,23 @@ def run(args: argparse.Namespace) -> int:
             link.start_video()
         except Exception as e:  # TelloException: no answer, no state
             preflight_errors.append(f"the Tello at {host}:{port} does not answer ({e})")
+        if not args.dry_run and not args.no_guard:
+            from tello_npe.flight.guard import GuardLink
+
+            try:
+                guard = GuardLink.start(host, port)
+            except Exception as e:
+                preflight_errors.append(f"the guard process did not start ({e}); --no-guard flies without it")
         flight = Flight(arena=arena, goal=goal, link=link, poses=poses, policy=policy, model_error=model_error,
                         supervisor_config=sup_cfg, settings=settings, drone=args.drone, dry_run=args.dry_run,
                         log_path=log_path, metadata=metadata, obstacles=known, clearance_obstacles=obstacles,
                         body_radius=body_radius, wake=wake, frames=frames, preflight_errors=tuple(preflight_errors),
-                        quiet=args.quiet, warnings=tuple(warnings), view=view,
+                        quiet=args.quiet, warnings=tuple(warnings), view=view, guard=guard,
                         ground_truth=None if sim is None else (lambda: sim.report(announce=True)))
         return flight.run()
     finally:
+        if guard is not None and flight is None:  # never flew: nothing for it to guard
+            guard.end("ground", "PREFLIGHT")
         if link is not None:
             link.close()
         if poses is not None:

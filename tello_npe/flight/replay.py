@@ -39,7 +39,7 @@ from tello_npe.flight.log import FlightLogData, read_flight_log
 from tello_npe.flight.replay_plot import video_gaps
 from tello_npe.flight.summary import FlightSummary, min_clearance, obstacles_from_json, path_length, percentile
 
-TERMINAL = ("LANDED", "EMERGENCY")
+TERMINAL = ("LANDED", "CRASHED", "EMERGENCY")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

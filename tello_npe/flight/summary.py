@@ -86,16 +86,23 @@ def min_clearance(positions: Iterable[Sequence[float]], obstacles, body_radius: 
 
 @dataclass
 class FlightSummary:
-    outcome: str
+    outcome: str  # success | aborted: why | crashed: how | refused: why (a twin's collision first, with --sim)
     duration_s: float  # from the takeoff command to landed (or the end of the log)
     distance_m: float
     min_clearance_m: float | None
     log_path: str = ""
+    landing: str = ""
+    """How the flight came down: the Tello's confirmation ("landing confirmed by the Tello (land: ok)", "on the
+    ground, said the Tello's state ..."), "crashed", "not confirmed by the Tello", or "" (it never took off)."""
+    crashed: bool = False
+    """A fall was seen (the supervisor's CRASHED), or the twin reports a collision."""
 
     def line(self) -> str:
         clear = "n/a" if self.min_clearance_m is None else f"{self.min_clearance_m:.2f} m"
+        landing = f" | landing {self.landing}" if self.landing and not self.landing.startswith("landing confirmed") \
+            else ""
         return (f"outcome: {self.outcome} | duration {self.duration_s:.1f} s | distance {self.distance_m:.2f} m | "
-                f"min clearance {clear} | log {self.log_path}")
+                f"min clearance {clear}{landing} | log {self.log_path}")
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -17,15 +17,31 @@ States::
         |                          |                        |           |
         +--refused--> LANDED       +-------> LANDING <------+-----------+
                                                |
-                                               +--landed--> LANDED
+                                               +--the Tello says landed--> LANDED
+                                               +--a fall was seen, down--> CRASHED
     any state in the air --second signal--> EMERGENCY
 
 HOLDING is a hover (rc 0 0 0 0) with a reason. Some holds clear by
-themselves (stale pose, stalled video, a non-finite policy output); some lead
-to a landing after a short hover (a geofence breach, the goal reached).
+themselves (stale pose, late Tello state, stalled video, a non-finite policy
+output); some lead to a landing after a short hover (a geofence breach, the
+goal reached).
+
+Fail-safe commands: a Tello flies its last rc until it hears another command
+(up to its own auto-land after 15 s without one), so whenever the
+supervisor leaves normal flight, or the link, state or pose is in doubt, it
+sends rc 0 0 0 0: every hold is rc 0, a `land` goes out after an rc 0 (one
+`Command`, `stop_first`), and every tick between land retries is rc 0, so
+that a link that comes back carries "stop" first. With a `hold_horizon`
+(the flight's: `tello_link.RC_HOLD_S`) every rc is clamped so that, held
+that long, it neither leaves the geofence nor touches a known obstacle.
+
+Landed means the Tello said so (its `ok` to a land, or its own state on the
+ground), never the pose alone: a drone that fell is low too. A drop faster
+than FALL_SPEED (mocap, else the Tello's vertical speed) is a fall: a crash.
 
 Outcomes: ``success`` (goal reached, landed), ``aborted: <reason>`` (landed
-or cut for any other reason), ``refused: <reasons>`` (never took off).
+or cut for any other reason, or a landing the Tello never confirmed),
+``crashed: <how>`` (a fall was seen), ``refused: <reasons>`` (never took off).
 """
 
 from __future__ import annotations
@@ -39,7 +55,7 @@ from typing import Sequence
 import numpy as np
 
 from tello_npe.geometry import body_to_world, horizontal_nearest_point, world_to_body
-from tello_npe.tomlfile import read_toml
+from tello_npe.tomlfile import read_toml, table_values, within
 
 
 class SupervisorConfigError(ValueError):
@@ -48,77 +64,73 @@ class SupervisorConfigError(ValueError):
 
 @dataclass(frozen=True)
 class SupervisorConfig:
-    """Every threshold of the supervisor. SI units (m, s, rad); TOML key `[supervisor]`."""
+    """Every threshold of the supervisor. SI units (m, s, rad); TOML key `[supervisor]`, angles as `*_deg`.
 
-    min_battery_takeoff: float = 25.0
+    Each setting's range (`tomlfile.within`) is what a lab flight can use; a value outside it is a typo or a
+    unit mistake and is refused with the file and key. How the settings relate is `__post_init__`'s.
+    """
+
+    min_battery_takeoff: float = field(default=25.0, metadata=within(0, 100, "%"))
     """Preflight refuses to take off below this battery level (percent)."""
-    min_battery_flight: float = 12.0
+    min_battery_flight: float = field(default=12.0, metadata=within(0, 100, "%"))
     """In flight, the drone lands when the battery falls below this level (percent)."""
-    pose_hold_age: float = 0.3
+    pose_hold_age: float = field(default=0.3, metadata=within(0.02, 5, "s"))
     """Drone pose older than this (s): hover until a fresh pose arrives. Also preflight's freshness."""
-    pose_land_age: float = 2.0
+    pose_land_age: float = field(default=2.0, metadata=within(0.05, 10, "s"))
     """Drone pose older than this (s): land."""
-    video_hold_age: float = 1.0
+    video_hold_age: float = field(default=1.0, metadata=within(0.05, 10, "s"))
     """No new video frame for this long (s): hover. Also preflight's freshness for video."""
-    video_land_age: float = 3.0
+    video_land_age: float = field(default=3.0, metadata=within(0.1, 30, "s"))
     """No new video frame for this long (s): land."""
-    state_land_age: float = 1.0
+    state_land_age: float = field(default=1.0, metadata=within(0.1, 15, "s"))
     """No Tello state packet for this long (s): land (the land command is retried)."""
-    geofence_margin: float = 0.3
-    """The geofence is the arena's bounds shrunk by this much on every side (m)."""
-    breach_tolerance: float = 0.1
+    geofence_margin: float = field(default=0.3, metadata=within(0, 5, "m"))
+    """The geofence is the arena's bounds shrunk by this much on every side (m); it must leave room inside
+    them, which `tello_npe.flight.fly.load_config` checks against the arena."""
+    breach_tolerance: float = field(default=0.1, metadata=within(0, 1, "m"))
     """How far (m) the drone may drift past the geofence (momentum) before it counts as a breach."""
-    prediction_horizon: float = 1.0
+    prediction_horizon: float = field(default=1.0, metadata=within(0.05, 5, "s"))
     """Commands are clamped so that position + velocity * horizon stays inside the geofence (s)."""
-    breach_hold: float = 1.0
+    breach_hold: float = field(default=1.0, metadata=within(0, 10, "s"))
     """After a geofence breach, hover this long (s), then land."""
-    goal_radius: float = 0.5
+    goal_radius: float = field(default=0.5, metadata=within(0.05, 5, "m"))
     """Goal reached when the horizontal distance to it is below this (m), unless the goal has its own radius."""
-    goal_hold: float = 0.5
+    goal_hold: float = field(default=0.5, metadata=within(0, 10, "s"))
     """After reaching the goal, hover this long (s), then land."""
-    obstacle_keep_out: float = 0.15
+    obstacle_keep_out: float = field(default=0.15, metadata=within(0, 2, "m"))
     """Known obstacles (the arena file's, or the twin's): the velocity towards each is clamped so that the
     drone's body stays this far (m) from its surface `obstacle_horizon` seconds ahead; it may still slide
     along or back away. 0 keeps it only out of the obstacle itself."""
-    obstacle_horizon: float = 0.5
+    obstacle_horizon: float = field(default=0.5, metadata=within(0.05, 5, "s"))
     """Look-ahead (s) of the obstacle keep-out: at 1 m/s the clamp begins this many metres before it."""
-    max_flight_time: float = 90.0
-    """Land after this long in the air (s), counted from the takeoff command."""
-    dry_run_time: float = 5.0
+    max_flight_time: float = field(default=90.0, metadata=within(1, 900, "s"))
+    """Land after this long in the air (s), counted from the takeoff command (a Tello battery lasts ~13 min)."""
+    dry_run_time: float = field(default=5.0, metadata=within(0.5, 600, "s"))
     """A dry run (`fly --dry-run`) lets the policy decide this long (s) with the motors off, then ends: "dry run
     ok" when it decided at least once, aborted when it never could."""
-    max_horizontal_speed: float = 1.0
+    max_horizontal_speed: float = field(default=1.0, metadata=within(0.05, 5, "m/s"))
     """Horizontal speed commands are capped to this norm (m/s)."""
-    max_vertical_speed: float = 0.5
+    max_vertical_speed: float = field(default=0.5, metadata=within(0.05, 2, "m/s"))
     """Vertical speed commands are capped to this (m/s)."""
-    max_yaw_rate: float = math.radians(90.0)
+    max_yaw_rate: float = field(default=math.radians(90.0), metadata=within(1, 360, "deg/s", degrees=True))
     """Yaw rate commands are capped to this (rad/s; TOML `max_yaw_rate_deg` in deg/s)."""
-    nonfinite_land_count: int = 10
+    nonfinite_land_count: int = field(default=10, metadata=within(1, 1000))
     """This many non-finite policy outputs in a row: land (fewer: hover, record, continue)."""
-    preflight_timeout: float = 10.0
+    preflight_timeout: float = field(default=10.0, metadata=within(0.5, 120, "s"))
     """Preflight waits this long (s) for pose, video, Tello state and goal before refusing."""
-    takeoff_timeout: float = 15.0
+    takeoff_timeout: float = field(default=15.0, metadata=within(1, 60, "s"))
     """The takeoff command must be confirmed within this long (s), else land."""
-    land_retry: float = 1.0
+    land_retry: float = field(default=1.0, metadata=within(0.1, 10, "s"))
     """While landing, resend the land command this often (s) until it is confirmed."""
-    landed_height: float = 0.15
+    landed_height: float = field(default=0.15, metadata=within(0, 1, "m"))
     """A fresh pose below this height (m) for `landed_settle` counts as landed."""
-    landed_settle: float = 1.0
+    landed_settle: float = field(default=1.0, metadata=within(0, 10, "s"))
     """How long (s) the drone must stay below `landed_height` to count as landed."""
-    landing_timeout: float = 20.0
+    landing_timeout: float = field(default=20.0, metadata=within(1, 120, "s"))
     """Give up waiting for the landing to be confirmed after this long (s) (the Tello lands by itself after 15 s without commands)."""
 
     def __post_init__(self) -> None:
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-                raise SupervisorConfigError(f"supervisor setting '{f.name}' must be a finite number, got {value!r}")
-            if f.name in ("min_battery_takeoff", "min_battery_flight", "geofence_margin", "breach_tolerance",
-                          "breach_hold", "goal_hold", "landed_height", "obstacle_keep_out"):
-                if value < 0:
-                    raise SupervisorConfigError(f"supervisor setting '{f.name}' must be >= 0, got {value!r}")
-            elif value <= 0:
-                raise SupervisorConfigError(f"supervisor setting '{f.name}' must be > 0, got {value!r}")
+        """The settings against each other (each on its own is checked when read, by its range)."""
         for low, high in (("pose_hold_age", "pose_land_age"), ("video_hold_age", "video_land_age"),
                           ("min_battery_flight", "min_battery_takeoff")):
             if getattr(self, low) > getattr(self, high):
@@ -128,24 +140,7 @@ class SupervisorConfig:
     @classmethod
     def from_dict(cls, data: dict, source: str = "<memory>") -> "SupervisorConfig":
         """Settings from a mapping (a TOML table); unknown keys and bad values name `source` and the key."""
-        known = {f.name: f for f in fields(cls)}
-        values: dict = {}
-        for key, value in data.items():
-            name = key
-            if key == "max_yaw_rate_deg":
-                name = "max_yaw_rate"
-            elif key == "max_yaw_rate":
-                raise SupervisorConfigError(f"{source}: [supervisor] key 'max_yaw_rate': angles in config files are "
-                                            "degrees, write 'max_yaw_rate_deg'")
-            if name not in known:
-                raise SupervisorConfigError(
-                    f"{source}: [supervisor] unknown key '{key}' (known: {', '.join(sorted(_toml_keys()))})")
-            if isinstance(value, bool) or not isinstance(value, (int, float)):
-                raise SupervisorConfigError(f"{source}: [supervisor] key '{key}' must be a number, got {value!r}")
-            if name == "nonfinite_land_count" and (not float(value).is_integer()):
-                raise SupervisorConfigError(f"{source}: [supervisor] key '{key}' must be a whole number, got {value!r}")
-            values[name] = math.radians(value) if key.endswith("_deg") else (
-                int(value) if name == "nonfinite_land_count" else float(value))
+        values = table_values(cls, data, source, "[supervisor] ", SupervisorConfigError)
         try:
             return cls(**values)
         except SupervisorConfigError as e:
@@ -154,34 +149,36 @@ class SupervisorConfig:
     @classmethod
     def from_toml(cls, path: str | Path) -> "SupervisorConfig":
         """Read the `[supervisor]` table of a TOML file (a file with only top-level keys also works)."""
-        path = Path(path)
         data = read_toml(path, SupervisorConfigError)
-        table = data.get("supervisor", data if "supervisor" not in data else None)
+        table = data.get("supervisor", data)
         if not isinstance(table, dict):
-            raise SupervisorConfigError(f"{path}: [supervisor] must be a table")
-        if "supervisor" in data:
-            table = data["supervisor"]
+            raise SupervisorConfigError(f"{path}: [supervisor] must be a table, got {table!r}")
         return cls.from_dict(table, str(path))
 
     def to_dict(self) -> dict:
         """The settings as TOML keys (angles in degrees), e.g. for a flight log's metadata."""
         out = {}
         for f in fields(self):
-            value = getattr(self, f.name)
-            if f.name == "max_yaw_rate":
-                out["max_yaw_rate_deg"] = math.degrees(value)
-            else:
-                out[f.name] = value
+            value, degrees = getattr(self, f.name), f.metadata.get("degrees")
+            out[f"{f.name}_deg" if degrees else f.name] = math.degrees(value) if degrees else value
         return out
-
-
-def _toml_keys() -> list[str]:
-    return [("max_yaw_rate_deg" if f.name == "max_yaw_rate" else f.name) for f in fields(SupervisorConfig)]
 
 
 # -- geofence ---------------------------------------------------------------------------------------
 
 _EPS = 1e-9  # m
+
+# -- what the supervisor takes for a fall, and for a link in doubt (not [supervisor] settings yet) --------
+
+FALL_SPEED = 1.5
+"""m/s: a drop faster than this (over FALL_WINDOW) is a fall, not a landing: the Tello lands at about 0.5 m/s and
+the rc descent is capped at `max_vertical_speed` (0.5 m/s); a Tello that hits something tumbles down at g (from
+1 m it reaches 1.5 m/s after 0.15 m, 0.3 s before the floor)."""
+FALL_WINDOW = 0.1
+"""s: the drop is measured between poses at least this far apart (one mocap glitch is not a fall)."""
+STATE_HOLD_AGE = 0.5
+"""s: no Tello state packet for this long (it sends 10 a second): the link is in doubt: hover (rc 0 0 0 0) until
+state comes again, and land at `state_land_age`. Also how fresh the Tello's state must be to count as its word."""
 
 
 @dataclass(frozen=True)
@@ -242,13 +239,20 @@ class Geofence:
 
 
 def keep_out_velocity(position: Sequence[float], velocity: Sequence[float], obstacles, keep_out: float,
-                      horizon: float, body_radius: float = 0.0) -> tuple[tuple[float, float], bool]:
+                      horizon: float, body_radius: float = 0.0,
+                      hold_horizon: float | None = None) -> tuple[tuple[float, float], bool]:
     """Clamp a world horizontal velocity so that no obstacle comes within `keep_out` of the body `horizon` ahead.
 
     Per obstacle (nearest first), only the component towards its nearest point is limited, to
     (clearance - keep_out) / horizon, or 0 once inside the keep-out: the drone slides along a face
     or backs away, as along the geofence. Obstacles whose top is below the body by more than
     `keep_out` can be flown over and are ignored. Returns the velocity and whether it changed.
+
+    `hold_horizon` (s): the command may stay in force this long when nothing follows it (a Tello flies
+    its last rc until it hears another command). The velocity (after the keep-out above) is then
+    also slowed, keeping its direction, so that the straight path it flies in `hold_horizon` keeps
+    `keep_out` from every one of these obstacles (`held_velocity`): passing beside an obstacle costs
+    nothing, heading at one costs speed.
     """
     px, py, pz = float(position[0]), float(position[1]), float(position[2])
     vx, vy = float(velocity[0]), float(velocity[1])
@@ -275,7 +279,73 @@ def keep_out_velocity(position: Sequence[float], velocity: Sequence[float], obst
         if approach > allowed:
             vx, vy = vx + (approach - allowed) * nx, vy + (approach - allowed) * ny
             changed = True
+    if hold_horizon is not None:
+        (vx, vy), held = held_velocity(position, (vx, vy), obstacles, hold_horizon, body_radius, keep_out)
+        changed = changed or held
     return (vx, vy), changed
+
+
+def held_velocity(position: Sequence[float], velocity: Sequence[float], obstacles, hold_horizon: float,
+                  body_radius: float = 0.0, keep_out: float = 0.0) -> tuple[tuple[float, float], bool]:
+    """Slow a world horizontal velocity, keeping its direction, so that held for `hold_horizon` its straight
+    path ends before the body comes within `keep_out` of an obstacle (`held_free_distance`): the keep-out's
+    clearance is the margin for what the straight line leaves out (the drone's velocity lag bending the
+    start of the path, the rc's whole units). Obstacles whose top is below the body by more than `keep_out`
+    are flown over, as in `keep_out_velocity`. Scaling towards zero keeps every bound the velocity met
+    before (a keep-out's approach limits, a geofence clamp from inside or outside), so this goes last.
+    Returns the velocity and whether it changed."""
+    px, py, pz = float(position[0]), float(position[1]), float(position[2])
+    vx, vy = float(velocity[0]), float(velocity[1])
+    speed = math.hypot(vx, vy)
+    reach = speed * hold_horizon
+    if reach <= 1e-9:
+        return (vx, vy), False
+    near = [o for o in obstacles if pz - body_radius - o.height <= keep_out]
+    free = held_free_distance((px, py), (vx / speed, vy / speed), near, body_radius + keep_out, reach)
+    if free >= reach:
+        return (vx, vy), False
+    k = max(0.0, free - _HELD_MARGIN) / reach
+    return (vx * k, vy * k), True
+
+
+_HELD_MARGIN = 1e-3  # m: a held path ends this much short of contact (the tracing's own tolerance)
+
+
+def held_free_distance(start: Sequence[float], direction: Sequence[float], obstacles, body_radius: float,
+                       limit: float) -> float:
+    """How far (m, up to `limit`) a body of `body_radius` can move from `start` along the unit horizontal
+    `direction` before it touches one of `obstacles`' footprints. Pure.
+
+    Per obstacle, by sphere tracing: step by the current clearance, which nothing can be nearer than,
+    until the clearance is (nearly) 0 (contact there) or the path is past `limit`. The footprints are
+    convex, so along a straight line the clearance first falls then rises: a body already touching
+    one that moves away from it is free. A path that grazes an obstacle without converging in 100
+    steps counts as touching where it stopped (conservative)."""
+    px, py = float(start[0]), float(start[1])
+    ux, uy = float(direction[0]), float(direction[1])
+    best = limit
+    for o in obstacles:
+        qx, qy, signed = horizontal_nearest_point(px, py, o)
+        gap = signed - body_radius
+        if gap <= 1e-6:
+            nx, ny = px - qx, py - qy
+            if signed < 0.0:
+                nx, ny = -nx, -ny
+            if nx * ux + ny * uy >= 0.0:  # touching (or inside) and moving away, or along
+                continue
+            return 0.0
+        t = 0.0
+        for _ in range(100):
+            if t >= best:
+                break
+            gap = horizontal_nearest_point(px + ux * t, py + uy * t, o)[2] - body_radius
+            if gap < 1e-4:
+                best = min(best, t)
+                break
+            t += gap
+        else:
+            best = min(best, t)
+    return best
 
 
 # -- ticks in, decisions out ------------------------------------------------------------------------
@@ -288,6 +358,7 @@ class State(str, Enum):
     HOLDING = "HOLDING"
     LANDING = "LANDING"
     LANDED = "LANDED"
+    CRASHED = "CRASHED"
     EMERGENCY = "EMERGENCY"
 
 
@@ -298,7 +369,7 @@ class Action(str, Enum):
     RC = "rc"  # the (clamped) velocity in Command.velocity
     HOVER = "hover"  # rc 0 0 0 0
     TAKEOFF = "takeoff"
-    LAND = "land"
+    LAND = "land"  # rc 0 0 0 0, then land: a Tello that hears the land late (link back) has stopped first
     EMERGENCY = "emergency"  # motors off
 
 
@@ -325,10 +396,24 @@ class Command:
 
         return velocity_to_rc(*self.velocity, scale or RcScale())
 
+    @property
+    def stop_first(self) -> bool:
+        """Send rc 0 0 0 0 before this command (a land): a Tello keeps flying its last rc until told otherwise,
+        and a link that comes back must hear "stop" first, whichever datagram it carries first."""
+        return self.action is Action.LAND
+
+    def sdk(self, scale=None) -> tuple[str, ...]:
+        """The SDK datagrams this command means, in order (what the flight loop sends)."""
+        if self.action is Action.NONE:
+            return ()
+        if self.action in (Action.RC, Action.HOVER):
+            return ("rc {} {} {} {}".format(*self.rc(scale)),)
+        return (("rc 0 0 0 0",) if self.stop_first else ()) + (self.action.value,)
+
 
 @dataclass(frozen=True)
 class Outcome:
-    kind: str  # "success" | "aborted" | "refused"
+    kind: str  # "success" | "aborted" | "refused" | "crashed" (the drone fell: mocap or the Tello saw it)
     reason: str = ""
 
     @property
@@ -361,7 +446,12 @@ class Inputs:
     model_error: str | None = None  # the policy could not be loaded or checked
     preflight_errors: Sequence[str] = ()  # other reasons found by the loop not to take off (drone not answering)
     takeoff_result: str | None = None  # None: pending; "ok"; anything else: the error
-    landed: bool = False  # the land command was confirmed
+    landed: bool = False  # the Tello answered `ok` to a land command
+    tello_height: float | None = None  # m, the Tello's own height (state `h`, above the takeoff point)
+    tello_tof: float | None = None  # m, its time-of-flight sensor to the floor (state `tof`; 0.1 standing)
+    tello_vz: float | None = None  # m/s up, its own vertical speed (state `vgz`, which is positive down)
+    policy_fault: str | None = None
+    """The policy's output this tick cannot be flown (non-finite Q-values, outputs unlike its card): land."""
 
 
 @dataclass(frozen=True)
@@ -402,10 +492,20 @@ def _for(age: float | None) -> str:
 
 
 class Supervisor:
-    """Decides every command of one flight. Call `step(inputs)` once per loop tick."""
+    """Decides every command of one flight. Call `step(inputs)` once per loop tick.
+
+    `hold_horizon` (s): how long a command may stay in force when nothing follows it (a Tello flies its
+    last rc until it hears another command, up to its own auto-land; `tello_link.RC_HOLD_S`). The geofence
+    clamp then keeps `position + v * hold_horizon` inside the fence (instead of `prediction_horizon`, when
+    longer) and the keep-out keeps the held command off every obstacle. None: only `prediction_horizon`
+    and `obstacle_horizon`, for a drone that stops by itself when its commands stop.
+    """
 
     def __init__(self, config: SupervisorConfig, geofence: Geofence, dry_run: bool = False,
-                 obstacles: Sequence = (), body_radius: float = 0.0):
+                 obstacles: Sequence = (), body_radius: float = 0.0, hold_horizon: float | None = None):
+        if hold_horizon is not None and not (math.isfinite(hold_horizon) and hold_horizon > 0):
+            raise ValueError(f"hold_horizon must be a positive number of seconds, got {hold_horizon!r}")
+        self.hold_horizon = hold_horizon
         self.config = config
         self.geofence = geofence
         self.obstacles, self.body_radius = tuple(obstacles), float(body_radius)  # for the keep-out
@@ -432,12 +532,22 @@ class Supervisor:
         self._last_velocity = (0.0, 0.0, 0.0, 0.0)
         self._goal_reached = False
         self._landing_breach = False
+        self._heights: list[tuple[float, float]] = []  # (sample time, z) of the fresh drone poses, last second
+        self._fall: str | None = None  # how the drone was seen to fall (a crash)
+        self._tello_low_since: float | None = None
+        self._seen_falling: str | None = None  # this tick's fall, if any (see _watch_fall)
+        self._confirmed = False  # LANDED on the Tello's word
 
     # -- public --------------------------------------------------------------------------------------
 
     @property
     def done(self) -> bool:
-        return self.state in (State.LANDED, State.EMERGENCY)
+        return self.state in (State.LANDED, State.CRASHED, State.EMERGENCY)
+
+    @property
+    def landing_confirmed(self) -> bool:
+        """The flight ended on the ground by the Tello's own word (its `land` reply or its state)."""
+        return self.state is State.LANDED and self._confirmed
 
     def flight_time(self, now: float) -> float:
         return 0.0 if self._takeoff_time is None else now - self._takeoff_time
@@ -454,8 +564,13 @@ class Supervisor:
             State.HOLDING: self._airborne,
             State.LANDING: self._landing,
             State.LANDED: self._landed,
+            State.CRASHED: self._landed,
             State.EMERGENCY: self._emergency,
         }[self.state]
+        if self.state in (State.TAKING_OFF, State.FLYING, State.HOLDING, State.LANDING) and not self.dry_run:
+            self._seen_falling = self._watch_fall(x)
+        else:
+            self._seen_falling = None
         command, waiting = handler(x, events)
         changed = (self.state, self.reason) != before
         if changed:
@@ -557,6 +672,8 @@ class Supervisor:
         out = self._signal_or_fault(x, events)
         if out:
             return out
+        if self._seen_falling:
+            return self._crash(x, self._seen_falling, events)
         if x.takeoff_result is not None and x.takeoff_result != "ok":
             return self._land(x, f"takeoff failed: {x.takeoff_result}", events)
         if x.state_age is None or x.state_age > c.state_land_age:
@@ -583,6 +700,12 @@ class Supervisor:
         out = self._signal_or_fault(x, events)
         if out:
             return out
+        if self._seen_falling:
+            return self._crash(x, self._seen_falling, events)
+        if x.policy_fault:  # a model that answers NaN (or off its card) once is broken, not unlucky: land at once
+            self.nonfinite_count += "non-finite" in x.policy_fault
+            events.append(f"policy fault: {x.policy_fault}")
+            return self._land(x, f"policy output unusable: {x.policy_fault}", events)
         if x.state_age is None or x.state_age > c.state_land_age:
             return self._land(x, f"no Tello state for {_for(x.state_age)}", events)
         if x.battery is not None and x.battery < c.min_battery_flight:
@@ -618,6 +741,9 @@ class Supervisor:
             return _HOVER, ()
         if x.pose_age > c.pose_hold_age or not (_finite(x.position) and _finite([x.yaw])):
             return self._hold(f"drone pose stale (older than {c.pose_hold_age:g} s)")
+        late = min(STATE_HOLD_AGE, c.state_land_age)
+        if x.state_age > late:  # the link is in doubt: stop now, so that rc 0 is what a link coming back carries
+            return self._hold(f"Tello state late (none for {late:g} s)")
         excess = self.geofence.excess(x.position, horizontal_only=self.dry_run)
         if excess > c.breach_tolerance:
             self._latched = ("breach", x.now)
@@ -662,12 +788,22 @@ class Supervisor:
         return command, ()
 
     def _landing(self, x: Inputs, events: list[str]):
+        """Land, and say how it ended by the Tello's word, never by the pose alone: a drone that fell is low too.
+
+        LANDED when the Tello answers `ok` to a land, or when its own state (fresh) puts it on the ground (`h`
+        and `tof` below `landed_height`, not moving vertically) for `landed_settle`, and no fall was seen.
+        CRASHED when a fall was seen (mocap dropping faster than FALL_SPEED, or the Tello's own vertical speed
+        saying so), once the drone is down. Until then: `land` (after rc 0 0 0 0) every `land_retry` s and rc
+        0 0 0 0 on every tick between, so that a link that comes back carries "stop" first."""
         c = self.config
         if len(x.signals) >= 2:
             return self._emergency_now(f"second interrupt ({x.signals[1]}): emergency stop")
-        if x.landed:
-            self._go(State.LANDED, "landing confirmed")
+        if x.landed and self._fall is None:
+            self._confirmed = True
+            self._go(State.LANDED, "landing confirmed by the Tello (land: ok)")
             return _NONE, ()
+        if self._seen_falling and self._fall is None:
+            self._record_fall(self._seen_falling, events)
         fresh = x.position is not None and x.pose_age is not None and x.pose_age <= c.pose_hold_age \
             and _finite(x.position)
         if fresh and not self._landing_breach:
@@ -677,17 +813,29 @@ class Supervisor:
                 events.append(f"geofence breach by {excess:.2f} m while landing")
                 if self.outcome is not None and self.outcome.success:
                     self.outcome = Outcome("aborted", "geofence breach while landing")
-        low = (x.position is not None and x.pose_age is not None and x.pose_age <= c.pose_hold_age
-               and _finite(x.position) and float(x.position[2]) < c.landed_height)
-        if low:
-            self._low_since = x.now if self._low_since is None else self._low_since
-            if x.now - self._low_since >= c.landed_settle:
-                self._go(State.LANDED, "on the ground (pose)")
+        pose_low = fresh and float(x.position[2]) < c.landed_height
+        self._low_since = (x.now if self._low_since is None else self._low_since) if pose_low else None
+        tello_low = self._tello_on_ground(x)
+        self._tello_low_since = (x.now if self._tello_low_since is None else self._tello_low_since) \
+            if tello_low else None
+        settled = lambda since: since is not None and x.now - since >= c.landed_settle  # noqa: E731
+        if self._fall is not None:
+            if x.landed or settled(self._low_since) or settled(self._tello_low_since):
+                self._go(State.CRASHED, f"crashed: {self._fall}")
                 return _NONE, ()
-        else:
-            self._low_since = None
+        elif settled(self._tello_low_since):
+            self._confirmed = True
+            self._go(State.LANDED, f"on the ground, said the Tello's state (h {x.tello_height * 100:.0f} cm"
+                                   + ("" if x.tello_tof is None else f", tof {x.tello_tof * 100:.0f} cm") + ")")
+            return _NONE, ()
         if x.now - self._landing_since > c.landing_timeout:
+            if self._fall is not None:
+                self._go(State.CRASHED, f"crashed: {self._fall} (not seen on the ground within "
+                                        f"{c.landing_timeout:.0f} s)")
+                return _NONE, ()
             events.append("landing not confirmed")
+            if self.outcome is not None and self.outcome.success:  # on the ground or not, the Tello never said
+                self.outcome = Outcome("aborted", "landing not confirmed by the Tello (goal reached)")
             self._go(State.LANDED, f"landing not confirmed within {c.landing_timeout:.0f} s")
             return _NONE, ()
         if x.now - self._last_land_sent >= c.land_retry:
@@ -703,6 +851,59 @@ class Supervisor:
 
     def _emergency(self, x: Inputs, events: list[str]):
         return Command(Action.EMERGENCY), ()
+
+    # -- falls -----------------------------------------------------------------------------------------
+
+    def _watch_fall(self, x: Inputs) -> str | None:
+        """How the drone is falling at this tick, or None. Pure: from the poses' sample times (now - age).
+
+        Mocap first: the newest fresh pose against the newest one at least FALL_WINDOW older; a drop faster
+        than FALL_SPEED is a fall (a landing descends at about 0.5 m/s, the rc descent is capped at
+        `max_vertical_speed`; a Tello that touches something tumbles down at g). Without a fresh pose, the
+        Tello's own vertical speed from a fresh state packet."""
+        c = self.config
+        if x.position is not None and x.pose_age is not None and x.pose_age <= c.pose_hold_age \
+                and _finite(x.position) and _finite([x.pose_age]):
+            t, z = x.now - x.pose_age, float(x.position[2])
+            h = self._heights
+            if not h or t > h[-1][0] + 1e-6:
+                h.append((t, z))
+            while h and h[0][0] < t - 1.0:
+                h.pop(0)
+            t1, z1 = h[-1]
+            for t0, z0 in reversed(h[:-1]):
+                if t1 - t0 >= FALL_WINDOW:
+                    rate = (z0 - z1) / (t1 - t0)
+                    if rate >= FALL_SPEED:
+                        return f"dropped at {rate:.1f} m/s from {z0:.2f} m (mocap)"
+                    break
+            return None
+        if x.tello_vz is not None and _finite([x.tello_vz]) and x.state_age is not None \
+                and x.state_age <= STATE_HOLD_AGE and -float(x.tello_vz) >= FALL_SPEED:
+            return f"dropping at {-float(x.tello_vz):.1f} m/s (the Tello's state; no fresh pose)"
+        return None
+
+    def _record_fall(self, how: str, events: list[str]) -> None:
+        self._fall = how
+        events.append(f"fall: {how}")
+        during = f" while landing ({self.reason})" if self.state is State.LANDING else ""
+        self.outcome = Outcome("crashed", f"the drone fell, {how}{during}")
+
+    def _crash(self, x: Inputs, how: str, events: list[str]) -> tuple[Command, tuple]:
+        """A fall in the air: a crash whatever happens next; stop and land until it is seen on the ground."""
+        self._record_fall(how, events)
+        return self._land(x, f"fall: {how}", events)
+
+    def _tello_on_ground(self, x: Inputs) -> bool:
+        """The Tello's own fresh state puts it on the ground: `h` (and `tof`, where known) low, not descending."""
+        c = self.config
+        if x.tello_height is None or x.state_age is None or x.state_age > STATE_HOLD_AGE:
+            return False
+        if not _finite([x.tello_height]) or float(x.tello_height) > c.landed_height:
+            return False
+        if x.tello_tof is not None and (not _finite([x.tello_tof]) or float(x.tello_tof) > c.landed_height):
+            return False
+        return x.tello_vz is None or abs(float(x.tello_vz)) < 0.2
 
     # -- helpers -------------------------------------------------------------------------------------
 
@@ -725,12 +926,20 @@ class Supervisor:
         yaw = float(x.yaw)
         wx, wy = body_to_world(vx, vy, yaw)
         kept_out = False
-        if self.obstacles and not self.dry_run:  # a dry run is carried by hand: nothing to steer
+        hold = self.hold_horizon
+        steer = bool(self.obstacles) and not self.dry_run  # a dry run is carried by hand: nothing to steer
+        if steer:
             (wx, wy), kept_out = keep_out_velocity(x.position, (wx, wy), self.obstacles, c.obstacle_keep_out,
                                                    c.obstacle_horizon, self.body_radius)
-        # the geofence last: it never lets a keep-out slide push the drone out
+        # the geofence after the keep-out: it never lets a keep-out slide push the drone out. Held for
+        # `hold_horizon` (the link lost right after this command), the command still ends inside the fence.
+        horizon = c.prediction_horizon if hold is None else max(c.prediction_horizon, hold)
         (wx2, wy2, vz2), fenced = self.geofence.clamp_world_velocity(
-            x.position, (wx, wy, vz), c.prediction_horizon, axes=2 if self.dry_run else 3)
+            x.position, (wx, wy, vz), horizon, axes=2 if self.dry_run else 3)
+        if steer and hold is not None:  # last: the fence's per-axis clamp may have turned the path towards a box
+            (wx2, wy2), held = held_velocity(x.position, (wx2, wy2), self.obstacles, hold, self.body_radius,
+                                             c.obstacle_keep_out)
+            kept_out = kept_out or held
         if fenced or kept_out:
             clamped = True
             vx, vy = world_to_body(wx2, wy2, yaw)
@@ -751,5 +960,6 @@ def predicted_position(position: Sequence[float], yaw: float, velocity: Sequence
             float(position[2]) + float(velocity[2]) * horizon)
 
 
-__all__ = ["Action", "Command", "Decision", "Geofence", "Inputs", "Outcome", "State", "Supervisor",
-           "SupervisorConfig", "SupervisorConfigError", "Transition", "keep_out_velocity", "predicted_position"]
+__all__ = ["Action", "Command", "Decision", "FALL_SPEED", "Geofence", "Inputs", "Outcome", "STATE_HOLD_AGE", "State", "Supervisor",
+           "SupervisorConfig", "SupervisorConfigError", "Transition", "held_free_distance", "keep_out_velocity",
+           "predicted_position"]

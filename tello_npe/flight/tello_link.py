@@ -15,10 +15,19 @@
 - rc: sent with `send_command_without_return`, not `send_rc_control`, whose
   1 ms rate limit would silently drop a hover right after an rc.
 - Landing, "keep trying": the supervisor asks for a land every second until
-  it is confirmed (an `ok`, or mocap shows the drone on the floor). While a
-  land command waits for its reply, each new request sends the datagram
+  the Tello confirms it (its `ok`, or its own state on the ground; never the
+  pose alone, which a fall satisfies too), each after an `rc 0 0 0 0`. While
+  a land command waits for its reply, each new request sends the datagram
   again: a command lost on the link is not waited for 12 s. A drone already
-  landing answers `error not flying` to the extra ones, which is harmless.
+  landing answers `error not flying` to the extra ones, which is harmless;
+  the replies are kept in `land_replies`.
+- A command stays in force: the Tello flies its last rc until it hears
+  another command, and lands by itself only `AUTO_LAND_S` after the last one.
+  The flight's supervisor clamps every rc so that, held `RC_HOLD_S`, it stays
+  inside the geofence and off every known obstacle (docs/flight.md).
+- The Tello answers whoever sent the last command: the guard process
+  (`tello_npe.flight.guard`), which lands the drone when this process dies,
+  sends from its own socket only once this one is gone or silent.
 """
 
 from __future__ import annotations
@@ -35,6 +44,19 @@ import numpy as np
 log = logging.getLogger("tello_npe.flight")
 
 TELLO_HOST, TELLO_PORT = "192.168.10.1", 8889
+
+AUTO_LAND_S = 15.0
+"""s: the Tello lands by itself after this long without a command (SDK 2.0); until then it flies its last rc."""
+LINK_OUTAGE_S = 5.0
+"""s: the link outage a flight is built to ride out without leaving the geofence or touching a known obstacle
+(the mock's `link-loss` profile is one: 5 s). A longer one ends in the Tello's own auto-land, AUTO_LAND_S after
+the last command it heard; no speed that flies the policy is safe for all of that (1 m/s for 15 s is twice the
+lab), so the rule covers this much and says so."""
+STOP_S = 1.0
+"""s: what it takes the Tello to stop once it hears rc 0 0 0 0 again (its velocity lag is about 0.25 s, 0.75 s to
+reach a speed), with a tick's wait for that datagram."""
+RC_HOLD_S = LINK_OUTAGE_S + STOP_S
+"""s: how long the flight assumes a command may stay in force with nothing after it (`Supervisor.hold_horizon`)."""
 
 
 def parse_address(text: str) -> tuple[str, int]:
@@ -85,6 +107,7 @@ class TelloLink:
         self.video_error: str | None = None
         self.takeoff_result: str | None = None
         self.land_confirmed = False
+        self.land_replies: list[str] = []  # what the Tello answered to land commands, in order
         self.commands_sent = 0
         self._state_obj = None
         self._state_time: float | None = None
@@ -174,6 +197,7 @@ class TelloLink:
                         self.tello.is_flying = True
                 elif job == "land":
                     reply = self.tello.send_command_with_return("land", timeout=int(math.ceil(self.land_wait)))
+                    self.land_replies.append(reply.strip())
                     if reply.strip().lower() == "ok":
                         self.land_confirmed = True
                         self.tello.is_flying = False

@@ -17,6 +17,16 @@ Before a model is used, the card must describe exactly the file beside it:
   and `goal_features.distance_scale` (and `frame_interval`, the seconds
   between stacked frames, where the card has it) are positive and finite.
 
+Then the model is run, not only read: one inference on a synthetic
+observation (a mid-grey frame stack and a goal 2 m ahead), as one sample and
+as a batch of two, must give every output the card's shape (batch dimension
+free), dtype and finite values. A graph may declare one output shape and
+compute another (onnxruntime only warns, and its warnings are muted here): a
+model whose real output is `[1, 1]` while the card says `[None, 5]` is refused
+before takeoff, not flown into the fence. In flight, `q_values` checks every
+output's shape again (`ModelOutputError`); what the flight does with a
+non-finite one is the supervisor's (it lands).
+
 Anything else raises `ModelCardError`, whose message names the file and
 the field. A policy then maps one observation (the frame stack and the goal
 features, exactly as `tello_npe.observation` makes them) to the Q-values of
@@ -54,6 +64,10 @@ _REQUIRED = ("format", "sha256", "inputs", "outputs", "image_size", "frame_stack
 
 class ModelCardError(ValueError):
     """A model and its card do not match, or the card is malformed; the message names file and field."""
+
+
+class ModelOutputError(ValueError):
+    """An inference whose outputs are not what the card says (shape, dtype): no action can be read from it."""
 
 
 def sha256_file(path: str | Path) -> str:
@@ -187,6 +201,8 @@ class Policy:
         self.image_shape = tuple(int(d) for d in self.card["inputs"]["image"]["shape"][1:])
         self.goal_shape = tuple(int(d) for d in self.card["inputs"]["goal"]["shape"][1:])
         self.decision = self._read_decision(self.card.get("decision"))
+        self._output_specs = self._read_output_specs()
+        self._check_by_running()
 
     @classmethod
     def load(cls, model_path: str | Path, **kwargs) -> "Policy":
@@ -251,6 +267,63 @@ class Policy:
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
                 self._fail(field, f"is {value!r}, must be a positive finite number")
 
+    def _read_output_specs(self) -> list[tuple[str, str, list, str]]:
+        """(head, output name, card shape, card dtype) per head; a card without them: [batch, levels], float32."""
+        n_levels = len(self.card["action_levels"])
+        specs = []
+        for head in HEAD_NAMES:
+            spec = self.card["outputs"][head]
+            shape = spec.get("shape", [None, n_levels])
+            dtype = spec.get("dtype", "float32")
+            if not isinstance(shape, list) or len(shape) < 2 or not all(
+                    isinstance(d, int) and not isinstance(d, bool) and d > 0 for d in shape[1:]):
+                self._fail(f"outputs.{head}.shape", f"is {shape!r}, must be a list [batch, dims...] of positive "
+                                                    "whole numbers (batch null)")
+            if shape[-1] != n_levels:
+                self._fail(f"outputs.{head}.shape", f"is {shape}, must end in the {n_levels} action levels")
+            if dtype not in _ORT_TYPES:
+                self._fail(f"outputs.{head}.dtype", f"is {dtype!r}, must be one of {sorted(_ORT_TYPES)}")
+            specs.append((head, spec["name"], shape, dtype))
+        return specs
+
+    def synthetic_observation(self, batch: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """A plausible input: a mid-grey frame stack with a faint gradient, and the goal 2 m ahead (features as
+        `tello_npe.observation.goal_features` makes them), for `batch` samples."""
+        c, h, w = self.image_shape
+        ramp = (np.arange(h * w, dtype=np.float64).reshape(1, h, w) / max(1, h * w - 1) * 64.0 + 96.0)
+        image = np.broadcast_to(ramp.astype(np.uint8), (batch, c, h, w)).copy()
+        scale = float(self.card["goal_features"].get("distance_scale", 10.0))
+        goal = np.tile(np.array([2.0 / scale, 0.0], np.float32), (batch, self.goal_shape[0] // 2))
+        return image, goal.astype(np.float32)
+
+    def check_outputs(self, outputs, batch: int, finite: bool = True) -> None:
+        """Every output as the card says: shape (batch free), dtype, and (with `finite`) finite values."""
+        for (head, name, shape, dtype), value in zip(self._output_specs, outputs):
+            value = np.asarray(value)
+            want = tuple(batch if d is None or k == 0 else int(d) for k, d in enumerate(shape))
+            if value.shape != want:
+                raise ModelOutputError(f"{self.model_path}: output {name} ({head}) has shape {list(value.shape)} "
+                                       f"for {batch} sample(s), the card {self.card_path} says {shape}")
+            if value.dtype != np.dtype(dtype):
+                raise ModelOutputError(f"{self.model_path}: output {name} ({head}) is {value.dtype}, the card "
+                                       f"{self.card_path} says {dtype}")
+            if finite and not np.all(np.isfinite(value)):
+                raise ModelOutputError(f"{self.model_path}: output {name} ({head}) is not finite on a synthetic "
+                                       f"observation: {value.reshape(-1)[:8].tolist()}")
+
+    def _check_by_running(self) -> None:
+        """Run the model on the synthetic observation, once alone and once as a batch of two (ModelCardError)."""
+        for batch in (1, 2):
+            image, goal = self.synthetic_observation(batch)
+            try:
+                outputs = self.session.run(self._output_names, {self._image_name: image, self._goal_name: goal})
+                self.check_outputs(outputs, batch)
+            except ModelOutputError as e:
+                raise ModelCardError(f"{e} (one inference before flight, model refused)") from None
+            except Exception as e:  # onnxruntime's own errors: the graph cannot run on what the card says
+                raise ModelCardError(f"{self.model_path}: one inference on a synthetic observation of the card's "
+                                     f"shapes ({batch} sample(s)) failed: {type(e).__name__}: {e}") from None
+
     def _read_decision(self, spec) -> DecisionRule:
         if spec is None:
             return DecisionRule()
@@ -290,6 +363,7 @@ class Policy:
         if goal.shape[1:] != self.goal_shape:
             raise ValueError(f"Policy: goal must be float32 (.., {self.goal_shape}), got {goal.shape}")
         q_fwd, q_lat = self.session.run(self._output_names, {self._image_name: image, self._goal_name: goal})
+        self.check_outputs((q_fwd, q_lat), image.shape[0], finite=False)  # finiteness is the caller's to judge
         if single:
             return q_fwd[0], q_lat[0]
         return q_fwd, q_lat
