@@ -88,6 +88,16 @@ class StandInMotive:
         self.frame += 1
         return Pose(name, 1, self.frame, 0, tuple(self.drone.position), self.orientation), 0.005
 
+    events: tuple[str, ...] = ()
+
+    def take_events(self):
+        """What mocap.pose_source.PoseSource reports (forgeries, refused samples): `events`, once."""
+        out, self.events = list(self.events), ()
+        return out
+
+    def counters(self):
+        return {"received": self.calls, "rejected": 0, "unauthenticated": 0, "forgeries": 0}
+
 
 def _flight(tmp_path, motive_kw: dict, settings: FlightSettings = FlightSettings(), stream=None, goal_stack=1):
     from tello_npe.flight.reference_policy import build
@@ -113,6 +123,23 @@ def _flight(tmp_path, motive_kw: dict, settings: FlightSettings = FlightSettings
 
     threading.Thread(target=camera, daemon=True).start()
     return flight, drone, stop
+
+
+def test_pose_source_events_reach_the_log_and_its_counters_the_summary(tmp_path):
+    from tello_npe.flight import log as flog
+    from tello_npe.flight.log import read_flight_log
+
+    flight, drone, stop = _flight(tmp_path, {})
+    forgery = "mocap: tello1: pose refused (jump of 4.20 m in 0.01 s): counted as a forgery, tracking lost"
+    flight.poses.events = (forgery,)
+    try:
+        flight.run()
+    finally:
+        stop.set()
+    data = read_flight_log(tmp_path / "loop.mcap")
+    logged = [(type(m.data).Level.Name(m.data.level), m.data.message) for m in data.topic(flog.EVENTS)]
+    assert ("WARNING", forgery) in logged
+    assert data.summary["poses"]["rejected"] == 0 and data.summary["poses"]["received"] > 10
 
 
 @pytest.mark.parametrize("body_yaw, offset", [(0.0, 0.0), (-math.pi / 2, math.pi / 2)], ids=["aligned", "askew"])

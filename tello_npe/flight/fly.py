@@ -458,6 +458,8 @@ class Flight:
             goal_pose, goal_age = self._pose(self.goal_spec.body)
             if goal_pose is not None:
                 self._goal_last = tuple(float(v) for v in goal_pose.position)
+        for event in self.poses.take_events():  # forged or refused poses: the log keeps every one
+            self.log.event(self.ns(now), event, "WARNING")
         state, state_age, state_new = self.link.poll_state(now)
         if state and "bat" in state:
             self._battery = float(state["bat"])
@@ -766,7 +768,7 @@ class Flight:
                 "inference_ms_p50": percentile(self.inference_ms, 50) if self.inference_ms else None,
                 "camera_frames": self.frames.count, "dropped_log_frames": self.log.dropped_frames,
                 "nonfinite_outputs": self.supervisor.nonfinite_count, "clamped_commands": self.supervisor.clamp_count,
-                "keep_out_commands": self.supervisor.keep_out_count,
+                "keep_out_commands": self.supervisor.keep_out_count, "poses": self.poses.counters(),
                 "transitions": [[round(t.time - self._mono0, 3), t.state.value, t.reason]
                                 for t in self.supervisor.transitions]}
 
@@ -1069,6 +1071,8 @@ def run(args: argparse.Namespace) -> int:
             from mocap.pose_source import PoseSource
 
             poses = PoseSource(zenoh_spec, connect=zenoh_connect)
+            if goal.body:  # the goal stands still: a goal pose that jumps is a forgery, and counts as lost
+                poses.mark_static(goal.body)
         except Exception as e:
             print(f"tello-npe fly: Zenoh ({zenoh_spec or 'loopback'}): {e}", file=sys.stderr)
             return EXIT_ABORTED
