@@ -19,6 +19,7 @@ from pathlib import Path
 import pytest
 from hypothesis import given, settings, strategies as st
 
+from test_fly import open_arena
 from tello_npe.arena import Box
 from tello_npe.flight.supervisor import (FALL_SPEED, STATE_HOLD_AGE, Action, Command, Geofence, Inputs, State,
                                          Supervisor, SupervisorConfig, held_free_distance, keep_out_velocity,
@@ -361,22 +362,6 @@ def test_the_link_loss_probe_lands_inside_the_room(tmp_path):
     assert lands and all(m.data["rc"] == [0, 0, 0, 0] for m in lands)  # each land after a stop
 
 
-OPEN_WITH_NOTHING = """
-name = "open"
-[bounds]
-min = [-4.0, -3.5, 0.0]
-max = [4.0, 3.5, 4.0]
-[start]
-position = [-3.0, 0.0]
-yaw_deg = 0.0
-jitter = 0.0
-[goals.box]
-position = [3.0, 0.0, 0.5]
-radius = 0.5
-size = [0.5, 0.5, 0.5]
-[safety]
-geofence_margin = 0.3
-"""
 
 
 @pytest.mark.slow
@@ -387,7 +372,7 @@ def test_a_fall_is_a_crash_in_the_log_the_summary_and_the_exit_status(tmp_path):
 
     model = build(tmp_path / "seeker.onnx")
     arena = tmp_path / "open.toml"
-    arena.write_text(OPEN_WITH_NOTHING)
+    arena.write_text(open_arena(jitter=0.0, radius=0.5))
     log_path = tmp_path / "fall.mcap"
     code, out, err, twin = fly("--arena", str(arena), "--goal=3.0,0.0", "--model", str(model), "--seed", "0",
                                "--surprise", "1", "--log", str(log_path))

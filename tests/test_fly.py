@@ -32,7 +32,9 @@ from tello_npe.flight.log import read_flight_log
 pytestmark = pytest.mark.tello
 
 ROOT = Path(__file__).resolve().parents[1]
-OPEN_ARENA = """
+def open_arena(jitter: float = 0.2, radius: float = 1.0) -> str:
+    """The lab's room without obstacles, as TOML: start at (-3, 0) jittered by `jitter`, goal `box` at (3, 0)."""
+    return f"""
 name = "open"
 description = "the lab's room without obstacles"
 [bounds]
@@ -41,14 +43,17 @@ max = [4.0, 3.5, 4.0]
 [start]
 position = [-3.0, 0.0]
 yaw_deg = 0.0
-jitter = 0.2
+jitter = {jitter}
 [goals.box]
 position = [3.0, 0.0, 0.5]
-radius = 1.0
+radius = {radius}
 size = [0.5, 0.5, 0.5]
 [safety]
 geofence_margin = 0.3
 """
+
+
+OPEN_ARENA = open_arena()
 
 
 def _netns_ok() -> bool:

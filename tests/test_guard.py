@@ -20,6 +20,7 @@ from pathlib import Path
 
 import pytest
 
+from test_fly import open_arena
 from tello_npe.flight.guard import AIR, EMERGENCY, GROUND, GuardConfig, GuardCore, GuardLink
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -219,22 +220,7 @@ def _netns_ok() -> bool:
     return subprocess.run(["unshare", "-rn", "sh", "-c", "ip link set lo up"], capture_output=True).returncode == 0
 
 
-OPEN_ARENA = """
-name = "open"
-[bounds]
-min = [-4.0, -3.5, 0.0]
-max = [4.0, 3.5, 4.0]
-[start]
-position = [-3.0, 0.0]
-yaw_deg = 0.0
-jitter = 0.0
-[goals.box]
-position = [3.0, 0.0, 0.5]
-radius = 1.0
-size = [0.5, 0.5, 0.5]
-[safety]
-geofence_margin = 0.3
-"""
+OPEN_ARENA = open_arena(jitter=0.0)
 
 TELLO = ("127.0.0.7", 9889)
 
