@@ -158,7 +158,7 @@ def test_refuses_missing_or_broken_card(exported, tmp_path):
     onnx_path, _, _ = exported
     lone = tmp_path / "lone.onnx"
     lone.write_bytes(onnx_path.read_bytes())
-    with pytest.raises(ModelCardError, match=r"lone\.json: model card not found"):
+    with pytest.raises(ModelCardError, match=r"lone\.onnx: no model card beside it \(.*lone\.json not found"):
         Policy(lone)
     (tmp_path / "lone.json").write_text("{not json")
     with pytest.raises(ModelCardError, match=r"lone\.json: not valid JSON at line 1"):

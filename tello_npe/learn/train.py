@@ -1422,6 +1422,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from tello_npe.arena import ArenaError, load_arena
+
     out = Path(args.out)
     base = None
     try:
@@ -1444,7 +1446,9 @@ def run(args: argparse.Namespace) -> int:
                       "resume (they live in memory only); start a new run", file=sys.stderr)
                 return 2
         s, config = resolve_settings(args.config, _given(args), base)
-    except ConfigError as e:
+        for name in dict.fromkeys(s.arenas()):  # a bad arena file is refused before the run's folder exists
+            load_arena(name)
+    except (ConfigError, ArenaError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     command = "tello-npe " + " ".join(shlex.quote(a) for a in sys.argv[1:]) if sys.argv[0].endswith(

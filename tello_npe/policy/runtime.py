@@ -172,11 +172,16 @@ class Policy:
     def __init__(self, model_path: str | Path, card_path: str | Path | None = None, threads: int = 1):
         self.model_path = Path(model_path)
         self.card_path = Path(card_path) if card_path is not None else card_path_for(self.model_path)
-        self.card = load_card(self.card_path)
-        try:
+        try:  # the model first: a wrong --model is named as given, not by the card it would have
             blob = self.model_path.read_bytes()
         except FileNotFoundError:
             raise ModelCardError(f"{self.model_path}: model file not found") from None
+        except IsADirectoryError:
+            raise ModelCardError(f"{self.model_path}: a directory, not a model file (.onnx)") from None
+        if not self.card_path.exists():
+            raise ModelCardError(f"{self.model_path}: no model card beside it ({self.card_path} not found; "
+                                 "`tello-npe export` writes both)")
+        self.card = load_card(self.card_path)
         digest = hashlib.sha256(blob).hexdigest()
         if digest != self.card["sha256"]:
             raise ModelCardError(
