@@ -166,3 +166,23 @@ def test_fly_usage_errors_exit_2(capsys):
     assert cli.main(["fly", "--faults", "lossy", "--model", "x.onnx"]) == 2
     assert "--faults needs --sim" in capsys.readouterr().err
     assert cli.main(["fly", "--tello", "h:x", "--model", "x.onnx"]) == 2
+
+
+def test_a_goal_in_a_known_obstacle_or_outside_the_room_is_refused():
+    from tello_npe.arena import load_arena
+    from tello_npe.flight.fly import parse_goal
+
+    lab = load_arena("lab")
+    with pytest.raises(ValueError, match=r"--goal '-0.8,0.2': inside obstacle #1 of arena lab \(box at \[-0.8, 0.2\]\)"):
+        parse_goal("-0.8,0.2", lab)
+    with pytest.raises(ValueError, match=r"outside arena lab's bounds \[-4, -3.5\] \.\. \[4, 3.5\]"):
+        parse_goal("9,0", lab)
+    assert parse_goal("3,0", lab).position == (3.0, 0.0, 0.0)
+
+
+def test_the_log_name_takes_no_path_from_an_arena_or_goal_name():
+    from tello_npe.flight.fly import file_name_part
+
+    assert file_name_part("../../etc/passwd") == "etc_passwd"
+    assert file_name_part("mocap:box") == "mocap_box" and file_name_part("3.0,-1.5") == "3.0_-1.5"
+    assert file_name_part("/..") == "unnamed"

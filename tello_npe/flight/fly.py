@@ -190,6 +190,29 @@ class GoalSpec:
     radius: float | None = None  # None: the supervisor's goal_radius
 
 
+def file_name_part(text: str) -> str:
+    """`text` as one piece of a file name: letters, digits, '.', '_' and '-' only (an arena named '../x' must
+    not put the log outside the log folder)."""
+    import re
+
+    return re.sub(r"[^A-Za-z0-9._-]+", "_", text).strip("._") or "unnamed"
+
+
+def _check_goal_point(text: str, xyz, arena) -> None:
+    """A goal the drone can stand at: inside the room's bounds and in no known obstacle."""
+    from tello_npe.geometry import horizontal_nearest_point
+
+    x, y = xyz[0], xyz[1]
+    lo, hi = arena.bounds_min, arena.bounds_max
+    if not (lo[0] < x < hi[0] and lo[1] < y < hi[1]):
+        raise ValueError(f"--goal {text!r}: outside arena {arena.name}'s bounds "
+                         f"[{lo[0]:g}, {lo[1]:g}] .. [{hi[0]:g}, {hi[1]:g}]")
+    for i, o in enumerate(arena.obstacles):
+        if horizontal_nearest_point(x, y, o)[2] < 0:
+            raise ValueError(f"--goal {text!r}: inside obstacle #{i + 1} of arena {arena.name} "
+                             f"({o.shape} at [{o.x:g}, {o.y:g}])")
+
+
 def parse_goal(text: str, arena) -> GoalSpec:
     """`box` (or `mocap:NAME`): the live pose of that rigid body; `X,Y[,Z]`: coordinates; NAME: the arena's goal."""
     text = text.strip()
@@ -202,6 +225,7 @@ def parse_goal(text: str, arena) -> GoalSpec:
             raise ValueError(f"--goal {text!r}: expected X,Y or X,Y,Z")
         if len(values) == 2:
             values.append(0.0)
+        _check_goal_point(text, values, arena)
         return GoalSpec(text, position=tuple(values))
     if text.startswith("mocap:") or text == "box":
         body = text.split(":", 1)[-1]
@@ -1040,7 +1064,7 @@ def run(args: argparse.Namespace) -> int:
 
     stamp = time.strftime("%Y%m%d-%H%M%S")
     log_path = Path(args.log) if args.log else Path(settings.log_dir) / (
-        f"{stamp}-{'sim-' if args.sim else ''}{arena.name}-{goal.text.replace(':', '_').replace(',', '_')}.mcap")
+        f"{stamp}-{'sim-' if args.sim else ''}{file_name_part(arena.name)}-{file_name_part(goal.text)}.mcap")
     if log_path.exists() and not args.log:
         log_path = log_path.with_name(log_path.stem + f"-{os.getpid()}.mcap")
     card = None if policy is None else policy.card
