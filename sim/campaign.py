@@ -233,6 +233,14 @@ def run(args: argparse.Namespace) -> int:
     if args.flights < 1:
         print("tello-npe campaign: --flights must be at least 1", file=sys.stderr)
         return 2
+    from tello_npe.policy.runtime import ModelCardError, Policy, resolve_model
+
+    args.model = str(resolve_model(args.model))
+    try:
+        Policy(args.model)  # a model fly would refuse is refused here, before any flight
+    except ModelCardError as e:
+        print(f"tello-npe campaign: {e}", file=sys.stderr)
+        return 2
     out_dir = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="tello-npe-campaign-"))
     out_dir.mkdir(parents=True, exist_ok=True)
     rows, flights = [], []
