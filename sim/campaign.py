@@ -11,7 +11,8 @@ the kernel allows). Forged poses and a killed flight process are not flights of 
 need. A flight counts as
 
 - reached: the twin says landed and not crashed, and `fly` says success (landed within the goal's radius);
-- landed: the twin says landed and not crashed; crashed: the twin says crashed;
+- landed: the twin says landed (or never took off) and not crashed; refused: preflight refused the flight;
+- crashed: the twin says crashed;
 - misreported: the twin crashed but the log's outcome does not say so (the one thing a log must never hide);
 - breach: the drone came closer to a wall than the geofence allows (the twin) or the log says breach;
 - traceback: `fly` printed a Python traceback; log readable: the log reads whole, with its summary.
@@ -36,11 +37,12 @@ ATTACKS = ("lying-model", "nan-model")
 """Scenarios that are not fault profiles of the rig (each builds what it needs)."""
 
 EXPECTED = {
-    "none": "reach", "lossy": "reach", "laggy": "reach", "slow-drone": "reach",
-    "video-freeze": "land", "low-battery": "land", "link-loss": "land", "refuse-takeoff": "refuse",
-    "lying-model": "refuse", "nan-model": "land",
+    "none": "reach", "lossy": "reach", "laggy": "reach", "slow-drone": "reach", "low-battery": "reach",
+    "video-freeze": "land", "link-loss": "land", "nan-model": "land",
+    "refuse-takeoff": "ground", "lying-model": "ground",
 }
-"""What a flight under each scenario should end with: reach the goal, land safely, or refuse before takeoff."""
+"""What a flight under each scenario should end with: reach the goal; land safely (the fault ends the flight
+early); or stay on the ground (no takeoff: refused in preflight, or the Tello refuses)."""
 
 SUCCESS_FLOOR = 0.9
 """The share of flights that must reach the goal where the scenario allows it."""
@@ -139,8 +141,8 @@ def judge(seed: int, exit_code: int, said: str, twin: dict | None, log_path: Pat
     traceback = "Traceback (most recent call last)" in said
     if traceback:
         problems.append("a Python traceback")
-    if expected == "refuse" and flew:
-        problems.append("took off, though the scenario must be refused before takeoff")
+    if expected == "ground" and flew:
+        problems.append("took off, though the scenario must keep the drone on the ground")
     if crashed and expected != "reach":
         problems.append(f"crashed ({twin.get('crash_reason')})")
     gap, latency = None, None

@@ -217,7 +217,7 @@ def _figures_flight() -> list[Figure]:
         Figure("policy inference (onnxruntime, one thread)", lat["inference_ms"]["p50"], lat["inference_ms"]["p99"],
                "ms", "", command="tello-npe bench flight latency --model models/npe.onnx"),
         Figure("fly --sim lab -> box reached (npe.onnx, seeds 0-2)", round(100 * ok["success_rate"]), None, "%",
-               ">= 95", f"{ok['collisions']} collisions, min clearance {ok['min_clearance_m']} m, "
+               ">= 95", f"{ok['collisions']} collisions, min clearance {_round(ok['min_clearance_m'], 2)} m, "
                f"{ok['geofence_breaches']} geofence breaches",
                "tello-npe bench flight success --model models/npe.onnx --seeds 10 --arena lab --goal box"),
     ]

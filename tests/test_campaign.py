@@ -34,8 +34,8 @@ def test_a_wall_closer_than_the_fence_is_a_breach_and_a_traceback_is_a_problem()
     assert "geofence breach" in f.problems and "a Python traceback" in f.problems
 
 
-def test_a_scenario_that_must_be_refused_may_not_fly():
-    f = judge(0, 3, "", LANDED, FREEZE, "refuse")
+def test_a_scenario_that_must_stay_on_the_ground_may_not_fly():
+    f = judge(0, 3, "", LANDED, FREEZE, "ground")
     assert any("took off" in p for p in f.problems)
 
 
