@@ -1000,6 +1000,22 @@ def _note_unseen_edge(cfg: NetworkConfig, quiet: bool) -> None:
               f"{cfg.conv_strides}); --conv-kernels 8,5 --conv-strides 4,2 reads all of a 48 px image", flush=True)
 
 
+def _start_run(s: Settings, out: Path, quiet: bool, warm_start: bool = True):
+    """What every Q-learning method does first: the run folder, threads and seeds, one environment per arena,
+    the learner (warm-started from `init_from` unless resuming). (rng, arenas, envs, learner)."""
+    out.mkdir(parents=True, exist_ok=True)
+    _set_threads(s)
+    seed_everything(s.seed)
+    rng = np.random.default_rng(s.seed)
+    arenas = s.arenas()
+    envs = {a: make_env(a, s) for a in arenas}
+    learner = Learner(s)
+    if s.init_from and warm_start:
+        _start_from(learner, s, quiet)
+    _note_unseen_edge(learner.online.config, quiet)
+    return rng, arenas, envs, learner
+
+
 def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: bool = False,
           config: dict | None = None) -> dict:
     """Train; returns the final progress record (also in out/run.json). `config` is what the record says of the
@@ -1015,17 +1031,8 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
             raise ValueError(f"method {s.method}: a run that learns from demonstrations does not resume (they live in "
                              "memory only); start a new run")
         return train_with_demonstrations(s, out, command, quiet=quiet, config=config)
-    out.mkdir(parents=True, exist_ok=True)
-    _set_threads(s)
-    seed_everything(s.seed)
-    rng = np.random.default_rng(s.seed)
-    arenas = s.arenas()
-    envs = {a: make_env(a, s) for a in arenas}
-    learner = Learner(s)
-    if s.init_from and not resume:
-        _start_from(learner, s, quiet)
+    rng, arenas, envs, learner = _start_run(s, out, quiet, warm_start=not resume)
     cfg = learner.online.config
-    _note_unseen_edge(cfg, quiet)
     replay = FrameReplay(s.buffer_size, (3, cfg.image_size, cfg.image_size), cfg.frame_stack,
                          goal_dim=cfg.goal_dim, spacing=s.frame_spacing)
 
@@ -1189,17 +1196,8 @@ def train_with_demonstrations(s: Settings, out: Path, command: str, quiet: bool 
     demonstrations first, then learning on them alone (bc; d3qn-lfd's pre-training), then (d3qn-lfd) self-play.
     The run directory is every method's (run.json, curves.csv with a phase column, checkpoint.pt, best.pt,
     policy.pt); it does not resume. Returns the final record."""
-    out.mkdir(parents=True, exist_ok=True)
-    _set_threads(s)
-    seed_everything(s.seed)
-    rng = np.random.default_rng(s.seed)
-    arenas = s.arenas()
-    envs = {a: make_env(a, s) for a in arenas}
-    learner = Learner(s)
-    if s.init_from:
-        _start_from(learner, s, quiet)
+    rng, arenas, envs, learner = _start_run(s, out, quiet)
     cfg = learner.online.config
-    _note_unseen_edge(cfg, quiet)
     frame_shape = (3, cfg.image_size, cfg.image_size)
     span = (cfg.frame_stack - 1) * s.frame_spacing + 1
     demo_steps = s.demo_steps()
