@@ -24,8 +24,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "guard": ("tello_npe.flight.guard", "land the Tello when the flight process dies or stops sending (fly starts it)"),
     "replay": ("tello_npe.flight.replay", "replay a flight log: what happened, what another policy would do"),
     "calibrate": ("tello_npe.flight.calibrate", "measure the drone's rc scale and response from flight logs"),
-    "campaign": ("sim.campaign", "fly --sim under every fault and attack; one table of how it ended"),
-    "bench": ("tello_npe.bench", "run the speed benchmarks and print their figures"),
+    "campaign": ("sim.campaign", "fly --sim under every fault profile and lying model; one table of how each ended"),
+    "bench": ("tello_npe.bench", "every benchmark in one table (or one benchmark: bench NAME)"),
     "camera": ("tello_npe.camera_cli", "calibrate the drone's camera (writes camera.toml)"),
 }
 
