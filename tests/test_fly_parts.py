@@ -168,15 +168,14 @@ def test_fly_usage_errors_exit_2(capsys):
     assert cli.main(["fly", "--tello", "h:x", "--model", "x.onnx"]) == 2
 
 
-def test_a_goal_in_a_known_obstacle_or_outside_the_room_is_refused():
+def test_a_goal_in_a_known_obstacle_is_refused():
     from tello_npe.arena import load_arena
     from tello_npe.flight.fly import parse_goal
 
     lab = load_arena("lab")
     with pytest.raises(ValueError, match=r"--goal '-0.8,0.2': inside obstacle #1 of arena lab \(box at \[-0.8, 0.2\]\)"):
         parse_goal("-0.8,0.2", lab)
-    with pytest.raises(ValueError, match=r"outside arena lab's bounds \[-4, -3.5\] \.\. \[4, 3.5\]"):
-        parse_goal("9,0", lab)
+    assert parse_goal("9,0", lab).position == (9.0, 0.0, 0.0)  # outside the fence: preflight refuses it, logged
     assert parse_goal("3,0", lab).position == (3.0, 0.0, 0.0)
 
 

@@ -199,14 +199,11 @@ def file_name_part(text: str) -> str:
 
 
 def _check_goal_point(text: str, xyz, arena) -> None:
-    """A goal the drone can stand at: inside the room's bounds and in no known obstacle."""
+    """A goal the drone can stand at: in no known obstacle. (A goal outside the geofence is preflight's to refuse,
+    with the flight's log saying so.)"""
     from tello_npe.geometry import horizontal_nearest_point
 
     x, y = xyz[0], xyz[1]
-    lo, hi = arena.bounds_min, arena.bounds_max
-    if not (lo[0] < x < hi[0] and lo[1] < y < hi[1]):
-        raise ValueError(f"--goal {text!r}: outside arena {arena.name}'s bounds "
-                         f"[{lo[0]:g}, {lo[1]:g}] .. [{hi[0]:g}, {hi[1]:g}]")
     for i, o in enumerate(arena.obstacles):
         if horizontal_nearest_point(x, y, o)[2] < 0:
             raise ValueError(f"--goal {text!r}: inside obstacle #{i + 1} of arena {arena.name} "
