@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
-import uuid
 from pathlib import Path
 
 import pytest
+
+from netns import ip, network_namespace
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -45,24 +45,10 @@ print("RESULT " + json.dumps(out))
 """
 
 
-def _ip(*args, check=True):
-    return subprocess.run(["ip", *args], capture_output=True, text=True, check=check)
-
-
 @pytest.fixture(scope="module")
 def netns():
-    if shutil.which("ip") is None:
-        pytest.skip("no `ip` command")
-    name = f"mocaptest-{uuid.uuid4().hex[:8]}"
-    r = _ip("netns", "add", name, check=False)
-    if r.returncode != 0:
-        pytest.skip(f"cannot create a network namespace: {r.stderr.strip()}")
-    try:
-        _ip("netns", "exec", name, "ip", "link", "set", "lo", "up")
-        _ip("netns", "exec", name, "ip", "link", "set", "lo", "multicast", "on")
+    with network_namespace("mocaptest") as name:
         yield name
-    finally:
-        _ip("netns", "del", name, check=False)
 
 
 @pytest.mark.parametrize("bitstream,up", [("3.0", "y"), ("4.1", "z")])
@@ -85,4 +71,4 @@ def test_multicast_in_namespace(netns, bitstream, up):
 
 def test_namespace_is_removed(netns):
     """The namespace exists while the module runs (and the fixture deletes it)."""
-    assert netns in _ip("netns", "list").stdout
+    assert netns in ip("netns", "list").stdout

@@ -99,7 +99,15 @@ class StandInMotive:
         return {"received": self.calls, "rejected": 0, "unauthenticated": 0, "forgeries": 0}
 
 
-def _flight(tmp_path, motive_kw: dict, settings: FlightSettings = FlightSettings(), stream=None, goal_stack=1):
+SEEKER = object()
+"""`_flight`'s default policy: the reference goal seeker at 32 px."""
+
+
+def _flight(tmp_path, motive_kw: dict, settings: FlightSettings = FlightSettings(), stream=None, goal_stack=1,
+            policy=SEEKER, model_error=None, **flight_kw):
+    """A Flight of the stand-in drone and Motive in lab to (-1.5, -2.5), fed 30 Hz frames until `stop` is set:
+    (flight, drone, stop). `policy` None with a `model_error` is a model that failed to load; `flight_kw` go to
+    Flight (e.g. guard)."""
     from tello_npe.flight.reference_policy import build
     from tello_npe.policy.runtime import Policy
 
@@ -107,13 +115,14 @@ def _flight(tmp_path, motive_kw: dict, settings: FlightSettings = FlightSettings
     drone = StandInDrone()
     wake = threading.Event()
     frames = FrameSlot(wake)
-    policy = Policy(build(tmp_path / "seeker.onnx", image_size=32, goal_stack=goal_stack))
+    if policy is SEEKER:
+        policy = Policy(build(tmp_path / "seeker.onnx", image_size=32, goal_stack=goal_stack))
     flight = Flight(arena=arena, goal=parse_goal("-1.5,-2.5", arena), link=drone,
-                    poses=StandInMotive(drone, **motive_kw), policy=policy, model_error=None,
+                    poses=StandInMotive(drone, **motive_kw), policy=policy, model_error=model_error,
                     supervisor_config=SupervisorConfig(), settings=settings, drone="tello1", dry_run=False,
                     log_path=tmp_path / "loop.mcap", metadata={"twin": False, "drone": "tello1"}, obstacles=(),
                     body_radius=0.1, wake=wake, frames=frames, quiet=stream is None,
-                    **({} if stream is None else {"stream": stream}))
+                    **({} if stream is None else {"stream": stream}), **flight_kw)
     stop = threading.Event()
 
     def camera():  # 30 Hz frames

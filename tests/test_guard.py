@@ -361,34 +361,9 @@ class FakeGuard:
 
 
 def _stand_in_flight(tmp_path, guard, motive_kw=None):
-    import numpy as np
+    from test_fly_loop import _flight
 
-    from test_fly_loop import StandInDrone, StandInMotive
-    from tello_npe.arena import load_arena
-    from tello_npe.flight.fly import Flight, FlightSettings, FrameSlot, parse_goal
-    from tello_npe.flight.reference_policy import build
-    from tello_npe.flight.supervisor import SupervisorConfig
-    from tello_npe.policy.runtime import Policy
-
-    arena = load_arena("lab")
-    drone = StandInDrone()
-    wake = threading.Event()
-    frames = FrameSlot(wake)
-    flight = Flight(arena=arena, goal=parse_goal("-1.5,-2.5", arena), link=drone,
-                    poses=StandInMotive(drone, **(motive_kw or {})),
-                    policy=Policy(build(tmp_path / "seeker.onnx", image_size=32)), model_error=None,
-                    supervisor_config=SupervisorConfig(), settings=FlightSettings(), drone="tello1", dry_run=False,
-                    log_path=tmp_path / "loop.mcap", metadata={"twin": False, "drone": "tello1"}, obstacles=(),
-                    body_radius=0.1, wake=wake, frames=frames, quiet=True, guard=guard)
-    stop = threading.Event()
-
-    def camera():
-        rgb = np.full((72, 96, 3), 90, np.uint8)
-        while not stop.wait(1 / 30):
-            frames.put(rgb, time.perf_counter())
-
-    threading.Thread(target=camera, daemon=True).start()
-    return flight, drone, stop
+    return _flight(tmp_path, motive_kw or {}, guard=guard)
 
 
 def test_the_flight_beats_its_mode_every_tick_and_ends_on_the_ground(tmp_path):

@@ -9,12 +9,10 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import socket
 import subprocess
 import sys
 import time
-import uuid
 from pathlib import Path
 
 import pytest
@@ -24,6 +22,7 @@ from mocap import wire
 from mocap.bridge import Bridge
 from mocap.pose_source import PoseSource
 from sim.motive import SimulatedMotive
+from netns import network_namespace
 from test_mocap_helpers import wait_until, zenoh_endpoint
 
 MOTIVE_ADDR = "127.0.0.10"
@@ -226,24 +225,10 @@ print("RESULT " + json.dumps(out))
 """
 
 
-def _ip(*args, check=True):
-    return subprocess.run(["ip", *args], capture_output=True, text=True, check=check)
-
-
 @pytest.fixture
 def netns():
-    if shutil.which("ip") is None:
-        pytest.skip("no `ip` command")
-    name = f"mocapfilter-{uuid.uuid4().hex[:8]}"
-    r = _ip("netns", "add", name, check=False)
-    if r.returncode != 0:
-        pytest.skip(f"cannot create a network namespace: {r.stderr.strip()}")
-    try:
-        _ip("netns", "exec", name, "ip", "link", "set", "lo", "up")
-        _ip("netns", "exec", name, "ip", "link", "set", "lo", "multicast", "on")
+    with network_namespace("mocapfilter") as name:
         yield name
-    finally:
-        _ip("netns", "del", name, check=False)
 
 
 def test_multicast_takes_only_the_servers_stream(netns):

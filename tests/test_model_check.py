@@ -8,17 +8,14 @@ and outputs exactly (the checks of the card alone pass them all).
 
 from __future__ import annotations
 
-import threading
-import time
-
 import numpy as np
 import pytest
 
 onnx = pytest.importorskip("onnx")
 
-from tello_npe.flight.fly import EXIT_ABORTED, EXIT_REFUSED, Flight, FlightSettings, FrameSlot, parse_goal  # noqa: E402
+from tello_npe.flight.fly import EXIT_ABORTED, EXIT_REFUSED  # noqa: E402
 from tello_npe.flight.reference_policy import build  # noqa: E402
-from tello_npe.flight.supervisor import State, SupervisorConfig  # noqa: E402
+from tello_npe.flight.supervisor import State  # noqa: E402
 from tello_npe.policy.runtime import ModelCardError, ModelOutputError, Policy  # noqa: E402
 
 from sim.lying_models import SIZE, STACK, double_precision, fixed_batch, nan_when_near, one_column  # noqa: E402
@@ -81,27 +78,9 @@ def test_the_shipped_models_pass():
 
 
 def _flight(tmp_path, policy, model_error=None):
-    from test_fly_loop import StandInDrone, StandInMotive
-    from tello_npe.arena import load_arena
+    from test_fly_loop import _flight as stand_in_flight
 
-    arena = load_arena("lab")
-    drone = StandInDrone()
-    wake = threading.Event()
-    frames = FrameSlot(wake)
-    flight = Flight(arena=arena, goal=parse_goal("-1.5,-2.5", arena), link=drone, poses=StandInMotive(drone),
-                    policy=policy, model_error=model_error, supervisor_config=SupervisorConfig(),
-                    settings=FlightSettings(), drone="tello1", dry_run=False, log_path=tmp_path / "loop.mcap",
-                    metadata={"twin": False, "drone": "tello1"}, obstacles=(), body_radius=0.1, wake=wake,
-                    frames=frames, quiet=True)
-    stop = threading.Event()
-
-    def camera():
-        rgb = np.full((72, 96, 3), 90, np.uint8)
-        while not stop.wait(1 / 30):
-            frames.put(rgb, time.perf_counter())
-
-    threading.Thread(target=camera, daemon=True).start()
-    return flight, drone, stop
+    return stand_in_flight(tmp_path, {}, policy=policy, model_error=model_error)
 
 
 def test_fly_refuses_a_lying_model_before_takeoff(tmp_path):

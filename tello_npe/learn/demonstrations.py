@@ -49,7 +49,7 @@ import time
 import numpy as np
 import torch
 
-from tello_npe.learn.episodes import train_layout_seed
+from tello_npe.learn.episodes import reset_training_episode
 from tello_npe.learn.memory import FrameReplay
 
 
@@ -95,9 +95,7 @@ def collect_demonstrations(envs: dict, arenas: list[str], seed: int, steps: int,
     summary = {"steps": 0, "episodes": 0, "successes": 0, "complete": 0}
     episode = int(first_episode)
     while summary["steps"] < steps and not (should_stop and should_stop()):
-        arena = arenas[episode % len(arenas)]
-        env = envs[arena]
-        obs, info = env.reset(seed=train_layout_seed(seed, episode))
+        arena, env, obs, info = reset_training_episode(envs, arenas, seed, episode)
         replay.start_episode(np.ascontiguousarray(obs["image"][-3:]), obs["goal"])
         teacher = np.asarray(info["teacher_action"], dtype=np.int64)
         velocity = info.get("teacher_velocity")

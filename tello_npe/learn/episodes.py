@@ -22,6 +22,15 @@ def train_layout_seed(seed: int, episode: int) -> int:
     return seed * TRAIN_SEED_STRIDE + episode
 
 
+def reset_training_episode(envs: dict, arenas: list[str], seed: int, episode: int):
+    """Episode `episode` of a run: arena `arenas[episode % len(arenas)]` reset to its training layout.
+    (arena, env, observation, info)."""
+    arena = arenas[episode % len(arenas)]
+    env = envs[arena]
+    obs, info = env.reset(seed=train_layout_seed(seed, episode))
+    return arena, env, obs, info
+
+
 def eval_seeds(seed: int, episodes: int) -> list[int]:
     return [EVAL_SEED_BASE + seed * 10_000 + i for i in range(episodes)]
 

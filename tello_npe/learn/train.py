@@ -72,7 +72,7 @@ from tello_npe.apf import ESCAPE_SIDES
 from tello_npe.fuzzy import memberships
 from tello_npe.learn.demonstrations import (collect_demonstrations, demonstration_capacity, l2_penalty,
                                             large_margin_loss)
-from tello_npe.learn.episodes import VALIDATION_SEED_BASE, run_episodes, train_layout_seed
+from tello_npe.learn.episodes import VALIDATION_SEED_BASE, reset_training_episode, run_episodes
 from tello_npe.learn.mirror import mirror_batch
 from tello_npe.learn.network import NetworkConfig, QNetwork
 from tello_npe.learn.memory import DemoReplay, FrameReplay, augment_torch
@@ -1100,9 +1100,7 @@ def train(s: Settings, out: Path, command: str, resume: bool = False, quiet: boo
                 stop_reason = "time limit"
                 break
             ep = state["episodes"]
-            arena = arenas[ep % len(arenas)]
-            env = envs[arena]
-            obs, info = env.reset(seed=train_layout_seed(s.seed, ep))
+            arena, env, obs, info = reset_training_episode(envs, arenas, s.seed, ep)
             replay.start_episode(newest_frame(obs["image"]), obs["goal"])
             teacher = np.asarray(info["teacher_action"], dtype=np.int64)
             teacher_velocity = info.get("teacher_velocity")
@@ -1331,9 +1329,7 @@ def train_with_demonstrations(s: Settings, out: Path, command: str, quiet: bool 
                     stop_reason = "time limit"
                     break
                 ep = state["episodes"]
-                arena = arenas[ep % len(arenas)]
-                env = envs[arena]
-                obs, info = env.reset(seed=train_layout_seed(s.seed, ep))
+                arena, env, obs, info = reset_training_episode(envs, arenas, s.seed, ep)
                 agent.start_episode(newest_frame(obs["image"]), obs["goal"])
                 ep_return, ep_steps, losses = 0.0, 0, []
                 while True:
