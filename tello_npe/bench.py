@@ -7,6 +7,7 @@ WHAT is one of:
   env     environment steps per second with the camera on (twin + render + teacher), one process
   render  twin render time per frame at several sizes
   update  one training update of the Q-network, part by part (torch, one thread)
+  dqn     training throughput of the npe loop against Stable-Baselines3's DQN, side by side (`tello-npe bench dqn --help`)
   mocap   NatNet parse cost, bridge latency, parser fuzzing (`tello-npe bench mocap --help`)
   tello   the mock Tello's video as djitellopy decodes it (`tello-npe bench tello --help`)
   flight  decision latency and success of real `fly --sim` flights (`tello-npe bench flight --help`)
@@ -36,6 +37,7 @@ EXTERNAL = {
     "tello": ("sim.bench_tello", "main"),
     "flight": ("tello_npe.flight.benchmark", "main"),
     "update": ("tello_npe.learn.update_bench", "main"),
+    "dqn": ("tello_npe.learn.throughput_bench", "main"),
 }
 
 DEFAULT_MODEL = "models/npe.onnx"
@@ -163,6 +165,19 @@ def _figures_update() -> list[Figure]:
                    f"{base_name}: {statistics.median(base):.2f} ms", "tello-npe bench update")]
 
 
+def _figures_dqn() -> list[Figure]:
+    from tello_npe.learn.throughput_bench import measure
+
+    m = measure(episodes=25, learning_starts=50)  # about 800 steps each, 250 updates
+    ours, sb3 = m["ours"], m["sb3"]
+    return [Figure(f"npe training loop, env steps/s ({m['arena']}, {m['image_size']} px x {m['frame_stack']}, batch "
+                   f"{m['batch_size']}, update every {m['train_frequency']})", round(ours["steps_per_second"], 1), None,
+                   "steps/s", ">= SB3 DQN", f"SB3 DQN, same network and env: {sb3['steps_per_second']:.1f}",
+                   "tello-npe bench dqn --episodes 40 --repeats 3"),
+            Figure("npe training loop, updates/s (same run)", round(ours["updates_per_second"], 1), None, "updates/s",
+                   ">= SB3 DQN", f"SB3 DQN: {sb3['updates_per_second']:.1f}", "tello-npe bench dqn")]
+
+
 def _figures_mocap() -> list[Figure]:
     from mocap import bench as mb
     from mocap import natnet as nn
@@ -227,7 +242,8 @@ def _round(v, digits):
     return None if v is None else round(v, digits)
 
 
-TABLE = {"env": _figures_env, "render": _figures_render, "update": _figures_update, "mocap": _figures_mocap,
+TABLE = {"env": _figures_env, "render": _figures_render, "update": _figures_update, "dqn": _figures_dqn,
+         "mocap": _figures_mocap,
          "tello": _figures_tello, "flight": _figures_flight}
 """The table's benchmarks, in the order they run (the flights last: they take the longest)."""
 

@@ -24,14 +24,16 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "guard": ("tello_npe.flight.guard", "land the Tello when the flight process dies or stops sending (fly starts it)"),
     "replay": ("tello_npe.flight.replay", "replay a flight log: what happened, what another policy would do"),
     "calibrate": ("tello_npe.flight.calibrate", "measure the drone's rc scale and response from flight logs"),
-    "campaign": ("sim.campaign", "fly --sim under every fault profile and lying model; one table of how each ended"),
+    "campaign": ("sim.campaign", "flights under every fault profile, lying model, pose forgery and a killed flight process; one table of how each ended"),
+    "compare": ("tello_npe.learn.compare", "train, export and evaluate every method on the same layouts (Ray jobs); "
+                "regenerate docs/results.md"),
     "bench": ("tello_npe.bench", "every benchmark in one table (or one benchmark: bench NAME)"),
     "camera": ("tello_npe.camera_cli", "calibrate the drone's camera (writes camera.toml)"),
 }
 
 
 EXTRAS = {"torch": "train", "onnx": "train", "matplotlib": "train", "pybullet": "sim", "gymnasium": "sim",
-          "stable_baselines3": "dev"}
+          "stable_baselines3": "dev", "ray": "dev"}
 """A package a command imports -> the extra of pyproject.toml that brings it."""
 
 
