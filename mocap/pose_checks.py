@@ -65,14 +65,20 @@ def frame_delta(new: int, old: int) -> int:
 
 
 def check_values(position, orientation, limits: PoseLimits = LIMITS) -> str | None:
-    """None, or what is wrong with the numbers themselves."""
-    values = (*position, *orientation)
-    if len(position) != 3 or len(orientation) != 4 or not all(math.isfinite(v) for v in values):
+    """None, or what is wrong with the numbers themselves. (Every pose message comes through here, on the
+    subscriber's thread and under the pose source's lock: written out, without generators.)"""
+    if len(position) != 3 or len(orientation) != 4:
         return f"non-finite or malformed pose {list(position)} {list(orientation)}"
-    far = max(abs(v) for v in position)
+    x, y, z = position
+    qx, qy, qz, qw = orientation
+    isfinite = math.isfinite
+    if not (isfinite(x) and isfinite(y) and isfinite(z) and isfinite(qx) and isfinite(qy) and isfinite(qz)
+            and isfinite(qw)):
+        return f"non-finite or malformed pose {list(position)} {list(orientation)}"
+    far = max(abs(x), abs(y), abs(z))
     if far > limits.max_abs_coordinate_m:
         return f"position {far:.1f} m from the origin (limit {limits.max_abs_coordinate_m:g} m)"
-    norm = math.sqrt(sum(v * v for v in orientation))
+    norm = math.sqrt(qx * qx + qy * qy + qz * qz + qw * qw)
     if abs(norm - 1.0) > limits.quaternion_norm_tolerance:
         return f"orientation is not a unit quaternion (norm {norm:.3f})"
     return None
@@ -169,7 +175,7 @@ class PoseChecker:
         problem = check_values(pose.position, pose.orientation, lim)
         if problem is not None:
             return self._forgery(st, now_ns, "values", problem)
-        position = tuple(float(v) for v in pose.position)
+        position = tuple(map(float, pose.position))
         fields = (pose.frame_number, position, tuple(pose.orientation), pose.flags, pose.capture_time_ns, pose.id)
         static = name in self.static_bodies
         tracked = bool(pose.tracking_valid)

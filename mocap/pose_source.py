@@ -101,6 +101,8 @@ class PoseSource:
 
     def take_events(self) -> list[str]:
         """The event lines (forgeries, rejected or unsigned samples, recoveries) since the last call."""
+        if not self._events and not self.events_dropped:  # the usual case, without waiting for a callback's lock
+            return []
         with self._lock:
             out = list(self._events)
             self._events.clear()
@@ -142,7 +144,21 @@ class PoseSource:
         payload = sample.payload.to_bytes()
         att = sample.attachment
         att = None if att is None else att.to_bytes()
-        source = wire.stream_id(att)
+        # The signature (once per message) and the payload are checked before taking the lock: they are pure
+        # functions of the sample and of a key fixed at start, and the flight loop takes this lock at every tick
+        # (latest_with_age), so it waits only for the per-body checks below. What a failure does is unchanged
+        # and still decided under the lock, in the same order (too many names, signature, payload).
+        source, unsigned, pose, undecodable = wire.stream_id(att), None, None, None
+        if self._key is not None:
+            try:
+                source = wire.verify(self._key, key, payload, att)
+            except wire.WireError as exc:
+                unsigned = exc
+        if unsigned is None:
+            try:
+                pose = wire.decode_pose(payload, name)
+            except wire.WireError as exc:
+                undecodable = exc
         with self._cond:
             if name not in self.checker.bodies and len(self.checker.bodies) >= MAX_BODIES:
                 # no state for ever more names (a forger could invent them): take no new body
@@ -150,22 +166,18 @@ class PoseSource:
                 self._event(("*", "names"), f"mocap: refused a pose of {name!r}: more than {MAX_BODIES} "
                             "body names seen", now)
                 return
-            if self._key is not None:
-                try:
-                    source = wire.verify(self._key, key, payload, att)
-                except wire.WireError as exc:
-                    self.unauthenticated += 1
-                    self.forgeries += 1
-                    self.checker.forged(name, now, f"not signed by the bridge ({exc})")
-                    self._suspected.add(name)
-                    self._event((name, "signature"), f"mocap: {name}: refused a pose not signed with this "
-                                f"user's key ({exc}); tracking of {name} treated as lost", now)
-                    return
-            try:
-                pose = wire.decode_pose(payload, name)
-            except wire.WireError as exc:
+            if unsigned is not None:
+                exc = unsigned
+                self.unauthenticated += 1
+                self.forgeries += 1
+                self.checker.forged(name, now, f"not signed by the bridge ({exc})")
+                self._suspected.add(name)
+                self._event((name, "signature"), f"mocap: {name}: refused a pose not signed with this "
+                            f"user's key ({exc}); tracking of {name} treated as lost", now)
+                return
+            if undecodable is not None:
                 self.rejected += 1
-                self._event(("*", "decode"), f"mocap: {name}: rejected a pose payload: {exc}", now)
+                self._event(("*", "decode"), f"mocap: {name}: rejected a pose payload: {undecodable}", now)
                 return
             verdict = self.checker.check(name, pose, now, source)
             if verdict.problem is not None:
@@ -210,12 +222,18 @@ class PoseSource:
             return sorted(self._latest)
 
     def _entry(self, name: str):
-        """(pose, received ns) with the tracking flag cleared while the body is suspect (lock not held)."""
-        with self._lock:
-            entry = self._latest.get(name)
-            if entry is not None and self.checker.suspect(name, time.monotonic_ns()):
-                pose, t = entry
-                entry = (pose._replace(flags=pose.flags & ~wire.FLAG_TRACKING_VALID), t)
+        """(pose, received ns) with the tracking flag cleared while the body is suspect (lock not held).
+
+        Read without the lock: the flight loop calls this at every tick, and a subscriber callback holds the lock
+        for all of a pose's checks (and keeps it while the OS runs something else). Both reads are single
+        operations the interpreter does atomically: the newest accepted entry (replaced whole, never changed in
+        place) and the body's `lost_until_ns` (set before a refused pose's callback returns). Each answer is
+        the one the lock would give at a moment between the two reads: a forgery refused in between is seen
+        at the next call, as a pose arriving just after this one would be."""
+        entry = self._latest.get(name)
+        if entry is not None and self.checker.suspect(name, time.monotonic_ns()):
+            pose, t = entry
+            entry = (pose._replace(flags=pose.flags & ~wire.FLAG_TRACKING_VALID), t)
         return entry
 
     def latest(self, name: str) -> wire.Pose | None:

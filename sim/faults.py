@@ -9,6 +9,7 @@ description = "lossy wifi"   # optional
 
 [tello]
 drop_commands = 0.2          # fraction of received commands silently lost (no action, no reply)
+lose_first = ["takeoff"]     # these commands (first word) are lost the first time they arrive
 reply_delay_s = 0.3          # every reply sent this late (the command acts at once)
 reply_jitter_s = 0.1         # plus a uniform 0..jitter extra delay
 error_commands = ["takeoff"] # these commands (first word) answer `error_reply` and do nothing
@@ -94,6 +95,7 @@ class TelloFaults:
 
     seed: int = field(default=0, metadata=_SEED)
     drop_commands: float = field(default=0.0, metadata=_PROBABILITY)
+    lose_first: tuple[str, ...] = ()  # these commands (first word) are lost, unanswered, the first time they arrive
     reply_delay_s: float = field(default=0.0, metadata=within(0, 10, "s"))  # beyond djitellopy's 7 s timeout
     reply_jitter_s: float = field(default=0.0, metadata=within(0, 10, "s"))
     error_commands: tuple[str, ...] = ()
@@ -189,12 +191,14 @@ def parse_tello(section: dict[str, Any], src: str, seed: int) -> TelloFaults:
     """Validate a [tello] table into ``TelloFaults``; its seed is the profile's unless it sets its own."""
     faults = dataclass_from_table(TelloFaults, section, src, "[tello] ", FaultProfileError,
                                   base=TelloFaults(seed=seed))
-    if not all(c.strip() for c in faults.error_commands):
-        raise FaultProfileError(f"{src}: [tello] key 'error_commands' must be a list of command names, got "
-                                f"{section['error_commands']!r}")
+    for key in ("error_commands", "lose_first"):
+        if not all(isinstance(c, str) and c.strip() for c in getattr(faults, key)):
+            raise FaultProfileError(f"{src}: [tello] key '{key}' must be a list of command names, got "
+                                    f"{section[key]!r}")
     if not faults.error_reply:
         raise FaultProfileError(f"{src}: [tello] key 'error_reply' must be a non-empty string, got ''")
-    return replace(faults, error_commands=tuple(c.strip() for c in faults.error_commands))
+    return replace(faults, error_commands=tuple(c.strip() for c in faults.error_commands),
+                   lose_first=tuple(c.strip() for c in faults.lose_first))
 
 
 def parse_profile(data: dict[str, Any], src: str, name: str | None = None) -> FaultProfile:
@@ -259,8 +263,13 @@ class TelloFaultInjector:
         self._err = rng("error_commands")
         self._state = rng("drop_state")
         self._video = rng("drop_video")
+        self._lost_once: set[str] = set()
 
     def drop_command(self, command: str) -> bool:
+        word = command.strip().split(" ", 1)[0] if command.strip() else ""
+        if word in self.faults.lose_first and word not in self._lost_once:
+            self._lost_once.add(word)  # a datagram the Wi-Fi ate: the drone never heard it
+            return True
         p = self.faults.drop_commands
         return p > 0 and self._cmd.random() < p
 

@@ -210,3 +210,124 @@ def _extrusion_distance(horizontal: np.ndarray, z: np.ndarray, height: np.ndarra
     d = np.where(inside, np.maximum(horizontal, vertical),
                  np.hypot(np.maximum(horizontal, 0.0), np.maximum(vertical, 0.0)))
     return d.min(axis=1)
+
+
+def footprint_radius(obstacle) -> float:
+    """The radius (m) of the smallest circle about the obstacle's (x, y) that holds its whole footprint."""
+    if obstacle.shape == "cylinder":
+        return float(obstacle.radius)
+    return 0.5 * math.hypot(obstacle.size[0], obstacle.size[1])
+
+
+class ObstacleIndex:
+    """The obstacles, with each footprint's bounding circle, to find the few that can matter near a point or
+    along a path without computing an exact distance to every one. Pure: built once, then only read.
+
+    Every answer is a superset of what can matter, in the obstacles' own order: an obstacle is left out only
+    when its bounding circle (centre (x, y), `footprint_radius`) proves it farther than asked, so that an exact
+    computation over the answer (the supervisor's keep-out and held-command check, `clearance`) gives the same
+    result as over all obstacles, bit for bit (tests/test_flight_latency.py). The footprint lies inside its
+    circle, so its signed distance from a point is at least the distance to the centre less the radius, and
+    (the centre lies inside the footprint) at most the distance to the centre.
+
+    The circles are sorted along the axis their centres spread most on: a query reads only the slab of
+    centres within reach on that axis (a binary search), then bounds those few with arrays. Obstacles larger
+    than `BIG` (walls) are in every slab. With `SMALL` obstacles or fewer (a room of a few boxes) the same bounds
+    are taken one obstacle at a time, without arrays, which would cost more than they save there. 10,000 posts:
+    about 50 us a query.
+    """
+
+    SMALL = 16
+    BIG = 2.0
+    """m: a footprint radius above this (a wall) puts the obstacle in every slab, so that the slabs stay narrow."""
+    SLACK = 1e-9
+    """m added in favour of keeping an obstacle, for the floating-point difference between the arrays' distances
+    and the exact ones (1e-13 m at 500 m from the origin)."""
+
+    def __init__(self, obstacles):
+        self.obstacles = tuple(obstacles)
+        obs = self.obstacles
+        cx = np.array([float(o.x) for o in obs], dtype=float)
+        cy = np.array([float(o.y) for o in obs], dtype=float)
+        r = np.array([footprint_radius(o) for o in obs], dtype=float) + self.SLACK
+        self._cx, self._cy, self._r = cx, cy, r
+        self._h = np.array([float(o.height) for o in obs], dtype=float)
+        self._axis = 0 if len(obs) == 0 or np.ptp(cx) >= np.ptp(cy) else 1
+        along = cx if self._axis == 0 else cy
+        big = r > self.BIG
+        self._big = np.flatnonzero(big)
+        small = np.flatnonzero(~big)
+        order = np.argsort(along[small], kind="stable")
+        self._order = small[order]  # the small ones' indices, by their centre on the axis
+        self._along = along[self._order]
+        self._reach = float(r[small].max()) if len(small) else 0.0  # the largest small footprint radius
+        self._circles = tuple(zip(cx.tolist(), cy.tolist(), r.tolist()))  # for the few-obstacle queries
+
+    def __len__(self) -> int:
+        return len(self.obstacles)
+
+    def _slab(self, lo: float, hi: float) -> np.ndarray:
+        """Indices of the obstacles whose circle may reach the axis interval lo..hi (unsorted)."""
+        i0 = int(np.searchsorted(self._along, lo - self._reach, "left"))
+        i1 = int(np.searchsorted(self._along, hi + self._reach, "right"))
+        part = self._order[i0:i1]
+        return np.concatenate((part, self._big)) if len(self._big) else part
+
+    def _pick(self, index: np.ndarray, keep: np.ndarray) -> tuple:
+        obs = self.obstacles
+        return tuple(obs[i] for i in np.sort(index[keep]))
+
+    def near_point(self, px: float, py: float, distance: float) -> tuple:
+        """The obstacles whose footprint may come within `distance` (m) of (px, py), horizontally."""
+        if not (math.isfinite(px) and math.isfinite(py)):
+            return self.obstacles
+        if len(self.obstacles) <= self.SMALL:
+            hypot, cut = math.hypot, distance + self.SLACK
+            return tuple(o for o, (cx, cy, r) in zip(self.obstacles, self._circles)
+                         if not hypot(cx - px, cy - py) - r >= cut)
+        p = px if self._axis == 0 else py
+        idx = self._slab(p - distance, p + distance)
+        lower = np.hypot(self._cx[idx] - px, self._cy[idx] - py) - self._r[idx]
+        return self._pick(idx, ~(lower >= distance + self.SLACK))
+
+    def near_path(self, px: float, py: float, ux: float, uy: float, length: float, distance: float) -> tuple:
+        """The obstacles whose footprint may come within `distance` (m) of the segment from (px, py) along the
+        unit direction (ux, uy) for `length` m, horizontally."""
+        if not all(map(math.isfinite, (px, py, ux, uy, length))):
+            return self.obstacles
+        length = max(0.0, length)
+        if len(self.obstacles) <= self.SMALL:
+            out, cut = [], distance + self.SLACK
+            for o, (cx, cy, r) in zip(self.obstacles, self._circles):
+                dx, dy = cx - px, cy - py
+                t = min(max(dx * ux + dy * uy, 0.0), length)
+                if not math.hypot(dx - t * ux, dy - t * uy) - r >= cut:
+                    out.append(o)
+            return tuple(out)
+        p, u = (px, ux) if self._axis == 0 else (py, uy)
+        idx = self._slab(min(p, p + u * length) - distance, max(p, p + u * length) + distance)
+        dx, dy = self._cx[idx] - px, self._cy[idx] - py
+        t = np.clip(dx * ux + dy * uy, 0.0, length)
+        lower = np.hypot(dx - t * ux, dy - t * uy) - self._r[idx]
+        return self._pick(idx, ~(lower >= distance + self.SLACK))
+
+    def clearance(self, point, body_radius: float = 0.0) -> float:
+        """`clearance(point, obstacles, body_radius)`, the same number, from the few obstacles that can be nearest."""
+        px, py, pz = float(point[0]), float(point[1]), float(point[2])
+        if len(self.obstacles) <= self.SMALL or not all(map(math.isfinite, (px, py, pz))):
+            return clearance(point, self.obstacles, body_radius)
+        p = px if self._axis == 0 else py
+
+        def bounds(idx):
+            centre = np.hypot(self._cx[idx] - px, self._cy[idx] - py)
+            vertical = np.maximum(pz - self._h[idx], -pz)
+            # distance_to_obstacle is at least the lower and at most the upper (the centre is in the footprint)
+            return np.maximum(centre - self._r[idx], vertical), np.hypot(centre, np.maximum(vertical, 0.0))
+
+        first = self._slab(p - 1.0, p + 1.0)  # those within a metre on the axis give a first upper bound
+        if not len(first):
+            first = np.arange(len(self.obstacles))
+        cut = float(np.min(bounds(first)[1]))
+        idx = self._slab(p - cut, p + cut)  # beyond it every lower bound exceeds the cut
+        lower, _ = bounds(idx)
+        return clearance(point, self._pick(idx, lower <= cut + self.SLACK), body_radius)

@@ -287,6 +287,20 @@ def test_video_freeze_hovers_and_the_flight_goes_on(work):
 
 
 @pytest.mark.slow
+def test_a_lost_takeoff_is_sent_again_and_the_flight_goes_on(work):
+    # The Wi-Fi eats the first `takeoff`: the drone never heard it and stays at height 0, so the link sends it
+    # again (before, the flight waited out its 15 s and aborted: 4 of 20 lossy campaign flights).
+    prof = _profile(work, "losttakeoff", "[tello]\nlose_first = ['takeoff']\n")
+    log_path = work["dir"] / "losttakeoff.mcap"
+    code, out, err, twin = fly("--arena", work["open"], "--goal=3.0,0.0", "--model", work["model"], "--faults", prof,
+                               "--log", str(log_path))
+    assert code == 0, err[-3000:]
+    data = read_flight_log(log_path)
+    assert "FLYING" in states(data) and data.summary["outcome"].startswith("success")
+    assert twin["phase"] == "landed" and not twin["crashed"]
+
+
+@pytest.mark.slow
 def test_lost_link_lands_and_keeps_trying(work):
     prof = _profile(work, "linkloss", "[tello]\nlink_loss = { after_s = 5.0, duration_s = 2.0 }\n")
     log_path = work["dir"] / "linkloss.mcap"

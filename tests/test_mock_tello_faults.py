@@ -55,6 +55,14 @@ def test_dropped_commands_get_no_reply_and_no_action(tello_rig):
     assert tello_rig.state().phase == "landed"  # a lost command does nothing
 
 
+def test_commands_lost_the_first_time_only(tello_rig):
+    tello, mock = tello_rig.tello, tello_rig.mock
+    mock.set_faults(TelloFaults(lose_first=("battery?",)))
+    first = tello.send_command_with_return("battery?", timeout=1)
+    assert first.startswith("Aborting") and mock.stats.commands_dropped == 1
+    assert tello.query_battery() > 0 and tello.query_battery() > 0  # then answered every time
+
+
 def test_delayed_replies(tello_rig):
     tello, mock = tello_rig.tello, tello_rig.mock
     t0 = time.monotonic()

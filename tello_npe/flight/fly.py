@@ -46,6 +46,7 @@ before the log closes) makes a collision the flight's outcome.
 from __future__ import annotations
 
 import argparse
+import bisect
 import gc
 import math
 import os
@@ -66,7 +67,7 @@ from tello_npe.flight.supervisor import (Action, Decision, Geofence, Inputs, Sta
 from tello_npe.flight.log import FlightLogWriter
 from tello_npe.flight.summary import FlightSummary, PathMeter, obstacles_to_json, percentile
 from tello_npe.flight.tello_link import RC_HOLD_S
-from tello_npe.geometry import clearance, goal_vector, yaw_from_quaternion
+from tello_npe.geometry import ObstacleIndex, goal_vector, yaw_from_quaternion
 from tello_npe.observation import (DEFAULT_DISTANCE_SCALE, CanonicalView, TimedFrameStack, TimedStack, goal_features,
                                    preprocess_frame)
 from tello_npe.tomlfile import dataclass_from_table, read_toml, within
@@ -360,6 +361,7 @@ class Flight:
         self.model_error, self.cfg, self.settings, self.drone = model_error, supervisor_config, settings, drone
         self.dry_run, self.body_radius = dry_run, body_radius
         self.obstacles = list(obstacles if clearance_obstacles is None else clearance_obstacles)
+        self._clearance_index = ObstacleIndex(self.obstacles)
         self.ground_truth, self.truth = ground_truth, None
         self.wake, self.frames = wake, frames
         self.preflight_errors = tuple(preflight_errors)
@@ -409,6 +411,35 @@ class Flight:
         self._emergency_sent = 0
         self._preprocess_ms = None
         self._ticks = 0
+        self.warm_ups = 0  # inferences before the first decision, answers thrown away (_warm_up)
+        self.arena_check_ms: float | None = None
+        self._check_arena_cost(arena, settings, goal)
+
+    def _check_arena_cost(self, arena, settings: FlightSettings, goal: GoalSpec) -> None:
+        """Before takeoff: what the arena's obstacles cost one decision (`arena_check_seconds`, at the start pose
+        and on the way to the goal). Over the loop's budget the flight is refused, with the arena and its obstacle
+        count named; over the latency target it is a WARNING (stderr and the log)."""
+        known = self.supervisor.obstacles
+        if not known and not self.obstacles:
+            return
+        start = (*(float(v) for v in arena.start_xy), settings.altitude)
+        target = goal.position
+        if target is None and goal.body is not None and goal.body in arena.goals:
+            target = arena.goals[goal.body].position
+        points = [start] if target is None else [
+            (start[0] + f * (target[0] - start[0]), start[1] + f * (target[1] - start[1]), start[2])
+            for f in (0.0, 0.25, 0.5, 0.75, 1.0)]
+        period = 1.0 / (settings.rate_hz if settings.rate_hz > 0 else VIDEO_RATE_HZ)
+        seconds = arena_check_seconds(self.supervisor, self._clearance_index, points, self.body_radius,
+                                      stop_above=period * ARENA_BUDGET_FRACTION)
+        self.arena_check_ms = seconds * 1e3
+        refusal, warning = arena_cost_verdict(seconds, period, str(arena.source), arena.name,
+                                              max(len(known), len(self.obstacles)), ARENA_BUDGET_FRACTION)
+        if refusal:
+            self.preflight_errors += (refusal,)
+        if warning:
+            print(warning, file=self.stream)
+            self.log.event(self.ns(time.perf_counter()), warning, "WARNING")
 
     # -- helpers -------------------------------------------------------------------------------------
 
@@ -451,16 +482,21 @@ class Flight:
             self.fault = f"the guard took over ({self.guard.took_over})"
             self.log.event(self.ns(now), self.fault, "ERROR")
         decision = self.supervisor.step(self._inputs(now, sensed, velocity))
-        if self.guard is not None:  # the heartbeat: this process is alive and deciding (a few microseconds)
-            self.guard.beat(self.guard_mode(), decision.state.value)
-        rc = self._execute(decision, sensed.state_age)
-        t_sent = time.perf_counter()
+        try:
+            rc = self._execute(decision, sensed.state_age)
+            t_sent = time.perf_counter()
+        finally:  # the heartbeat (this process is alive and deciding), once the command is out: writing the
+            # guard's pipe wakes the guard process, which on a busy machine can take this core before `sendto`
+            if self.guard is not None:
+                self.guard.beat(self.guard_mode(), decision.state.value)
         latency = None
         if velocity is not None and rc is not None and t_frame is not None:
             latency = (t_sent - t_frame) * 1e3
             self.latencies_ms.append(latency)
         self._record(now, sensed, chw, decision, record, rc, t_sent, latency)
         self._status(now, decision, sensed.goal, sensed.position, sensed.pose_age, record)
+        if velocity is None and chw is not None and self._warm_up_due(decision):
+            self._warm_up(t_frame, sensed)
         self._ticks += 1
         if gc.get_count()[0] > 700:
             gc.collect(0 if self._ticks % 50 else 1)
@@ -479,8 +515,6 @@ class Flight:
             goal_pose, goal_age = self._pose(self.goal_spec.body)
             if goal_pose is not None:
                 self._goal_last = tuple(float(v) for v in goal_pose.position)
-        for event in self.poses.take_events():  # forged or refused poses: the log keeps every one
-            self.log.event(self.ns(now), event, "WARNING")
         state, state_age, state_new = self.link.poll_state(now)
         if state and "bat" in state:
             self._battery = float(state["bat"])
@@ -531,6 +565,8 @@ class Flight:
         """Everything the log keeps of this pass, after the command went out."""
         if decision.state is State.FLYING and self._heading is None and s.yaw is not None:
             self._heading = s.yaw
+        for event in self.poses.take_events():  # forged or refused poses: the log keeps every one
+            self.log.event(self.ns(now), event, "WARNING")
         if s.frame is not None:
             self.log.camera(self.ns(s.t_frame), s.frame)
             if chw is not None:
@@ -540,9 +576,9 @@ class Flight:
             self.log.pose(self.ns(now), self.drone, s.pose.position, s.pose.orientation)
             if self.supervisor.state in (State.TAKING_OFF, State.FLYING, State.HOLDING, State.LANDING):
                 self.path.add(s.position)
-                if self.obstacles:
+                if self.obstacles:  # the index: the same number as over every obstacle, from the few nearest
                     self.min_clearance = min(self.min_clearance,
-                                             clearance(s.position, self.obstacles, self.body_radius))
+                                             self._clearance_index.clearance(s.position, self.body_radius))
         gpose = s.goal_pose
         if gpose is not None and self._last_pose_frame.get(self.goal_spec.body) != gpose.frame_number:
             self._last_pose_frame[self.goal_spec.body] = gpose.frame_number
@@ -570,6 +606,31 @@ class Flight:
                 self.log.event(self.ns(now), f"{decision.state.value}: {decision.reason}", level)
         self._last_decision = decision
         self._loop_times.append(now)
+
+    def _warm_up_due(self, decision: Decision) -> bool:
+        """Whether to run the policy once more before its first decision: on every new frame before takeoff and
+        while taking off (not in the air, where each frame is a decision)."""
+        return decision.state in (State.PREFLIGHT, State.TAKING_OFF) and self.policy is not None \
+            and self._stack is not None and len(self._stack) > 0
+
+    def _warm_up(self, t_frame, s: "Sensed") -> None:
+        """One inference on the real stack, its answer thrown away, after this tick's command went out: the first
+        decision in the air then finds onnxruntime's buffers and the caches warm instead of as the model's load left
+        them seconds before (docs/flight.md, Benchmarks). Never fails a tick: a broken model shows at its first
+        real decision, which lands."""
+        if s.position is None or s.yaw is None or s.goal is None:
+            return
+        try:
+            if self._goal_stack is not None:
+                if not len(self._goal_stack):
+                    return
+                gf = self._goal_stack.stacked(t_frame)
+            else:
+                gf = goal_features(*goal_vector(s.position[:2], s.yaw, s.goal[:2]), self._scale)
+            self.policy.act(self._stack.stacked(t_frame), gf)
+            self.warm_ups += 1
+        except Exception:
+            pass
 
     def _push_goal(self, t_frame, position, yaw, goal, goal_vector) -> None:
 
@@ -816,6 +877,58 @@ class Flight:
                              crashed=crashed)
 
 
+VIDEO_RATE_HZ = 30.0
+"""Hz: the Tello's video rate, at which the loop decides unless `rate_hz` says otherwise."""
+ARENA_BUDGET_FRACTION = 0.25
+"""Of the decision period (33 ms at the video rate): the most the arena's obstacle checks may take per decision
+before takeoff is refused. Inference, preprocessing and a busy machine need the rest; beyond it the loop falls
+behind the video (29 -> 5.8 decisions/s was seen with 10,000 obstacles and no index)."""
+ARENA_WARN_S = 0.001
+"""s: obstacle checks slower than this per decision get a WARNING: half the 2 ms decision-latency target."""
+
+
+def arena_check_seconds(supervisor: Supervisor, clearance_index: ObstacleIndex, points, body_radius: float,
+                        speed: float | None = None, repeats: int = 3, stop_above: float = math.inf) -> float:
+    """The CPU time (s) one decision spends on the arena's obstacles: the supervisor's command clamp (keep-out
+    and held-command check; `Supervisor.clamped_command`, as if flying, a dry run too) at full speed in eight
+    headings, plus the clearance report of one pose. The worst over `points` (x, y, z) and headings, each the
+    fastest of `repeats` runs (this thread's CPU clock: time the machine gives other work does not count). Stops
+    early once above `stop_above`."""
+    speed = supervisor.config.max_horizontal_speed if speed is None else speed
+    worst = 0.0
+    for point in points:
+        for k in range(8):
+            yaw = k * math.pi / 4
+            best = math.inf
+            for _ in range(repeats):
+                t0 = time.thread_time_ns()
+                supervisor.clamped_command(point, yaw, (speed, 0.0, 0.0, 0.0), steer=True)
+                clearance_index.clearance(point, body_radius)
+                best = min(best, (time.thread_time_ns() - t0) * 1e-9)
+            worst = max(worst, best)
+            if worst > stop_above:
+                return worst
+    return worst
+
+
+def arena_cost_verdict(seconds: float, period: float, source: str, name: str, count: int,
+                       budget_fraction: float = ARENA_BUDGET_FRACTION,
+                       warn_above: float = ARENA_WARN_S) -> tuple[str | None, str | None]:
+    """(a preflight refusal or None, a warning or None) for obstacle checks costing `seconds` per decision in
+    the arena `name` read from `source` with `count` obstacles, the loop deciding every `period` s. Pure."""
+    budget = budget_fraction * period
+    what = f"arena {name!r} ({source}, {count} obstacles)"
+    if seconds > budget:
+        return (f"{what}: its obstacle checks take {seconds * 1e3:.1f} ms per decision at the start pose or on the "
+                f"way to the goal, over the loop's budget of {budget * 1e3:.1f} ms ({budget_fraction:.0%} of the "
+                f"{period * 1e3:.0f} ms decision period): the loop could not keep its rate; fly with fewer "
+                "obstacles (only those of the room)"), None
+    if seconds > warn_above:
+        return None, (f"WARNING: {what}: its obstacle checks take {seconds * 1e3:.1f} ms per decision (more than "
+                      f"{warn_above * 1e3:.1f} ms): the decision latency will be longer by that much")
+    return None, None
+
+
 def canonical_view(camera, policy) -> CanonicalView | None:
     """How the flight's frames reach the policy: re-projected from the measured camera into the policy's canonical
     camera when both are known and differ; None (resized as they come) for an unmeasured camera or an older card."""
@@ -890,17 +1003,17 @@ def status_line(f: StatusFields, width: int) -> str:
 
 
 def _stack_stamps(history: list[tuple[float, int]], t: float, depth: int, interval: float) -> list[int]:
-    """The log stamps of the frames TimedFrameStack.stacked(t) picks (newest at or before each target)."""
+    """The log stamps of the frames TimedFrameStack.stacked(t) picks (newest at or before each target; the
+    oldest when none is). `history` is in arrival order, so a bisection finds what a backwards scan would."""
     out = []
     for k in range(depth - 1, -1, -1):
-        target = t - k * interval
-        chosen = history[0][1]
-        for stamp, ns in reversed(history):
-            if stamp <= target + 1e-9:
-                chosen = ns
-                break
-        out.append(chosen)
+        i = bisect.bisect_right(history, t - k * interval + 1e-9, key=_stamp_time) - 1
+        out.append(history[max(i, 0)][1])
     return out
+
+
+def _stamp_time(entry: tuple[float, int]) -> float:
+    return entry[0]
 
 
 def tello_readings(state: dict | None) -> dict:

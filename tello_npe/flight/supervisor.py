@@ -54,7 +54,7 @@ from typing import Sequence
 
 import numpy as np
 
-from tello_npe.geometry import body_to_world, horizontal_nearest_point, world_to_body
+from tello_npe.geometry import ObstacleIndex, body_to_world, horizontal_nearest_point, world_to_body
 from tello_npe.tomlfile import read_toml, table_values, within
 
 
@@ -499,6 +499,11 @@ class Supervisor:
     clamp then keeps `position + v * hold_horizon` inside the fence (instead of `prediction_horizon`, when
     longer) and the keep-out keeps the held command off every obstacle. None: only `prediction_horizon`
     and `obstacle_horizon`, for a drone that stops by itself when its commands stop.
+
+    The obstacles are indexed once (`tello_npe.geometry.ObstacleIndex`): at each tick the keep-out and the
+    held-command check run over the few obstacles that can act on that command (`_near_keep_out`,
+    `_near_held`), which gives the command computed over all of them, bit for bit
+    (tests/test_flight_latency.py), at a cost that does not grow with the arena.
     """
 
     def __init__(self, config: SupervisorConfig, geofence: Geofence, dry_run: bool = False,
@@ -509,6 +514,7 @@ class Supervisor:
         self.config = config
         self.geofence = geofence
         self.obstacles, self.body_radius = tuple(obstacles), float(body_radius)  # for the keep-out
+        self.index = ObstacleIndex(self.obstacles)  # the few obstacles that can matter at a tick (_clamp)
         self.dry_run = dry_run
         self.state = State.PREFLIGHT
         self.reason = "waiting for preflight checks"
@@ -911,7 +917,14 @@ class Supervisor:
         radius = self.config.goal_radius if x.goal_radius is None else x.goal_radius
         return math.hypot(float(x.goal[0]) - float(x.position[0]), float(x.goal[1]) - float(x.position[1])) < radius
 
-    def _clamp(self, x: Inputs, velocity) -> Command:
+    def clamped_command(self, position: Sequence[float], yaw: float, velocity: Sequence[float],
+                        steer: bool | None = None) -> Command:
+        """The command FLYING sends for the body velocity (vx, vy, vz, yaw rate) at this pose: speed caps, obstacle
+        keep-out, geofence, held-command check. Pure, and changes no state. `steer` True: with the obstacle checks
+        even in a dry run (what a flight would cost, for the flight's preflight timing)."""
+        return self._clamp(Inputs(now=0.0, position=position, yaw=yaw), velocity, steer)
+
+    def _clamp(self, x: Inputs, velocity, steer: bool | None = None) -> Command:
         c = self.config
         vx, vy, vz, wz = (float(v) for v in velocity)
         clamped = False
@@ -927,24 +940,52 @@ class Supervisor:
         wx, wy = body_to_world(vx, vy, yaw)
         kept_out = False
         hold = self.hold_horizon
-        steer = bool(self.obstacles) and not self.dry_run  # a dry run is carried by hand: nothing to steer
+        if steer is None:
+            steer = not self.dry_run  # a dry run is carried by hand: nothing to steer
+        steer = steer and bool(self.obstacles)
         if steer:
-            (wx, wy), kept_out = keep_out_velocity(x.position, (wx, wy), self.obstacles, c.obstacle_keep_out,
-                                                   c.obstacle_horizon, self.body_radius)
+            (wx, wy), kept_out = keep_out_velocity(x.position, (wx, wy), self._near_keep_out(x.position, wx, wy),
+                                                   c.obstacle_keep_out, c.obstacle_horizon, self.body_radius)
         # the geofence after the keep-out: it never lets a keep-out slide push the drone out. Held for
         # `hold_horizon` (the link lost right after this command), the command still ends inside the fence.
         horizon = c.prediction_horizon if hold is None else max(c.prediction_horizon, hold)
         (wx2, wy2, vz2), fenced = self.geofence.clamp_world_velocity(
             x.position, (wx, wy, vz), horizon, axes=2 if self.dry_run else 3)
         if steer and hold is not None:  # last: the fence's per-axis clamp may have turned the path towards a box
-            (wx2, wy2), held = held_velocity(x.position, (wx2, wy2), self.obstacles, hold, self.body_radius,
-                                             c.obstacle_keep_out)
+            (wx2, wy2), held = held_velocity(x.position, (wx2, wy2), self._near_held(x.position, wx2, wy2, hold),
+                                             hold, self.body_radius, c.obstacle_keep_out)
             kept_out = kept_out or held
         if fenced or kept_out:
             clamped = True
             vx, vy = world_to_body(wx2, wy2, yaw)
             vz = vz2
         return Command(Action.RC, (vx, vy, vz, wz), clamped, fenced, kept_out)
+
+
+    # -- the obstacles that can matter at this tick (the rest provably change nothing) ------------------
+
+    def _near_keep_out(self, position, vx: float, vy: float) -> tuple:
+        """The obstacles `keep_out_velocity` can act on for the world velocity (vx, vy): those whose footprint
+        may lie within keep_out + speed * obstacle_horizon of the body. Any other allows more approach speed than
+        the whole speed (its gap less the keep-out, over the horizon), and the keep-out never makes the velocity
+        faster, so leaving it out changes nothing: the command is the one computed over every obstacle."""
+        c = self.config
+        reach = c.obstacle_keep_out + math.hypot(vx, vy) * c.obstacle_horizon + self.body_radius
+        return self.index.near_point(float(position[0]), float(position[1]), reach)
+
+    def _near_held(self, position, vx: float, vy: float, hold: float) -> tuple:
+        """The obstacles `held_velocity` can act on for (vx, vy) held `hold` s: those whose footprint may come
+        within body_radius + keep_out + max(reach / 90, 2e-4) of the straight path (reach = speed * hold). Along
+        the path, every other obstacle is at least that margin m away from the body: its sphere trace never finds
+        contact (m > 1e-4) and passes `reach` within 91 of its 100 steps (each >= m >= reach / 90), so it leaves
+        the free distance as it is."""
+        speed = math.hypot(vx, vy)
+        reach = speed * hold
+        if reach <= 1e-9:
+            return ()  # held_velocity has nothing to slow
+        margin = max(reach / 90.0, 2e-4)
+        return self.index.near_path(float(position[0]), float(position[1]), vx / speed, vy / speed, reach,
+                                    self.body_radius + self.config.obstacle_keep_out + margin)
 
 
 def _box(fence: Geofence) -> str:

@@ -4,16 +4,27 @@
   to poll. The flight must be driven by arriving frames, so the reader's
   `frame` setter (called by its decoder thread for every decoded frame) is
   extended to call `on_frame(rgb, t_available)`: the loop wakes on a frame,
-  not on a timer.
+  not on a timer. Its decoder turns each frame into RGB through a PIL image
+  (`np.array(frame.to_image())`: four copies of 2 MB at 960x720, 30 M
+  instructions and 3.5-10 ms of CPU a frame on a busy 2-core machine, most of
+  it C copies that hold the GIL the loop waits for); ours takes PyAV's
+  `to_ndarray(format="rgb24")`, the same pixels from the same conversion
+  without the copies (3.2 M instructions, 0.2 ms).
 - State: djitellopy keeps the newest state packet as a fresh dict per packet
   in a module-wide table, with no timestamp. `poll_state` notices a new dict
-  and stamps it, which gives the age of the Tello state.
+  and stamps it, which gives the age of the Tello state. It reads the table
+  itself: every djitellopy method goes through a type-checking wrapper
+  (`enforce_types`) that costs more than what it wraps, at every tick.
 - Replies are matched first-in first-out and control commands block
   (polling every 0.1 s): takeoff and land therefore run on a worker thread,
   never in the loop; `Tello(retry_count=1)` so nothing is retried behind
   the supervisor's back.
-- rc: sent with `send_command_without_return`, not `send_rc_control`, whose
-  1 ms rate limit would silently drop a hover right after an rc.
+- rc: sent as djitellopy's `send_command_without_return` sends it (its one
+  module-wide socket, to the drone's address), not with `send_rc_control`,
+  whose 1 ms rate limit would silently drop a hover right after an rc; and
+  straight on that socket, without the method's type-checking wrapper and
+  its log line formatted for a logger that drops it (the rc is on the
+  decision's critical path).
 - Landing, "keep trying": the supervisor asks for a land every second until
   the Tello confirms it (its `ok`, or its own state on the ground; never the
   pose alone, which a fall satisfies too), each after an `rc 0 0 0 0`. While
@@ -57,6 +68,9 @@ STOP_S = 1.0
 reach a speed), with a tick's wait for that datagram."""
 RC_HOLD_S = LINK_OUTAGE_S + STOP_S
 """s: how long the flight assumes a command may stay in force with nothing after it (`Supervisor.hold_horizon`)."""
+TAKEOFF_RESEND_S = 4.0
+"""s: a Tello that heard `takeoff` has its motors up and its height above 0 well within this (about 2 s); still
+at 0 after it, the datagram was lost and `takeoff` goes again."""
 
 
 def parse_address(text: str) -> tuple[str, int]:
@@ -74,7 +88,8 @@ def parse_address(text: str) -> tuple[str, int]:
 
 
 def _notifying(base):
-    """A subclass of djitellopy's frame reader whose `frame` setter also calls `_on_frame`."""
+    """A subclass of djitellopy's frame reader whose `frame` setter also calls `_on_frame`, and whose decoder
+    converts frames to RGB with PyAV's `to_ndarray` (same pixels as djitellopy's PIL round trip, no copies)."""
 
     class NotifyingFrameRead(base):
         @property
@@ -88,6 +103,27 @@ def _notifying(base):
             if callback is not None:
                 callback(value, time.perf_counter())
 
+        def update_frame(self):
+            """djitellopy 2.5.0's `update_frame`, with `frame.to_ndarray(format="rgb24")` for
+            `np.array(frame.to_image())`: PyAV makes both from the same `reformat(format="rgb24")`."""
+            import av
+
+            from djitellopy.tello import TelloException
+
+            try:
+                for frame in self.container.decode(video=0):
+                    rgb = frame.to_ndarray(format="rgb24")
+                    if self.with_queue:
+                        self.frames.append(rgb)
+                    else:
+                        self.frame = rgb
+                    if self.stopped:
+                        self.container.close()
+                        break
+            except av.error.ExitError:
+                raise TelloException("Do not have enough frames for decoding, please try again or increase video "
+                                     "fps before get_frame_read()")
+
     return NotifyingFrameRead
 
 
@@ -96,9 +132,12 @@ class TelloLink:
 
     def __init__(self, host: str, port: int, on_frame: Callable[[np.ndarray, float], None],
                  takeoff_timeout: float = 15.0, land_wait: float = 12.0):
+        import djitellopy.tello as tello_module
         from djitellopy import Tello
 
         Tello.LOGGER.setLevel(logging.WARNING)  # it logs every command at INFO
+        self._tello_module = tello_module  # its module-wide socket (`client_socket`) and state table (`drones`)
+        self._drones = tello_module.drones
         self.host, self.port = host, port
         self.on_frame = on_frame
         self.takeoff_timeout, self.land_wait = takeoff_timeout, land_wait
@@ -106,6 +145,7 @@ class TelloLink:
         self.tello.address = (host, port)  # djitellopy always addresses port 8889; a mock may listen elsewhere
         self.video_error: str | None = None
         self.takeoff_result: str | None = None
+        self.takeoff_sends = 0  # takeoff datagrams sent (more than one: the first was lost)
         self.land_confirmed = False
         self.land_replies: list[str] = []  # what the Tello answered to land commands, in order
         self.commands_sent = 0
@@ -133,10 +173,11 @@ class TelloLink:
     def _open_video(self) -> None:
         from djitellopy.tello import BackgroundFrameRead
 
-        try:
-            reader = self.tello.get_frame_read()
-            reader.__class__ = _notifying(BackgroundFrameRead)
+        try:  # djitellopy's get_frame_read, with our reader: its decoder thread must run our update_frame
+            reader = _notifying(BackgroundFrameRead)(self.tello, self.tello.get_udp_video_address())
             reader._on_frame = self.on_frame
+            self.tello.background_frame_read = reader
+            reader.start()
             self._reader = reader
         except Exception as e:  # TelloException, av errors
             self.video_error = f"{type(e).__name__}: {e}"
@@ -146,8 +187,8 @@ class TelloLink:
 
     def poll_state(self, now: float) -> tuple[dict | None, float | None, bool]:
         """(newest state fields, their age in s, whether they are new since the last poll)."""
-        try:
-            state = self.tello.get_current_state()
+        try:  # Tello.get_current_state(), without its wrapper: the module-wide table of the drone's host
+            state = self._drones[self.tello.address[0]]["state"]
         except KeyError:  # the module-wide entry is gone (end())
             state = None
         new = bool(state) and state is not self._state_obj
@@ -159,7 +200,9 @@ class TelloLink:
     # -- commands -------------------------------------------------------------------------------------
 
     def send_rc(self, a: int, b: int, c: int, d: int) -> None:
-        self.tello.send_command_without_return(f"rc {int(a)} {int(b)} {int(c)} {int(d)}")
+        """`rc a b c d` on djitellopy's socket to the drone, as `send_command_without_return` sends it."""
+        self._tello_module.client_socket.sendto(f"rc {int(a)} {int(b)} {int(c)} {int(d)}".encode(),
+                                                self.tello.address)
         self.commands_sent += 1
 
     def request_takeoff(self) -> None:
@@ -184,6 +227,35 @@ class TelloLink:
     def emergency(self) -> None:
         self.tello.send_command_without_return("emergency")
 
+    def _responses(self) -> list:
+        """djitellopy's queue of replies from this drone (module-wide, first in first out)."""
+        return self._drones[self.tello.address[0]]["responses"]
+
+    def _on_the_ground(self) -> bool:
+        """The Tello's own state says height 0: a takeoff it heard would have it climbing by now."""
+        state = self._drones.get(self.tello.address[0], {}).get("state") or {}
+        try:
+            return int(state["h"]) <= 0
+        except (KeyError, TypeError, ValueError):  # no state yet, or a field we cannot read: not known
+            return False
+
+    def _take_off(self) -> str:
+        """`takeoff`, sent again every `TAKEOFF_RESEND_S` while the Tello's state still says it is on the ground
+        (the datagram was lost: a lossy Wi-Fi eats about one command in ten); the first reply, or "no reply" after
+        `takeoff_timeout`. Never sent again once the drone is off the ground, whatever the reply."""
+        responses = self._responses()
+        start = time.monotonic()
+        sent = None
+        while time.monotonic() - start < self.takeoff_timeout:
+            if sent is None or (time.monotonic() - sent > TAKEOFF_RESEND_S and self._on_the_ground()):
+                self._tello_module.client_socket.sendto(b"takeoff", self.tello.address)
+                self.takeoff_sends += 1
+                sent = time.monotonic()
+            if responses:
+                return responses.pop(0).decode("utf-8", "replace").rstrip("\r\n")
+            time.sleep(0.05)
+        return "no reply"
+
     def _work(self) -> None:
         while True:
             job = self._jobs.get()
@@ -191,11 +263,14 @@ class TelloLink:
                 return
             try:
                 if job == "takeoff":
-                    reply = self.tello.send_command_with_return("takeoff", timeout=int(math.ceil(self.takeoff_timeout)))
+                    reply = self._take_off()
                     self.takeoff_result = "ok" if reply.strip().lower() == "ok" else (reply or "no reply")
                     if self.takeoff_result == "ok":
                         self.tello.is_flying = True
                 elif job == "land":
+                    # A reply still queued is not this land's (a takeoff sent twice answers twice; a reply that
+                    # came after its command gave up): djitellopy would hand it to the land as its own.
+                    self._responses().clear()
                     reply = self.tello.send_command_with_return("land", timeout=int(math.ceil(self.land_wait)))
                     self.land_replies.append(reply.strip())
                     if reply.strip().lower() == "ok":
