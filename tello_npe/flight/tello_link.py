@@ -146,6 +146,7 @@ class TelloLink:
         self.video_error: str | None = None
         self.takeoff_result: str | None = None
         self.takeoff_sends = 0  # takeoff datagrams sent (more than one: the first was lost)
+        self._takeoff_replies_dropped = False
         self.land_confirmed = False
         self.land_replies: list[str] = []  # what the Tello answered to land commands, in order
         self.commands_sent = 0
@@ -268,9 +269,12 @@ class TelloLink:
                     if self.takeoff_result == "ok":
                         self.tello.is_flying = True
                 elif job == "land":
-                    # A reply still queued is not this land's (a takeoff sent twice answers twice; a reply that
-                    # came after its command gave up): djitellopy would hand it to the land as its own.
-                    self._responses().clear()
+                    # A takeoff sent twice may answer twice: the spare reply is not this land's, and djitellopy
+                    # would hand it to the land as its own. Drop it once, before the first land; after that every
+                    # queued reply answers a land (a retry's), and the first `ok` is the Tello's word.
+                    if self.takeoff_sends > 1 and not self._takeoff_replies_dropped:
+                        self._responses().clear()
+                        self._takeoff_replies_dropped = True
                     reply = self.tello.send_command_with_return("land", timeout=int(math.ceil(self.land_wait)))
                     self.land_replies.append(reply.strip())
                     if reply.strip().lower() == "ok":
