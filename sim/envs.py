@@ -42,6 +42,7 @@ from tello_npe.camera import CameraParams, same_view
 from tello_npe.observation import DEFAULT_DISTANCE_SCALE, CanonicalView, FrameStack, goal_features, preprocess_frame
 from sim.randomize import NOMINAL, Conditions, Randomization, apply_picture, light_direction, palette_colors
 from sim.surprise import surprise_layout
+from tello_npe.route import TEACHERS, RouteField
 from sim.twin import MotionParams, Twin
 
 
@@ -56,7 +57,7 @@ class TelloNPEEnv(gym.Env):
                  randomize_appearance: bool = True, physics_hz: float = 50.0,
                  motion: MotionParams | None = None, apf: APFParams | None = None,
                  teacher_view_deg: float | None = None, teacher_memory: bool = False, frame_spacing: int = 1,
-                 teacher_escape: str = "goal", camera: CameraParams | None = None,
+                 teacher_escape: str = "goal", teacher: str = "apf", camera: CameraParams | None = None,
                  randomization: Randomization | None = None,
                  surprise: int = 0, canonical: CameraParams | None = None, reproject: bool = True,
                  render_frames: bool = True, render_mode: str | None = None, seed: int | None = None):
@@ -75,6 +76,15 @@ class TelloNPEEnv(gym.Env):
         if teacher_memory and view is None:
             raise ValueError("TelloNPEEnv: teacher_memory needs teacher_view_deg")
         self.teacher_memory = bool(teacher_memory)
+        # teacher "routed" pulls at a carrot on the shortest path instead of at the goal (tello_npe.route): the
+        # same field without its local minima (a box on the line to the goal, a wall with a door, a cup).
+        if teacher not in TEACHERS:
+            raise ValueError(f"TelloNPEEnv: teacher {teacher!r} is none of {', '.join(TEACHERS)}")
+        if teacher == "routed" and teacher_memory:
+            raise ValueError("TelloNPEEnv: teacher_memory limits the plain APF teacher; the routed one reads the map")
+        self.teacher = teacher
+        self._route: RouteField | None = None
+        self._route_key: tuple | None = None  # (layout, altitude) the route was built for
         self._seen: list[frozenset[int]] = []  # per step: indices of the obstacles in the teacher's view
         # teacher_escape picks which way the teacher slides round an obstacle (apf.escape_sign): "drone"
         # ends its stall in front of a flat face (the lab's first box). Its repulsion gain is the authors' (1)
@@ -125,9 +135,15 @@ class TelloNPEEnv(gym.Env):
         return goal_features(*self._goal(), self.distance_scale)
 
     def teacher_velocity(self) -> np.ndarray:
-        """The APF teacher's continuous body-frame velocity (forward, left) for the current state, m/s."""
+        """The teacher's continuous body-frame velocity (forward, left) for the current state, m/s."""
         g = self.twin.layout.goal.position
         obstacles, params = self.twin.layout.obstacles, self.apf_params
+        if self.teacher == "routed":
+            key = (self.twin.layout, self.altitude)
+            if self._route is None or self._route_key[0] is not key[0] or self._route_key[1] != key[1]:
+                # once per layout: 10-140 ms, a few steps' time
+                self._route, self._route_key = RouteField.build(self.arena, *key), key
+            g = self._route.carrot(self.twin.position[:2])
         if self.teacher_memory:
             known = remembered(self._seen, self.frame_stack, self.frame_spacing)
             obstacles = [o for i, o in enumerate(obstacles) if i in known]

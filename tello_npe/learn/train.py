@@ -69,6 +69,7 @@ import torch
 import torch.nn.functional as F
 
 from tello_npe.apf import ESCAPE_SIDES
+from tello_npe.route import TEACHERS
 from tello_npe.fuzzy import memberships
 from tello_npe.learn.demonstrations import (collect_demonstrations, demonstration_capacity, l2_penalty,
                                             large_margin_loss)
@@ -105,7 +106,7 @@ class Settings:
     """training episodes (an upper bound when max_minutes ends the run first)"""
     seed: int = 0
     """seeds torch, numpy, Python and the layouts of the training episodes"""
-    max_minutes: float = 55.0
+    max_minutes: float = 50.0
     """minutes of wall clock after which the run stops (and saves); 0 = no limit"""
 
     image_size: int = 48
@@ -180,6 +181,10 @@ class Settings:
     """final epsilon"""
     eps_steps: int = 5_000
     """environment steps over which epsilon falls linearly"""
+    teacher: str = "routed"
+    """the teacher: apf (the paper's non-expert artificial potential field, pulled straight at the goal: stalls
+    where a box stands on the line to the goal, at a wall with a door, in a cup) or routed (the same field pulled
+    at a carrot 1.5 m down the shortest collision-free path, tello_npe.route). Both read the true layout"""
     teacher_escape: str = "drone"
     """which way the teacher slides round the nearest obstacle: goal (the side the goal lies, seen from the
     drone; stalls in front of a flat face) or drone (the side of the obstacle the drone is on; tangent sign
@@ -209,10 +214,10 @@ class Settings:
     surprise: int = 2
     """at most this many boxes the arena file does not have, mostly on the way to the goal, added to each episode
     (0 to this many, drawn; sim/surprise.py): obstacles the policy must see, not remember"""
-    init_from: str = "models/npe_nominal.onnx"
+    init_from: str = "models/npe_apf.onnx"
     """an exported policy (ONNX) whose network the online and target networks start from (member `seed` modulo
-    the members of an ensemble); empty: random weights. The shipped policy fine-tunes the nominal one
-    (configs/train/nominal.toml) in the randomised world"""
+    the members of an ensemble); empty: random weights. The shipped policy fine-tunes models/npe_apf.onnx (the
+    previous release's, which imitated the plain APF in the same randomised world) with the routed teacher"""
     mirror_augment: float = 0.5
     """probability that a sampled transition is replaced by its left-right mirror image (image flipped, goal
     bearing, lateral levels and the teacher's lateral velocity negated: tello_npe.learn.mirror); 0: never"""
@@ -332,7 +337,7 @@ ALPHA_KEYS = ("alpha_start", "alpha_increment", "alpha_interval", "alpha_cap")
 
 CHOICES = {"method": ["imitation", "npe", "d3qn", "ppo", "bc", "d3qn-lfd"],
            "randomization": ["nominal", "training", "stress"], "td_loss": ["mse", "huber"],
-           "teacher_escape": list(ESCAPE_SIDES), "imitation_targets": ["level", "fuzzy"],
+           "teacher": list(TEACHERS), "teacher_escape": list(ESCAPE_SIDES), "imitation_targets": ["level", "fuzzy"],
            "observation": ["camera", "laser"], "ppo_reward": ["simple", "risk-seeker", "heuristic"]}
 """The values a text setting may take."""
 
@@ -377,7 +382,7 @@ DEMO_KEYS = ("demo_eval_updates",)
 DEMO_METHODS = ("bc", "d3qn-lfd")
 """The methods that collect the teacher's demonstrations first (tello_npe/learn/demonstrations.py)."""
 
-ADDED_SETTINGS = {"randomization": "nominal", "camera": "", "surprise": 0, "init_from": "",
+ADDED_SETTINGS = {"randomization": "nominal", "camera": "", "surprise": 0, "init_from": "", "teacher": "apf",
                   **{key: f.default for key, f in Settings.__dataclass_fields__.items()
                      if key in PPO_KEYS + BC_KEYS + LFD_KEYS + DEMO_KEYS}}
 """Settings added after some kept runs were trained, and the value that is what the code did before them."""
@@ -695,7 +700,7 @@ def make_env(arena: str, s: Settings, max_steps: int | None = None, render_frame
     return TelloNPEEnv(arena=arena, image_size=s.image_size, frame_stack=s.frame_stack,
                        camera=load_camera(s.camera) if s.camera else None, randomization=WORLDS[s.randomization],
                        max_steps=max_steps or s.max_steps, step_seconds=s.step_seconds, max_speed=s.max_speed,
-                       frame_spacing=s.frame_spacing, teacher_escape=s.teacher_escape, surprise=s.surprise,
+                       frame_spacing=s.frame_spacing, teacher=s.teacher, teacher_escape=s.teacher_escape, surprise=s.surprise,
                        render_frames=render_frames)
 
 
