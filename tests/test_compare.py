@@ -30,7 +30,7 @@ def test_methods_in_table_order_with_aliases_and_unknown_ones_refused_by_name():
         "ppo-camera-simple", "ppo-camera-risk-seeker", "ppo-camera-heuristic"]
     assert [m.name for m in parse_methods("all")] == list(METHODS)
     assert len(ALIASES["ppo"]) == 6 and [m.name for m in parse_methods("npe")] == ["npe-paper", "npe-best"]
-    with pytest.raises(CompareError, match=r"--methods: unknown method 'dqn' \(known: apf, bc, imitation"):
+    with pytest.raises(CompareError, match=r"--methods: unknown method 'dqn' \(known: apf, apf-routed, bc, imitation"):
         parse_methods("apf,dqn")
 
 
@@ -94,6 +94,19 @@ def test_a_bad_file_for_arenas_reuse_runs_or_out_is_one_line_naming_it(kind, tmp
         assert "Traceback" not in err and len(err.strip().splitlines()) == 1, (argv, err)
 
 
+def test_a_reused_imitation_run_must_have_learnt_from_the_plain_apf(tmp_path, capsys):
+    """A record from before the routed teacher has no teacher key: it learnt from the plain APF."""
+    run = tmp_path / "cmp_imitation"
+    run.mkdir()
+    (run / "policy.pt").write_bytes(b"weights")
+    (run / "run.json").write_text(json.dumps({"method": "imitation", "seed": 0, "settings": {}}))
+    assert cli.main(["compare", "--methods", "imitation", "--reuse", f"imitation={run}", "--dry-run"]) == 0
+    capsys.readouterr()
+    (run / "run.json").write_text(json.dumps({"method": "imitation", "seed": 0, "settings": {"teacher": "routed"}}))
+    assert cli.main(["compare", "--methods", "imitation", "--reuse", f"imitation={run}", "--dry-run"]) == 2
+    assert "that run's teacher is 'routed', imitation has 'apf'" in capsys.readouterr().err
+
+
 def test_a_reused_run_of_another_method_is_refused(tmp_path, capsys):
     run = tmp_path / "cmp_bc"
     run.mkdir()
@@ -123,7 +136,8 @@ def test_a_smoke_comparison_trains_evaluates_and_writes_the_page(tmp_path):
     p = _compare(*argv)
     assert p.returncode == 0, p.stdout + p.stderr[-3000:]
     assert "jobs: 8 done; 8 ran now, 0 were done before" in p.stdout
-    for line in ("[train/imitation_s0_0.1min] running: tello-npe train --init-from '' --seed 0 --max-minutes 0.1",
+    for line in ("[train/imitation_s0_0.1min] running: tello-npe train --teacher apf --init-from '' --seed 0 "
+                 "--max-minutes 0.1",
                  "[export/imitation_s0_0.1min] done in", "[eval/apf/heldout-office] done in",
                  "[trajectories/imitation] done in"):
         assert line in p.stderr, p.stderr[-3000:]

@@ -67,6 +67,30 @@ def test_drone_side_escape_gets_the_teacher_past_the_lab_box():
     assert outcomes == {"goal": ["timeout", "timeout"], "drone": ["success", "success"]}
 
 
+def test_the_routed_teacher_flies_round_the_boxes_that_hold_the_plain_field():
+    """Lab with up to two unmapped boxes in the way, layout seeds 0-7: the plain APF stalls or hits in five, the
+    routed teacher (tello_npe.route: the same field pulled at a carrot on the shortest path) reaches all eight."""
+    from tello_npe.learn.episodes import run_episodes
+
+    outcomes = {}
+    for teacher in ("apf", "routed"):
+        env = TelloNPEEnv("lab", image_size=16, frame_stack=1, max_steps=300, teacher_escape="drone", teacher=teacher,
+                          surprise=2, render_frames=False)
+        outcomes[teacher] = [r["outcome"] for r in run_episodes(None, env, range(8), use_teacher=True)]
+        env.close()
+    assert outcomes["apf"].count("success") == 3
+    assert outcomes["routed"] == ["success"] * 8
+
+
+@pytest.mark.parametrize("kwargs, message", [
+    ({"teacher": "expert"}, "teacher 'expert' is none of apf, routed"),
+    ({"teacher": "routed", "teacher_view_deg": 35.0, "teacher_memory": True}, "reads the map"),
+])
+def test_a_teacher_that_is_not_there_is_refused(kwargs, message):
+    with pytest.raises(ValueError, match=message):
+        TelloNPEEnv(OPEN, image_size=16, **kwargs)
+
+
 def test_reward_shaping_and_timeout():
     env = TelloNPEEnv(OPEN, image_size=16, max_steps=5)
     obs, info = env.reset(seed=0)

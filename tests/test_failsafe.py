@@ -280,6 +280,55 @@ def test_a_fall_seen_by_the_tello_alone_when_mocap_is_lost():
     assert d.state is State.LANDING and "the Tello's state" in d.reason and s.outcome.kind == "crashed"
 
 
+def _stalled_landing(s: Supervisor, with_capture_time: bool) -> list:
+    """A landing at 0.5 m/s, poses taken at 120 Hz, the loop at 30 Hz. From t 2.0 the bridge's host stalls for
+    0.33 s, then hands on the 40 poses it held in 0.1 s (one every 2.5 ms); each tick sees the newest arrived."""
+    out, t, stall, z0 = [], 1.0, 2.0, 1.0
+    s.step(tick(t, signals=("SIGINT",)))
+    while t < 2.6:
+        t += 1 / 30
+        if t < stall:
+            sample = arrival = math.floor(t * 120) / 120
+        elif t < stall + 0.33:
+            sample = arrival = math.floor(stall * 120) / 120  # nothing new arrives
+        else:
+            k = min(40, int((t - stall - 0.33) / 0.0025))  # poses of the burst arrived so far
+            sample, arrival = stall + k / 120, stall + 0.33 + 0.0025 * k
+            if k == 40:  # the burst is over: live again
+                sample = arrival = math.floor(t * 120) / 120
+        out.append(s.step(tick(t, position=(-3.0, 0.0, z0 - 0.5 * (sample - 1.0)), pose_age=t - arrival,
+                               pose_time=sample if with_capture_time else None)))
+    return out
+
+
+def test_a_burst_of_poses_after_a_stall_is_no_fall_when_timed_by_capture():
+    """Timed by arrival, the burst's 0.17 m of descent lands in 0.1 s of arrivals: 1.6 m/s, a fall. Timed by the
+    cameras' exposure (the bridge's capture time), it is the landing's 0.5 m/s."""
+    by_arrival = _stalled_landing(flying(), with_capture_time=False)
+    assert any(e.startswith("fall: dropped at") for d in by_arrival for e in d.events)  # the old rule's mistake
+    by_capture = _stalled_landing(flying(), with_capture_time=True)
+    assert not any(e.startswith("fall") for d in by_capture for e in d.events)
+
+
+def test_a_fall_is_seen_by_capture_time_too():
+    s = flying()
+    s.step(tick(1.0, position=(0.3, 2.5, 1.0)))
+    seen, t = free_fall_captured(s, 1.0, 1.0)
+    assert any(d.reason.startswith("fall: dropped at") for d in seen)
+
+
+def free_fall_captured(s: Supervisor, t0: float, z0: float) -> tuple[list, float]:
+    """free_fall, with each pose's capture time on a clock 1,000 s from the loop's (only differences count)."""
+    out, t = [], t0
+    while True:
+        t += 1.0 / 30
+        fall_t = math.floor((t - t0) * 120) / 120
+        z = max(0.0, z0 - 4.905 * fall_t ** 2)
+        out.append(s.step(tick(t, position=(0.3, 3.3, z), pose_age=t - t0 - fall_t, pose_time=1000.0 + t0 + fall_t)))
+        if z == 0.0:
+            return out, t
+
+
 @pytest.mark.parametrize("speed", [0.5, 1.0])
 def test_a_landing_and_a_quick_descent_are_not_falls(speed):
     """The Tello lands at about 0.5 m/s; even 1 m/s (twice the rc cap) is no fall. Mocap at 120 Hz, the loop

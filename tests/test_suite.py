@@ -103,3 +103,6 @@ def test_teacher_figures_are_lent_between_runs_of_the_same_cells():
     third = suite.run_suite(str(MODEL.with_name("npe_nominal.onnx")), cells, episodes=2, seed=4, jobs=1,
                             progress=seen.append, teacher_rows=first)
     assert len(seen) == 3  # other layouts: the teacher flies them
+    fourth = suite.run_suite(str(MODEL.with_name("npe_nominal.onnx")), cells, episodes=2, seed=3, jobs=1,
+                             progress=seen.append, teacher_rows=first, teacher="routed")
+    assert len(seen) == 5 and fourth[0]["teacher_kind"] == "routed"  # another teacher: it flies them

@@ -555,6 +555,7 @@ class Flight:
         tello = tello_readings(s.state)
         return Inputs(
             now=now, position=s.position, yaw=s.yaw, pose_age=s.pose_age, video_age=s.video_age,
+            pose_time=None if s.pose is None else s.pose.capture_time_ns * 1e-9,
             state_age=s.state_age, battery=self._battery, goal=s.goal, goal_radius=self.goal_spec.radius,
             goal_age=s.goal_age, velocity=velocity, signals=tuple(self.signals), fault=self.fault,
             model_error=self.model_error, preflight_errors=self.preflight_errors,

@@ -432,6 +432,9 @@ class Inputs:
     position: Sequence[float] | None = None  # drone, world (x, y, z) m
     yaw: float | None = None  # drone heading, rad CCW
     pose_age: float | None = None
+    pose_time: float | None = None
+    """s: the drone pose's camera exposure on the bridge's clock (wire.Pose.capture_time_ns); only differences
+    between poses are read (the fall rule), so no clock agreement is needed. None: time poses by arrival."""
     video_age: float | None = None
     state_age: float | None = None  # Tello state packets
     battery: float | None = None  # percent
@@ -861,7 +864,9 @@ class Supervisor:
     # -- falls -----------------------------------------------------------------------------------------
 
     def _watch_fall(self, x: Inputs) -> str | None:
-        """How the drone is falling at this tick, or None. Pure: from the poses' sample times (now - age).
+        """How the drone is falling at this tick, or None. Pure: from the poses' capture times (`pose_time`; without
+        it, arrival: now - age). Arrival would time a burst of poses held up by a stalled host as if they were
+        taken in the instant they arrived, and a landing's 0.5 m/s would read as a fall.
 
         Mocap first: the newest fresh pose against the newest one at least FALL_WINDOW older; a drop faster
         than FALL_SPEED is a fall (a landing descends at about 0.5 m/s, the rc descent is capped at
@@ -870,8 +875,11 @@ class Supervisor:
         c = self.config
         if x.position is not None and x.pose_age is not None and x.pose_age <= c.pose_hold_age \
                 and _finite(x.position) and _finite([x.pose_age]):
-            t, z = x.now - x.pose_age, float(x.position[2])
+            captured = x.pose_time is not None and _finite([x.pose_time])
+            t, z = (float(x.pose_time) if captured else x.now - x.pose_age), float(x.position[2])
             h = self._heights
+            if h and t < h[-1][0] - 1.0:  # the clock went back (the bridge restarted): start the history again
+                h.clear()
             if not h or t > h[-1][0] + 1e-6:
                 h.append((t, z))
             while h and h[0][0] < t - 1.0:

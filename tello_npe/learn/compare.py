@@ -10,8 +10,8 @@ What it does, each step a job of `tello_npe.learn.jobs` (a Ray task, one CPU, th
 2. exports each Q-network run: `tello-npe export RUN --out RUNS/models/RUN.onnx --allow-untrained` (a run too
    short to export normally is evaluated as it is, and the page says so);
 3. evaluates every method on the same layouts, one job per run and arena: `tello-npe eval --model X --arena A
-   --episodes N --seed S_A --json` (the APF teacher: `tello-npe eval --method apf --teacher-escape drone`, the
-   teacher the students learn from; PPO runs: `python -m tello_npe.learn.ppo RUN ... --json`);
+   --episodes N --seed S_A --json` (a teacher: `tello-npe eval --method apf --teacher apf|routed --teacher-escape
+   drone`; PPO runs: `python -m tello_npe.learn.ppo RUN ... --json`);
 4. flies the first run of each method on the first few of those layouts again, recording where it went
    (`python -m tello_npe.learn.compare trajectories ...`);
 5. writes the page (`--out`, default docs/results.md) and its pictures beside it (docs/results/*.png): the
@@ -21,9 +21,13 @@ What it does, each step a job of `tello_npe.learn.jobs` (a Ray task, one CPU, th
 Re-running the same command skips every job that is done (its result is in RUNS/jobs/); a changed budget names new
 run folders (METHOD_sS_Mmin), so nothing trained is overwritten. The methods (`METHODS`):
 
-- `apf`: the non-expert teacher alone (true obstacle positions); no training, one row.
+- `apf`: the non-expert teacher alone (true obstacle positions); no training, one row. Every learned arm below
+  learns from it, except `imitation-routed`.
+- `apf-routed`: the routed teacher alone (the same field pulled at a carrot on the shortest path, tello_npe.route;
+  the shipped policy's teacher); no training, one row.
 - `bc`, `d3qn-lfd`, `npe-paper`: the recipes of docs/training.md's comparison (bc.toml, d3qn_lfd.toml, npe_paper.toml).
-- `imitation`, `d3qn`: the shipped recipe from random weights, as imitation and as D3QN without the teacher.
+- `imitation`, `d3qn`: the shipped recipe from random weights with the plain APF, as imitation and as D3QN
+  without the teacher; `imitation-routed`: the shipped recipe from random weights, its routed teacher.
 - `npe-best`: NPE-DRL with the best schedule measured here (the guided recipe's: alpha 0 for 3,000 updates, then
   +0.05 every 3,000 up to 0.3), otherwise the shipped recipe from random weights, as npe-paper.
 - `ppo-OBS-REWARD`: Stable-Baselines3 PPO (ppo.toml) on the laser or the camera observation, with the seed's
@@ -48,6 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from tello_npe.learn.jobs import Job, JobError, Runner, summary_line
+from tello_npe.route import TEACHERS
 
 
 class CompareError(ValueError):
@@ -67,7 +72,9 @@ class Method:
     record_method: str = ""
     """what the run's run.json says its method is (checked for --reuse)"""
     record: tuple[tuple[str, str], ...] = ()
-    """settings the run's run.json must hold too (PPO's observation and reward)"""
+    """settings the run's run.json must hold too (PPO's observation and reward, the teacher)"""
+    teacher: str = "apf"
+    """kind apf: which teacher flies (tello_npe.route.TEACHERS)"""
 
 
 PPO_OBSERVATIONS = ("laser", "camera")
@@ -75,9 +82,13 @@ PPO_REWARDS = ("simple", "risk-seeker", "heuristic")
 
 METHODS: dict[str, Method] = {m.name: m for m in [
     Method("apf", "the APF teacher alone (true obstacle positions)", "apf"),
+    Method("apf-routed", "the routed APF teacher alone (true obstacle positions; the shipped policy's teacher)", "apf",
+           teacher="routed"),
     Method("bc", "behaviour cloning of the teacher's demonstrations (bc.toml)", "q", ("--config", "bc"), "bc"),
-    Method("imitation", "the shipped method, DAgger-style imitation, from random weights", "q", ("--init-from", ""),
-           "imitation"),
+    Method("imitation", "the shipped method, DAgger-style imitation of the plain APF, from random weights", "q",
+           ("--teacher", "apf", "--init-from", ""), "imitation", (("teacher", "apf"),)),
+    Method("imitation-routed", "DAgger-style imitation of the routed APF (the shipped recipe), from random weights",
+           "q", ("--teacher", "routed", "--init-from", ""), "imitation", (("teacher", "routed"),)),
     Method("d3qn", "D3QN without the teacher", "q", ("--method", "d3qn", "--init-from", ""), "d3qn"),
     Method("d3qn-lfd", "D3QN-LfD, DQfD-style learning from demonstrations (d3qn_lfd.toml)", "q",
            ("--config", "d3qn_lfd"), "d3qn-lfd"),
@@ -85,7 +96,7 @@ METHODS: dict[str, Method] = {m.name: m for m in [
            ("--config", "npe_paper"), "npe"),
     Method("npe-best", "NPE-DRL with the best schedule measured here (alpha 0, +0.05 / 3,000 updates, to 0.3)", "q",
            ("--method", "npe", "--alpha-start", "0", "--alpha-increment", "0.05", "--alpha-interval", "3000",
-            "--alpha-cap", "0.3", "--init-from", ""), "npe"),
+            "--alpha-cap", "0.3", "--teacher", "apf", "--init-from", ""), "npe", (("teacher", "apf"),)),
     *[Method(f"ppo-{obs}-{reward}", f"Stable-Baselines3 PPO, {obs} observation, {reward} reward", "ppo",
              ("--config", "ppo", *(("--observation", "camera") if obs == "camera" else ()), "--ppo-reward", reward),
              "ppo", (("observation", obs), ("ppo_reward", reward)))
@@ -217,8 +228,10 @@ def check_reused(method: Method, path: Path) -> None:
     if record.get("method") != method.record_method:
         raise CompareError(f"--reuse {method.name}={path}: that run's method is {record.get('method')!r}, "
                            f"{method.name} is {method.record_method!r}")
+    from tello_npe.learn.train import ADDED_SETTINGS  # a key a run's record lacks means what the code did then
+
     for key, value in method.record:
-        got = record.get("settings", {}).get(key)
+        got = record.get("settings", {}).get(key, ADDED_SETTINGS.get(key))
         if got != value:
             raise CompareError(f"--reuse {method.name}={path}: that run's {key} is {got!r}, {method.name} has "
                                f"{value!r}")
@@ -273,7 +286,7 @@ def make_plan(args: argparse.Namespace) -> Plan:
         if name not in chosen:
             raise CompareError(f"--reuse {name}=...: {name} is not in --methods")
         if METHODS[name].kind == "apf":
-            raise CompareError("--reuse apf=...: the teacher has no training run")
+            raise CompareError(f"--reuse {name}=...: the teacher has no training run")
         for part in [p.strip() for p in value.split(",") if p.strip()]:
             path = Path(part)
             check_reused(METHODS[name], path)
@@ -296,11 +309,12 @@ def make_plan(args: argparse.Namespace) -> Plan:
         if m.kind == "apf":
             plan.runs[m.name] = []
             for arena in arenas:
-                job = f"eval/apf/{_arena_tag(arena)}"
-                plan.jobs.append(Job(job, ["tello-npe", "eval", "--method", "apf", "--teacher-escape", APF_ESCAPE,
+                job = f"eval/{m.name}/{_arena_tag(arena)}"
+                plan.jobs.append(Job(job, ["tello-npe", "eval", "--method", "apf", "--teacher", m.teacher,
+                                           "--teacher-escape", APF_ESCAPE,
                                            "--arena", arena, "--episodes", str(plan.episodes), "--seed",
                                            str(eval_seeds[arena]), "--json"], json_output=True))
-                plan.eval_jobs[(m.name, "apf", arena)] = job
+                plan.eval_jobs[(m.name, m.name, arena)] = job
             _trajectory_job(plan, m, None)
             continue
         runs: list[Run] = []
@@ -366,8 +380,8 @@ def _trajectory_job(plan: Plan, m: Method, run: Run | None) -> None:
     if not plan.trajectory_cells or not plan.trajectory_layouts:
         return
     out = plan.runs_dir / "trajectories" / f"{m.name}.json"
-    source = (["--apf"] if m.kind == "apf" else ["--model", str(run.model)] if m.kind == "q" else
-              ["--ppo-run", str(run.path)])
+    source = (["--apf", "--teacher", m.teacher] if m.kind == "apf" else
+              ["--model", str(run.model)] if m.kind == "q" else ["--ppo-run", str(run.path)])
     job = f"trajectories/{m.name}"
     cells = ",".join(f"{a}={s}" for a, s in plan.trajectory_cells)
     plan.jobs.append(Job(job, ["python", "-m", "tello_npe.learn.compare", "trajectories", *source, "--cells", cells,
@@ -422,7 +436,7 @@ def _obstacle_dict(o) -> dict:
 
 def record_trajectories(source: dict, cells: list[tuple[str, int]], layouts: int) -> list[dict]:
     """The first `layouts` evaluation layouts of each (arena, eval seed), flown as `tello-npe eval` flies them;
-    `source`: {"apf": True} | {"model": ONNX} | {"ppo_run": DIR}."""
+    `source`: {"apf": True, "teacher": apf|routed} | {"model": ONNX} | {"ppo_run": DIR}."""
     from sim.envs import TelloNPEEnv
     from tello_npe.learn.episodes import eval_seeds, run_episodes
 
@@ -447,7 +461,7 @@ def record_trajectories(source: dict, cells: list[tuple[str, int]], layouts: int
                 rec.close()
         elif source.get("apf"):
             env = TelloNPEEnv(arena=arena, max_steps=EVAL_LIMIT_STEPS, teacher_escape=APF_ESCAPE, frame_stack=1,
-                              image_size=64)
+                              image_size=64, teacher=source.get("teacher", "apf"))
             rec = _Recorder(env, lambda env=env: env)
             try:
                 run_episodes(None, rec, seeds, use_teacher=True)
@@ -482,15 +496,16 @@ def trajectories_main(argv: list[str]) -> int:
     p = argparse.ArgumentParser(prog="python -m tello_npe.learn.compare trajectories",
                                 description="fly one method on the first evaluation layouts and record its paths")
     who = p.add_mutually_exclusive_group(required=True)
-    who.add_argument("--apf", action="store_true", help="the APF teacher")
+    who.add_argument("--apf", action="store_true", help="a teacher (--teacher)")
     who.add_argument("--model", help="an exported policy (ONNX with its card)")
     who.add_argument("--ppo-run", help="a PPO run folder")
     p.add_argument("--cells", required=True, help="ARENA=EVAL_SEED,... (tello-npe eval --seed of each arena)")
     p.add_argument("--layouts", type=int, default=2, help="the first this many layouts of each")
     p.add_argument("--out", required=True, help="JSON file to write")
+    p.add_argument("--teacher", choices=list(TEACHERS), default="apf", help="with --apf: which teacher flies")
     a = p.parse_args(argv)
     cells = [(k, int(v)) for k, v in parse_pairs([a.cells], "--cells")]
-    source = {"apf": a.apf, "model": a.model, "ppo_run": a.ppo_run}
+    source = {"apf": a.apf, "model": a.model, "ppo_run": a.ppo_run, **({"teacher": a.teacher} if a.apf else {})}
     episodes = record_trajectories(source, cells, a.layouts)
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -660,7 +675,7 @@ def collect(plan: Plan, results: dict[str, dict]) -> dict:
     for m in plan.methods:
         runs = plan.runs.get(m.name, [])
         entry = {"runs": [], "cells": {a: [] for a in plan.arenas}, "missing": []}
-        names = ["apf"] if m.kind == "apf" else [r.name for r in runs]
+        names = [m.name] if m.kind == "apf" else [r.name for r in runs]
         for run in runs:
             entry["runs"].append((run, run_facts(run)))
         for name in names:
@@ -718,9 +733,10 @@ def write_page(plan: Plan, results: dict[str, dict], runner: Runner | None = Non
              "final weights (policy.pt / policy.zip). No run trained on these layouts; the held-out families "
              "(`heldout/...`) no run trained in at all.")
     if any(m.kind == "apf" for m in plan.methods):
-        L.append(f"- **The APF teacher** reads the true obstacle positions (never the camera), escape side "
-                 f"`{APF_ESCAPE}` (the students' teacher); it is deterministic and needs no training: one row, no "
-                 "spread.")
+        L.append(f"- **The teachers** (`apf`: the paper's non-expert field, pulled straight at the goal; `apf-routed`: "
+                 "the same field pulled at a carrot 1.5 m down the shortest collision-free path) read the true "
+                 f"obstacle positions (never the camera), escape side `{APF_ESCAPE}`; each is deterministic and needs "
+                 "no training: one row, no spread. Every learned arm learns from `apf` except `imitation-routed`.")
     L.append("- **Cells**: mean ± standard deviation over the seeds' runs (one value where there is one run); "
              "collision includes leaving the arena; steps over all episodes; path length and energy over the "
              "successful ones (energy: the integral of the squared commanded speed, sim/envs.py); minimum clearance: "

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from tello_npe.apf import ESCAPE_SIDES
+from tello_npe.route import TEACHERS
 from tello_npe.learn.episodes import eval_seeds, run_episodes
 
 EVAL_MAX_STEPS = 400  # the paper evaluates with a 400-step limit (200 in training)
@@ -55,11 +56,11 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
              max_steps: int = EVAL_MAX_STEPS, image_size: int = 64, frame_stack: int = 1, frame_spacing: int = 1,
              teacher_view_deg: float | None = None, teacher_memory: bool = False,
              teacher_escape: str = "goal", forward_quantile: float | None = None,
-             max_speed: float = 1.0, world=None, camera=None) -> tuple[dict, list[dict]]:
+             max_speed: float = 1.0, world=None, camera=None, teacher: str = "apf") -> tuple[dict, list[dict]]:
     """Run the episodes; returns (summary, per-episode results).
 
-    With method "apf" the teacher flies; `teacher_view_deg` limits it to obstacles within that angle of the
-    heading, and `teacher_memory` to those in view at the times of a `frame_stack` x `frame_spacing` stack;
+    With method "apf" the teacher flies (`teacher`: apf, the plain field, or routed, tello_npe.route);
+    `teacher_view_deg` limits it to obstacles within that angle of the heading, and `teacher_memory` to those in view at the times of a `frame_stack` x `frame_spacing` stack;
     `max_speed` (m/s of the outer levels) is the teacher's only: a policy flies its card's. `world` (a
     sim.randomize.Randomization) draws each episode's camera, picture, colours and drone, seeded by its layout
     seed, so the teacher and every policy meet the same worlds; `camera` (tello_npe.camera.CameraParams) is the
@@ -70,7 +71,7 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
     if method == "apf":
         env = TelloNPEEnv(arena=arena, image_size=image_size, frame_stack=frame_stack, max_steps=max_steps,
                           frame_spacing=frame_spacing, teacher_view_deg=teacher_view_deg,
-                          teacher_memory=teacher_memory, teacher_escape=teacher_escape,
+                          teacher_memory=teacher_memory, teacher_escape=teacher_escape, teacher=teacher,
                           max_speed=max_speed, randomization=world, camera=camera)
         act = None
     else:
@@ -129,6 +130,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "(tello_npe.policy.runtime.cautious_forward; export --forward-quantile writes it)")
     parser.add_argument("--max-steps", type=int, default=EVAL_MAX_STEPS, help="episode time limit in steps")
     apf = parser.add_argument_group("the teacher alone (--method apf)")
+    apf.add_argument("--teacher", choices=list(TEACHERS), default="apf",
+                     help="apf: the paper's non-expert field, pulled straight at the goal; routed: the same field "
+                          "pulled at a carrot on the shortest path (tello_npe.route), the shipped policy's teacher")
     apf.add_argument("--teacher-view-deg", type=float, default=None,
                      help="repel only from obstacles within this angle of the heading (the camera: about 35)")
     apf.add_argument("--teacher-memory", action="store_true",
@@ -175,20 +179,23 @@ def run_suite_command(args: argparse.Namespace, camera) -> int:
 
     settings = Policy(args.model).card.get("training", {}).get("settings", {})
     escape = settings.get("teacher_escape", "goal")  # the teacher the policy learnt from
+    teacher = settings.get("teacher", "apf")  # cards from before the routed teacher learnt from the plain APF
     cells = suite.robustness_cells()
     progress = (lambda line: print(line, file=sys.stderr, flush=True))  # noqa: E731
     lent = None
     if args.teacher_from:
         data = json.loads(Path(args.teacher_from).read_text())
         lent = data.get("cells", []) if isinstance(data, dict) else []
-    rows = suite.run_suite(args.model, cells, args.episodes, args.seed, args.jobs, escape, camera, progress, lent)
+    rows = suite.run_suite(args.model, cells, args.episodes, args.seed, args.jobs, escape, camera, progress, lent,
+                           teacher)
     if args.plot:
         suite.heat_map(rows, Path(args.plot), f"{args.model}: {args.episodes} layouts a cell, seed {args.seed}")
     if args.json:
         print(json.dumps(_json_safe({"model": args.model, "episodes": args.episodes, "seed": args.seed,
-                                     "teacher_escape": escape, "cells": rows}), indent=2))
+                                     "teacher": teacher, "teacher_escape": escape, "cells": rows}), indent=2))
     else:
-        print(f"{args.model} and its teacher (APF, escape {escape}): {args.episodes} layouts a cell, seed {args.seed}")
+        print(f"{args.model} and its teacher ({teacher} APF, escape {escape}): {args.episodes} layouts a cell, "
+              f"seed {args.seed}")
         print(suite.format_suite(rows))
     return 0
 
@@ -233,8 +240,7 @@ def _run(args: argparse.Namespace) -> int:
                               frame_stack=args.frame_stack, frame_spacing=args.frame_spacing,
                               teacher_view_deg=args.teacher_view_deg, teacher_memory=args.teacher_memory,
                               teacher_escape=args.teacher_escape, forward_quantile=args.forward_quantile,
-                              max_speed=args.max_speed, world=world,
-                              camera=camera)
+                              max_speed=args.max_speed, world=world, camera=camera, teacher=args.teacher)
         summary.update({"arena": arena, "seed": args.seed, "max_steps": args.max_steps, "method": args.method,
                         "world": args.world})
         rows.append((Path(arena).stem if arena.endswith(".toml") else arena, summary))
@@ -251,7 +257,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(_json_safe({name: s for name, s in rows}), indent=2))
     else:
-        title = "APF teacher" if args.method == "apf" else args.model
+        title = ("routed APF teacher" if args.teacher == "routed" else "APF teacher") if args.method == "apf" \
+            else args.model
         if args.method == "apf" and args.teacher_view_deg:
             title += f" (view ±{args.teacher_view_deg:g} deg" + (
                 f", memory {args.frame_stack} frames {args.frame_spacing} steps apart)" if args.teacher_memory else ")")

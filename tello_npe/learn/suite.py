@@ -77,7 +77,7 @@ def robustness_cells(home=HOME_ARENAS, heldout=HELDOUT_ARENAS, perturbation_aren
 
 
 def _run_cell(job) -> tuple[int, str, dict]:
-    i, method, model, cell, episodes, seed, teacher_escape, camera = job
+    i, method, model, cell, episodes, seed, teacher_escape, camera, teacher = job
     import cv2
 
     from tello_npe.learn.evaluate import evaluate
@@ -85,27 +85,29 @@ def _run_cell(job) -> tuple[int, str, dict]:
     cv2.setNumThreads(1)  # one cell a process, the processes side by side
 
     summary, _ = evaluate(model if method == "policy" else None, cell.arena, episodes, seed, method,
-                          teacher_escape=teacher_escape, world=cell.world, camera=camera)
+                          teacher_escape=teacher_escape, world=cell.world, camera=camera, teacher=teacher)
     return i, method, summary
 
 
 def run_suite(model: str, cells: list[Cell], episodes: int, seed: int, jobs: int = 2, teacher_escape: str = "drone",
-              camera=None, progress=print, teacher_rows: list[dict] | None = None) -> list[dict]:
+              camera=None, progress=print, teacher_rows: list[dict] | None = None, teacher: str = "apf") -> list[dict]:
     """Every cell with the policy and the teacher; rows in cell order with both summaries and the verdict.
 
     `teacher_rows` (another run's rows, e.g. of another policy) lend their teacher figures to cells run on the
     same layouts, worlds and teacher: the teacher never sees the policy, so it need not fly them again.
+    `teacher` is the one the policy learnt from (apf or routed, sim.envs.TelloNPEEnv).
     """
     lent = {}
     for r in teacher_rows or ():
-        if r.get("episodes") == episodes and r.get("seed") == seed and r.get("teacher_escape") == teacher_escape:
+        if r.get("episodes") == episodes and r.get("seed") == seed and r.get("teacher_escape") == teacher_escape \
+                and r.get("teacher_kind", "apf") == teacher:
             lent[(r["group"], r["cell"], json.dumps(r["world"], sort_keys=True))] = r["teacher"]
     results: dict[tuple[int, str], dict] = {}
     for i, c in enumerate(cells):
         key = (c.group, c.name, json.dumps(c.world.to_dict(), sort_keys=True))
         if key in lent:
             results[(i, "apf")] = lent[key]
-    work = [(i, m, model, c, episodes, seed, teacher_escape, camera) for i, c in enumerate(cells)
+    work = [(i, m, model, c, episodes, seed, teacher_escape, camera, teacher) for i, c in enumerate(cells)
             for m in ("policy", "apf") if (i, m) not in results]
     with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
         futures = [pool.submit(_run_cell, job) for job in work]
@@ -118,7 +120,7 @@ def run_suite(model: str, cells: list[Cell], episodes: int, seed: int, jobs: int
     for i, c in enumerate(cells):
         p, t = results[(i, "policy")], results[(i, "apf")]
         rows.append({"group": c.group, "cell": c.name, "arena": c.arena, "world": c.world.to_dict(),
-                     "episodes": episodes, "seed": seed, "teacher_escape": teacher_escape,
+                     "episodes": episodes, "seed": seed, "teacher_escape": teacher_escape, "teacher_kind": teacher,
                      "policy": p, "teacher": t, **verdict(c.group, p["success_rate"], t["success_rate"])})
     return rows
 

@@ -69,7 +69,6 @@ import torch
 import torch.nn.functional as F
 
 from tello_npe.apf import ESCAPE_SIDES
-from tello_npe.route import TEACHERS
 from tello_npe.fuzzy import memberships
 from tello_npe.learn.demonstrations import (collect_demonstrations, demonstration_capacity, l2_penalty,
                                             large_margin_loss)
@@ -79,6 +78,7 @@ from tello_npe.learn.network import NetworkConfig, QNetwork
 from tello_npe.learn.memory import DemoReplay, FrameReplay, augment_torch
 from tello_npe.learn.schedule import AlphaSchedule, linear
 from tello_npe.policy.runtime import resolve_model
+from tello_npe.route import TEACHERS
 from tello_npe.tomlfile import read_toml, table_values
 
 
@@ -700,8 +700,8 @@ def make_env(arena: str, s: Settings, max_steps: int | None = None, render_frame
     return TelloNPEEnv(arena=arena, image_size=s.image_size, frame_stack=s.frame_stack,
                        camera=load_camera(s.camera) if s.camera else None, randomization=WORLDS[s.randomization],
                        max_steps=max_steps or s.max_steps, step_seconds=s.step_seconds, max_speed=s.max_speed,
-                       frame_spacing=s.frame_spacing, teacher=s.teacher, teacher_escape=s.teacher_escape, surprise=s.surprise,
-                       render_frames=render_frames)
+                       frame_spacing=s.frame_spacing, teacher=s.teacher, teacher_escape=s.teacher_escape,
+                       surprise=s.surprise, render_frames=render_frames)
 
 
 def env_description(env, s: Settings) -> dict:
