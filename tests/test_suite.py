@@ -84,6 +84,18 @@ def test_eval_refuses_a_users_mistake_in_one_line(tmp_path, case):
     assert out.stderr.strip().splitlines()[-1].startswith("tello-npe eval: error: ")
 
 
+def test_eval_puts_boxes_in_the_way_for_the_routed_teacher_and_refuses_too_many():
+    out = subprocess.run([sys.executable, "-m", "tello_npe", "eval", "--method", "apf", "--teacher", "routed",
+                          "--teacher-escape", "drone", "--arena", "lab", "--episodes", "2", "--surprise", "2", "--json"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    lab = json.loads(out.stdout[out.stdout.index("{"):])["lab"]
+    assert lab["surprise"] == 2 and lab["episodes"] == 2 and lab["success_rate"] == 1.0
+    out = subprocess.run([sys.executable, "-m", "tello_npe", "eval", "--method", "apf", "--surprise", "9"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and out.stderr.strip() == "tello-npe eval: error: --surprise 9: 0 to 5 boxes"
+
+
 def test_eval_finds_a_project_model_from_any_directory(tmp_path):
     out = subprocess.run([sys.executable, "-m", "tello_npe", "eval", "--model", "models/npe_nominal.onnx",
                           "--arena", "lab", "--episodes", "1"], capture_output=True, text=True, timeout=120,

@@ -56,7 +56,8 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
              max_steps: int = EVAL_MAX_STEPS, image_size: int = 64, frame_stack: int = 1, frame_spacing: int = 1,
              teacher_view_deg: float | None = None, teacher_memory: bool = False,
              teacher_escape: str = "goal", forward_quantile: float | None = None,
-             max_speed: float = 1.0, world=None, camera=None, teacher: str = "apf") -> tuple[dict, list[dict]]:
+             max_speed: float = 1.0, world=None, camera=None, teacher: str = "apf",
+             surprise: int = 0) -> tuple[dict, list[dict]]:
     """Run the episodes; returns (summary, per-episode results).
 
     With method "apf" the teacher flies (`teacher`: apf, the plain field, or routed, tello_npe.route);
@@ -64,7 +65,8 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
     `max_speed` (m/s of the outer levels) is the teacher's only: a policy flies its card's. `world` (a
     sim.randomize.Randomization) draws each episode's camera, picture, colours and drone, seeded by its layout
     seed, so the teacher and every policy meet the same worlds; `camera` (tello_npe.camera.CameraParams) is the
-    camera of a nominal world.
+    camera of a nominal world. `surprise` adds 0 to that many boxes to each layout, mostly on the line to the goal
+    (sim/surprise.py, drawn from the layout seed as training draws them).
     """
     from sim.envs import TelloNPEEnv
 
@@ -72,7 +74,7 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
         env = TelloNPEEnv(arena=arena, image_size=image_size, frame_stack=frame_stack, max_steps=max_steps,
                           frame_spacing=frame_spacing, teacher_view_deg=teacher_view_deg,
                           teacher_memory=teacher_memory, teacher_escape=teacher_escape, teacher=teacher,
-                          max_speed=max_speed, randomization=world, camera=camera)
+                          max_speed=max_speed, randomization=world, camera=camera, surprise=surprise)
         act = None
     else:
         from tello_npe.policy.runtime import Policy
@@ -88,7 +90,7 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
                              "twin's environment gives the newest only (goal stacking was deleted from training)")
         env = TelloNPEEnv(arena=arena, image_size=policy.image_size, frame_stack=policy.frame_stack,
                           max_steps=max_steps, step_seconds=policy.step_seconds, frame_spacing=policy.frame_spacing,
-                          max_speed=policy.max_speed, randomization=world, camera=camera,
+                          max_speed=policy.max_speed, randomization=world, camera=camera, surprise=surprise,
                           canonical=policy.canonical_camera, reproject=policy.canonical_camera is not None)
 
         def act(image, goal):
@@ -148,6 +150,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "arena's colours), training (the shipped policy's training ranges), stress (everything "
                              "at once, beyond training where the real world may be)")
     parser.add_argument("--camera", help="camera.toml the twin renders with (tello-npe camera calibrate)")
+    parser.add_argument("--surprise", type=int, default=0, metavar="N",
+                        help="add 0 to N boxes to each layout, mostly on the line to the goal (sim/surprise.py; the "
+                             "policy has no map in the twin, so these are boxes in the way)")
     parser.add_argument("--suite", choices=["robustness"], default=None,
                         help="robustness: the policy and its teacher on the home arenas, the held-out room families, "
                              "each perturbation alone and everything at once (tello_npe/learn/suite.py); --arena, "
@@ -219,6 +224,9 @@ def _run(args: argparse.Namespace) -> int:
     if (args.method == "policy" or args.suite) and not args.model:
         print("tello-npe eval: error: --model is required (or --method apf)", file=sys.stderr)
         return 2
+    if not 0 <= args.surprise <= 5:
+        print(f"tello-npe eval: error: --surprise {args.surprise}: 0 to 5 boxes", file=sys.stderr)
+        return 2
     camera = None
     if args.camera:
         from tello_npe.camera import load_camera
@@ -240,9 +248,10 @@ def _run(args: argparse.Namespace) -> int:
                               frame_stack=args.frame_stack, frame_spacing=args.frame_spacing,
                               teacher_view_deg=args.teacher_view_deg, teacher_memory=args.teacher_memory,
                               teacher_escape=args.teacher_escape, forward_quantile=args.forward_quantile,
-                              max_speed=args.max_speed, world=world, camera=camera, teacher=args.teacher)
+                              max_speed=args.max_speed, world=world, camera=camera, teacher=args.teacher,
+                              surprise=args.surprise)
         summary.update({"arena": arena, "seed": args.seed, "max_steps": args.max_steps, "method": args.method,
-                        "world": args.world})
+                        "world": args.world, "surprise": args.surprise})
         rows.append((Path(arena).stem if arena.endswith(".toml") else arena, summary))
     if args.update_card and args.method == "policy":
         from tello_npe.policy.runtime import card_path_for, load_card
@@ -262,6 +271,7 @@ def _run(args: argparse.Namespace) -> int:
         if args.method == "apf" and args.teacher_view_deg:
             title += f" (view ±{args.teacher_view_deg:g} deg" + (
                 f", memory {args.frame_stack} frames {args.frame_spacing} steps apart)" if args.teacher_memory else ")")
-        print(f"{title}: {args.episodes} episodes per arena, seed {args.seed}, limit {args.max_steps} steps")
+        extra = f", up to {args.surprise} boxes in the way" if args.surprise else ""
+        print(f"{title}: {args.episodes} episodes per arena, seed {args.seed}, limit {args.max_steps} steps{extra}")
         print(format_table(rows))
     return 0
