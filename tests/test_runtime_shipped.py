@@ -42,8 +42,9 @@ BEFORE_THEY_EXISTED = {"frame_spacing": 1, "imitation_temperature": 1.0, "teache
 """What the code did before these settings were added (a card written then does not list them). Settings deleted
 since (train.DELETED_SETTINGS) must hold the value at which they did nothing: `train.from_record` checks it."""
 
-BASELINES = {"npe_nominal": "nominal", "npe_guided": "guided", "d3qn": "d3qn"}
-"""Models kept as baselines -> the recipe (tello_npe/configs/train/NAME.toml) that trained them."""
+BASELINES = {"npe_nominal": "nominal", "npe_guided": "guided", "d3qn": "d3qn", "npe_apf": "npe_apf"}
+"""Models kept as baselines -> the recipe (tello_npe/configs/train/NAME.toml) that trained them. It wins over the
+recipe a card names: npe_apf's card says "shipped", the name its recipe had when it shipped."""
 
 LEGACY_PRESETS = {"robust": "shipped"}
 """A card written before recipes were files names its preset in its command: the recipe that preset became."""
@@ -58,6 +59,8 @@ def _recipes() -> list[tuple[str, str]]:
         training = json.loads(card_path.read_text()).get("training", {})
         first = (training.get("members") or [training])[0]
         config = training.get("config") or first.get("config")
+        if card_path.stem in BASELINES:
+            continue
         if config and config.get("builtin"):
             pairs[card_path.stem] = config["name"]
         else:
@@ -73,7 +76,7 @@ def _unread(s) -> set[str]:
     with one probability throughout has no schedule length."""
     unread = {"seed"}
     if s.method == "d3qn":
-        unread |= {"imitation_temperature", "imitation_targets", "teacher_escape"}
+        unread |= {"imitation_temperature", "imitation_targets", "teacher_escape", "teacher"}
     if s.teacher_act_start == s.teacher_act_end:
         unread.add("teacher_act_steps")
     return unread
