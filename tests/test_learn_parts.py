@@ -420,8 +420,8 @@ def test_a_bad_recipe_is_refused_in_one_line_naming_file_and_key(tmp_path, capsy
 
 
 @pytest.mark.parametrize("argv, message", [
-    (["--config", "nope"], "--config nope: no such recipe (named: bc, d3qn, d3qn_lfd, guided, nominal, npe_paper, "
-                           "paper, ppo, shipped"),
+    (["--config", "nope"], "--config nope: no such recipe (named: bc, d3qn, d3qn_lfd, guided, nominal, npe_apf, "
+                           "npe_paper, paper, ppo, shipped"),
     (["--method", "npe"], "--method: method npe, but alpha never rises above 0 (alpha_start 0, alpha_increment 0, "
                           "alpha_cap 0): that is method imitation"),
     (["--alpha-cap", "0.3"], "--alpha-cap: alpha_cap 0.3, but the alpha schedule is method npe's: imitation holds "
