@@ -40,9 +40,9 @@ from tello_npe.arena import DEFAULT_ALTITUDE, Arena, load_arena
 from tello_npe.geometry import goal_vector
 from tello_npe.camera import CameraParams, same_view
 from tello_npe.observation import DEFAULT_DISTANCE_SCALE, CanonicalView, FrameStack, goal_features, preprocess_frame
+from tello_npe.route import TEACHERS, RouteField
 from sim.randomize import NOMINAL, Conditions, Randomization, apply_picture, light_direction, palette_colors
 from sim.surprise import surprise_layout
-from tello_npe.route import TEACHERS, RouteField
 from sim.twin import MotionParams, Twin
 
 
@@ -83,8 +83,7 @@ class TelloNPEEnv(gym.Env):
         if teacher == "routed" and teacher_memory:
             raise ValueError("TelloNPEEnv: teacher_memory limits the plain APF teacher; the routed one reads the map")
         self.teacher = teacher
-        self._route: RouteField | None = None
-        self._route_key: tuple | None = None  # (layout, altitude) the route was built for
+        self._route: RouteField | None = None  # the routed teacher's, built at each reset
         self._seen: list[frozenset[int]] = []  # per step: indices of the obstacles in the teacher's view
         # teacher_escape picks which way the teacher slides round an obstacle (apf.escape_sign): "drone"
         # ends its stall in front of a flat face (the lab's first box). Its repulsion gain is the authors' (1)
@@ -139,10 +138,6 @@ class TelloNPEEnv(gym.Env):
         g = self.twin.layout.goal.position
         obstacles, params = self.twin.layout.obstacles, self.apf_params
         if self.teacher == "routed":
-            key = (self.twin.layout, self.altitude)
-            if self._route is None or self._route_key[0] is not key[0] or self._route_key[1] != key[1]:
-                # once per layout: 10-140 ms, a few steps' time
-                self._route, self._route_key = RouteField.build(self.arena, *key), key
             g = self._route.carrot(self.twin.position[:2])
         if self.teacher_memory:
             known = remembered(self._seen, self.frame_stack, self.frame_spacing)
@@ -243,6 +238,8 @@ class TelloNPEEnv(gym.Env):
                 except ValueError:
                     continue
         self.twin.reset(layout=layout, flying=True, altitude=self.altitude)
+        if self.teacher == "routed":  # once per layout: 10-140 ms, a few steps' time
+            self._route = RouteField.build(self.arena, self.twin.layout, self.altitude)
         self._apply_conditions()
         self._make_view()
         self._steps, self._path_length, self._energy = 0, 0.0, 0.0

@@ -253,13 +253,18 @@ def _profile(work, name: str, text: str) -> str:
     return str(path)
 
 
+def _faulted_flight(work, name: str, faults: str):
+    """A flight in the open arena to (3, 0) with the fault profile `faults`: exit code, stderr, twin, log path."""
+    log_path = work["dir"] / f"{name}.mcap"
+    code, out, err, twin = fly("--arena", work["open"], "--goal=3.0,0.0", "--model", work["model"], "--faults",
+                               _profile(work, name, faults), "--log", str(log_path))
+    return code, err, twin, log_path
+
+
 @pytest.mark.slow
 def test_pose_lost_hovers_then_lands(work):
-    prof = _profile(work, "poselost", "[motive]\ntracking_lost_ms = 4000\ntracking_lost_after_s = 7.0\n"
-                                      "tracking_lost_bodies = ['tello1']\n")
-    log_path = work["dir"] / "poselost.mcap"
-    code, out, err, twin = fly("--arena", work["open"], "--goal=3.0,0.0", "--model", work["model"], "--faults", prof,
-                               "--log", str(log_path))
+    code, err, twin, log_path = _faulted_flight(work, "poselost", "[motive]\ntracking_lost_ms = 4000\n"
+                                                "tracking_lost_after_s = 7.0\ntracking_lost_bodies = ['tello1']\n")
     assert code == 1, err[-3000:]
     data = read_flight_log(log_path)
     seq = states(data)
@@ -272,10 +277,8 @@ def test_pose_lost_hovers_then_lands(work):
 
 @pytest.mark.slow
 def test_video_freeze_hovers_and_the_flight_goes_on(work):
-    prof = _profile(work, "freeze", "[tello]\nvideo_freeze = { after_s = 5.0, duration_s = 2.0, mode = 'stall' }\n")
-    log_path = work["dir"] / "freeze.mcap"
-    code, out, err, twin = fly("--arena", work["open"], "--goal=3.0,0.0", "--model", work["model"], "--faults", prof,
-                               "--log", str(log_path))
+    code, err, twin, log_path = _faulted_flight(
+        work, "freeze", "[tello]\nvideo_freeze = { after_s = 5.0, duration_s = 2.0, mode = 'stall' }\n")
     assert code == 0, err[-3000:]
     data = read_flight_log(log_path)
     holds = reasons(data, "HOLDING")
@@ -290,10 +293,7 @@ def test_video_freeze_hovers_and_the_flight_goes_on(work):
 def test_a_lost_takeoff_is_sent_again_and_the_flight_goes_on(work):
     # The Wi-Fi eats the first `takeoff`: the drone never heard it and stays at height 0, so the link sends it
     # again (before, the flight waited out its 15 s and aborted: 4 of 20 lossy campaign flights).
-    prof = _profile(work, "losttakeoff", "[tello]\nlose_first = ['takeoff']\n")
-    log_path = work["dir"] / "losttakeoff.mcap"
-    code, out, err, twin = fly("--arena", work["open"], "--goal=3.0,0.0", "--model", work["model"], "--faults", prof,
-                               "--log", str(log_path))
+    code, err, twin, log_path = _faulted_flight(work, "losttakeoff", "[tello]\nlose_first = ['takeoff']\n")
     assert code == 0, err[-3000:]
     data = read_flight_log(log_path)
     assert "FLYING" in states(data) and data.summary["outcome"].startswith("success")
@@ -302,10 +302,8 @@ def test_a_lost_takeoff_is_sent_again_and_the_flight_goes_on(work):
 
 @pytest.mark.slow
 def test_lost_link_lands_and_keeps_trying(work):
-    prof = _profile(work, "linkloss", "[tello]\nlink_loss = { after_s = 5.0, duration_s = 2.0 }\n")
-    log_path = work["dir"] / "linkloss.mcap"
-    code, out, err, twin = fly("--arena", work["open"], "--goal=3.0,0.0", "--model", work["model"], "--faults", prof,
-                               "--log", str(log_path))
+    code, err, twin, log_path = _faulted_flight(work, "linkloss",
+                                                "[tello]\nlink_loss = { after_s = 5.0, duration_s = 2.0 }\n")
     assert code == 1, err[-3000:]
     data = read_flight_log(log_path)
     assert reasons(data, "LANDING")[0].startswith("no Tello state")
