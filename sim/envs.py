@@ -9,6 +9,12 @@ Observation, actions, reward and episode ends follow the method
 - action: MultiDiscrete([5, 5]) = (forward level, lateral level), levels
   `actions.LEVELS` times `max_speed`; no yaw; altitude and heading are held
   by `actions.hold_altitude_and_heading`, the flight's own controllers.
+- `supervised=True`: every command first goes through the flight's own
+  supervisor clamp (`Supervisor.clamped_command`: speed caps, the keep-out
+  of the mapped obstacles, the geofence, the held-command check), re-applied
+  every `SUPERVISOR_TICK_S` of the step, as `fly` does at every tick. The
+  surprise boxes are not mapped: as in `fly --sim --surprise`, nothing holds
+  the drone off them.
 - reward: 0.1 * (previous distance - distance) - 0.002 per step; +10 and
   the end on reaching the goal; -1 and the end on a collision (clearance to
   an obstacle below the arena's collision clearance) or leaving the bounds;
@@ -39,11 +45,17 @@ from tello_npe.apf import APFParams, apf_velocity, in_view, remembered, velocity
 from tello_npe.arena import DEFAULT_ALTITUDE, Arena, load_arena
 from tello_npe.geometry import goal_vector
 from tello_npe.camera import CameraParams, same_view
+from tello_npe.flight.supervisor import Geofence, Supervisor, SupervisorConfig
+from tello_npe.flight.tello_link import RC_HOLD_S
 from tello_npe.observation import DEFAULT_DISTANCE_SCALE, CanonicalView, FrameStack, goal_features, preprocess_frame
 from tello_npe.route import TEACHERS, RouteField
 from sim.randomize import NOMINAL, Conditions, Randomization, apply_picture, light_direction, palette_colors
 from sim.surprise import surprise_layout
 from sim.twin import MotionParams, Twin
+
+SUPERVISOR_TICK_S = 0.1
+"""s: how often a supervised step re-clamps its command at the new pose (the flight does at every video frame,
+33 ms; a tenth of a second moves the drone at most 0.1 m, less than the keep-out's 0.15 m)."""
 
 
 class TelloNPEEnv(gym.Env):
@@ -60,7 +72,8 @@ class TelloNPEEnv(gym.Env):
                  teacher_escape: str = "goal", teacher: str = "apf", camera: CameraParams | None = None,
                  randomization: Randomization | None = None,
                  surprise: int = 0, canonical: CameraParams | None = None, reproject: bool = True,
-                 render_frames: bool = True, render_mode: str | None = None, seed: int | None = None):
+                 render_frames: bool = True, supervised: bool = False, render_mode: str | None = None,
+                 seed: int | None = None):
         self.arena = arena if isinstance(arena, Arena) else load_arena(arena)
         self.image_size, self.frame_stack = image_size, frame_stack
         self.max_steps, self.step_seconds, self.max_speed = max_steps, step_seconds, max_speed
@@ -95,6 +108,10 @@ class TelloNPEEnv(gym.Env):
         # The world each episode is flown in (sim/randomize.py): the camera (this one, or drawn around it), the
         # picture, colours, light, video latency, the drone's response and the altitude it holds.
         self.surprise = int(surprise)  # at most this many unmapped boxes per episode (0 to this, drawn)
+        # supervised: the flight's supervisor clamps every command (built at each reset from the mapped obstacles)
+        self.supervised = bool(supervised)
+        self._supervisor: Supervisor | None = None
+        self.kept_out_steps = 0  # this episode's steps whose command the keep-out (or geofence) changed
         # The policy sees through the canonical camera: frames of any other are re-projected into it.
         self.canonical = canonical or CameraParams()
         self.reproject = reproject  # False: frames as the camera takes them (a policy from before re-projection)
@@ -238,6 +255,14 @@ class TelloNPEEnv(gym.Env):
                 except ValueError:
                     continue
         self.twin.reset(layout=layout, flying=True, altitude=self.altitude)
+        if self.supervised:  # what `fly` hands its supervisor: the arena file's obstacles, the surprises left out
+            a, config = self.arena, SupervisorConfig()
+            self._supervisor = Supervisor(config, Geofence.from_bounds(a.bounds_min, a.bounds_max,
+                                                                       config.geofence_margin),
+                                          obstacles=[o for o in self.twin.layout.obstacles
+                                                     if getattr(o, "kind", None) != "surprise"],
+                                          body_radius=self.twin.motion.body_radius, hold_horizon=RC_HOLD_S)
+            self.kept_out_steps = 0
         if self.teacher == "routed":  # once per layout: 10-140 ms, a few steps' time
             self._route = RouteField.build(self.arena, self.twin.layout, self.altitude)
         self._apply_conditions()
@@ -259,15 +284,15 @@ class TelloNPEEnv(gym.Env):
         # Hold altitude and heading as the flight does; the twin's lag does the rest.
         vz, yaw_rate = hold_altitude_and_heading(before[2], self.twin.yaw, self.altitude,
                                                  self.twin.layout.start_yaw)
-        k = self.conditions.rc_scale  # the drone's real speed per command
-        self.twin.set_velocity_target(k * vx, k * vy, k * vz, yaw_rate)
         # Video latency: the frame this step ends with was taken `latency` before the step's end.
         latency = min(self.conditions.latency_s, self.step_seconds)
+        self._kept_out = False
         if self.step_seconds - latency > 1e-9:
-            self.twin.step(self.step_seconds - latency)
+            self._fly((vx, vy, vz, yaw_rate), self.step_seconds - latency)
         if latency > 0:
             frame = self._picture()
-            self.twin.step(latency)
+            self._fly((vx, vy, vz, yaw_rate), latency)
+        self.kept_out_steps += self._kept_out
         self._steps += 1
         after = self.twin.position
         self._path_length += float(np.linalg.norm(after - before))
@@ -296,6 +321,20 @@ class TelloNPEEnv(gym.Env):
         self._goal_now = np.asarray(self._goal_features(), np.float32)
         self._look()
         return self._observation(), reward, terminated, truncated, self._info(outcome)
+
+    def _fly(self, velocity, seconds: float) -> None:
+        """Fly the commanded body velocity for `seconds`: through the supervisor's clamp, re-applied every
+        SUPERVISOR_TICK_S at the new pose, when supervised. The drone moves rc_scale times what it is told."""
+        k = self.conditions.rc_scale  # the drone's real speed per command
+        chunks = 1 if self._supervisor is None else max(1, math.ceil(seconds / SUPERVISOR_TICK_S - 1e-9))
+        for _ in range(chunks):
+            vx, vy, vz, yaw_rate = velocity
+            if self._supervisor is not None:
+                command = self._supervisor.clamped_command(self.twin.position, self.twin.yaw, velocity, steer=True)
+                vx, vy, vz, yaw_rate = command.velocity
+                self._kept_out = self._kept_out or command.kept_out or command.fenced
+            self.twin.set_velocity_target(k * vx, k * vy, k * vz, yaw_rate)
+            self.twin.step(seconds / chunks)
 
     def render(self):
         return self._last_frame

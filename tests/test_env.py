@@ -127,6 +127,62 @@ def test_collision_ends_with_penalty():
     assert "collision" in outcomes
 
 
+def _straight_ahead(env, seed, steps=200):
+    obs, info = env.reset(seed=seed) if not isinstance(seed, dict) else env.reset(seed=0, options=seed)
+    for _ in range(steps):
+        obs, reward, terminated, truncated, info = env.step([4, HOVER_INDEX])  # full speed ahead, blind
+        if terminated or truncated:
+            break
+    return info
+
+
+def test_supervised_steps_go_through_the_flights_keep_out():
+    """Flown blind at the lab's boxes, an unsupervised drone hits one within ten steps; through the flight's
+    supervisor it is slowed and slid along, held at least the keep-out (0.15 m) off every box, for far longer."""
+    from tello_npe.flight.supervisor import SupervisorConfig
+
+    plain = TelloNPEEnv("lab", image_size=16, frame_stack=1, render_frames=False)
+    held = TelloNPEEnv("lab", image_size=16, frame_stack=1, render_frames=False, supervised=True)
+    for seed in range(3):
+        fast = _straight_ahead(plain, seed)
+        assert fast["outcome"] == "collision" and fast["steps"] <= 10 and plain.kept_out_steps == 0
+        slow = _straight_ahead(held, seed)
+        assert slow["steps"] >= 3 * fast["steps"], (seed, fast["steps"], slow["steps"])
+        assert held.kept_out_steps >= slow["steps"] // 2
+        assert slow["min_clearance"] >= SupervisorConfig().obstacle_keep_out
+    plain.close()
+    held.close()
+
+
+def test_supervised_steps_leave_the_surprise_boxes_to_the_policy():
+    """A box the arena file does not have gets no keep-out, as in `fly --sim --surprise`: flown blind at it, the
+    supervised drone hits it as soon as the unsupervised one does."""
+    import dataclasses
+
+    from tello_npe.arena import Box
+
+    hits = []
+    for supervised in (False, True):
+        env = TelloNPEEnv(OPEN, image_size=16, frame_stack=1, render_frames=False, supervised=supervised)
+        env.reset(seed=0)
+        box = Box(-4.0, float(env.twin.layout.start_xy[1]), (0.5, 0.5, 1.5), kind="surprise")
+        layout = dataclasses.replace(env.twin.layout, obstacles=(box,))
+        info = _straight_ahead(env, {"layout": layout})
+        hits.append((info["outcome"], info["steps"]))
+        env.close()
+    assert hits[0] == hits[1] and hits[0][0] == "collision"
+
+
+def test_supervised_steps_keep_inside_the_geofence():
+    env = TelloNPEEnv(OPEN, image_size=16, max_steps=60, render_frames=False, supervised=True)
+    env.reset(seed=0)
+    for _ in range(60):
+        obs, reward, terminated, truncated, info = env.step([HOVER_INDEX, 4])  # left, into the wall
+        if terminated or truncated:
+            break
+    assert info["outcome"] == "timeout" and env.kept_out_steps > 0
+
+
 def test_seeded_episodes_are_identical():
     def run():
         env = TelloNPEEnv("complex", image_size=32)
