@@ -21,7 +21,8 @@ Observation, actions, reward and episode ends follow the method
   truncation at max_steps.
 - info: outcome, clearance, distance, teacher_action (the APF teacher's
   action for the new state) and teacher_velocity (its continuous velocity,
-  forward and left, as fractions of max_speed), path_length, energy, steps.
+  forward and left, as fractions of max_speed), path_length, energy, steps, kept_out_steps (the steps whose
+  command the supervisor changed; 0 unless supervised).
 
 Energy (our definition; the paper's formula is not public): the integral of
 the squared commanded speed over time, sum(|v_cmd|^2 * dt) in m^2/s, i.e.
@@ -181,7 +182,8 @@ class TelloNPEEnv(gym.Env):
         info = {"outcome": outcome, "clearance": self._clearance, "distance": self._distance,
                 "teacher_action": self.teacher_action(velocity),
                 "teacher_velocity": (velocity / self.max_speed).astype(np.float32), "path_length": self._path_length,
-                "energy": self._energy, "steps": self._steps, "min_clearance": self._min_clearance}
+                "energy": self._energy, "steps": self._steps, "min_clearance": self._min_clearance,
+                "kept_out_steps": self.kept_out_steps}
         return info
 
     # ------------------------------------------------------------ gym API
@@ -262,7 +264,7 @@ class TelloNPEEnv(gym.Env):
                                           obstacles=[o for o in self.twin.layout.obstacles
                                                      if getattr(o, "kind", None) != "surprise"],
                                           body_radius=self.twin.motion.body_radius, hold_horizon=RC_HOLD_S)
-            self.kept_out_steps = 0
+        self.kept_out_steps = 0
         if self.teacher == "routed":  # once per layout: 10-140 ms, a few steps' time
             self._route = RouteField.build(self.arena, self.twin.layout, self.altitude)
         self._apply_conditions()

@@ -96,6 +96,21 @@ def test_eval_puts_boxes_in_the_way_for_the_routed_teacher_and_refuses_too_many(
     assert out.returncode == 2 and out.stderr.strip() == "tello-npe eval: error: --surprise 9: 0 to 5 boxes"
 
 
+def test_eval_supervised_flies_through_the_flights_supervisor():
+    """`--supervised`: the supervisor's keep-out and held-command check slow the teacher near the lab's boxes (the
+    JSON says on what share of the steps); without it nothing changes its commands."""
+    fractions = {}
+    for flag in ([], ["--supervised"]):
+        out = subprocess.run([sys.executable, "-m", "tello_npe", "eval", "--method", "apf", "--teacher", "routed",
+                              "--teacher-escape", "drone", "--arena", "lab", "--episodes", "2", *flag, "--json"],
+                             capture_output=True, text=True, timeout=120)
+        assert out.returncode == 0, out.stderr
+        lab = json.loads(out.stdout[out.stdout.index("{"):])["lab"]
+        assert lab["supervised"] == bool(flag) and lab["success_rate"] == 1.0
+        fractions[bool(flag)] = lab["kept_out_fraction"]
+    assert fractions[False] == 0.0 and fractions[True] > 0.05, fractions
+
+
 def test_eval_finds_a_project_model_from_any_directory(tmp_path):
     out = subprocess.run([sys.executable, "-m", "tello_npe", "eval", "--model", "models/npe_nominal.onnx",
                           "--arena", "lab", "--episodes", "1"], capture_output=True, text=True, timeout=120,

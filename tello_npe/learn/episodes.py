@@ -50,5 +50,6 @@ def run_episodes(act, env, seeds, use_teacher: bool = False) -> list[dict]:
         outcome = info.get("outcome") or ("timeout" if truncated else "unknown")
         results.append({"seed": int(seed), "outcome": outcome, "steps": int(info.get("steps", 0)),
                         "path_length": float(info.get("path_length", float("nan"))),
-                        "energy": float(info.get("energy", float("nan"))), "min_clearance": min_clear})
+                        "energy": float(info.get("energy", float("nan"))), "min_clearance": min_clear,
+                        "kept_out_steps": int(info.get("kept_out_steps", 0))})
     return results

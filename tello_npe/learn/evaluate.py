@@ -49,6 +49,8 @@ def summarise(results: list[dict]) -> dict:
         "mean_energy_success": mean([r["energy"] for r in ok]),
         "mean_min_clearance": mean([r["min_clearance"] for r in results]),
         "min_clearance": float(min(r["min_clearance"] for r in results)) if results else float("nan"),
+        # of all steps, those whose command the flight's supervisor changed (0 unless --supervised)
+        "kept_out_fraction": sum(r.get("kept_out_steps", 0) for r in results) / max(1, sum(r["steps"] for r in results)),
     }
 
 
@@ -57,7 +59,7 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
              teacher_view_deg: float | None = None, teacher_memory: bool = False,
              teacher_escape: str = "goal", forward_quantile: float | None = None,
              max_speed: float = 1.0, world=None, camera=None, teacher: str = "apf",
-             surprise: int = 0) -> tuple[dict, list[dict]]:
+             surprise: int = 0, supervised: bool = False) -> tuple[dict, list[dict]]:
     """Run the episodes; returns (summary, per-episode results).
 
     With method "apf" the teacher flies (`teacher`: apf, the plain field, or routed, tello_npe.route);
@@ -66,7 +68,8 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
     sim.randomize.Randomization) draws each episode's camera, picture, colours and drone, seeded by its layout
     seed, so the teacher and every policy meet the same worlds; `camera` (tello_npe.camera.CameraParams) is the
     camera of a nominal world. `surprise` adds 0 to that many boxes to each layout, mostly on the line to the goal
-    (sim/surprise.py, drawn from the layout seed as training draws them).
+    (sim/surprise.py, drawn from the layout seed as training draws them). `supervised`: every command goes through
+    the flight's supervisor (the keep-out of the arena's obstacles, not the surprises; sim/envs.py), as in `fly`.
     """
     from sim.envs import TelloNPEEnv
 
@@ -74,7 +77,8 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
         env = TelloNPEEnv(arena=arena, image_size=image_size, frame_stack=frame_stack, max_steps=max_steps,
                           frame_spacing=frame_spacing, teacher_view_deg=teacher_view_deg,
                           teacher_memory=teacher_memory, teacher_escape=teacher_escape, teacher=teacher,
-                          max_speed=max_speed, randomization=world, camera=camera, surprise=surprise)
+                          max_speed=max_speed, randomization=world, camera=camera, surprise=surprise,
+                          supervised=supervised)
         act = None
     else:
         from tello_npe.policy.runtime import Policy
@@ -91,7 +95,7 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
         env = TelloNPEEnv(arena=arena, image_size=policy.image_size, frame_stack=policy.frame_stack,
                           max_steps=max_steps, step_seconds=policy.step_seconds, frame_spacing=policy.frame_spacing,
                           max_speed=policy.max_speed, randomization=world, camera=camera, surprise=surprise,
-                          canonical=policy.canonical_camera, reproject=policy.canonical_camera is not None)
+                          supervised=supervised, canonical=policy.canonical_camera, reproject=policy.canonical_camera is not None)
 
         def act(image, goal):
             a = policy.act(image, goal)
@@ -153,9 +157,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--surprise", type=int, default=0, metavar="N",
                         help="add 0 to N boxes to each layout, mostly on the line to the goal (sim/surprise.py; the "
                              "policy has no map in the twin, so these are boxes in the way)")
+    parser.add_argument("--supervised", action="store_true",
+                        help="fly every command through the flight's supervisor, as `fly` does: the keep-out of the "
+                             "arena's obstacles (not the surprise boxes), the geofence, the held-command check")
     parser.add_argument("--suite", choices=["robustness"], default=None,
                         help="robustness: the policy and its teacher on the home arenas, the held-out room families, "
-                             "each perturbation alone and everything at once (tello_npe/learn/suite.py); --arena, "
+                             "each perturbation alone and everything at once (tello_npe/learn/suite.py); --arena, --supervised, "
                              "--world and --method are then ignored")
     parser.add_argument("--jobs", type=int, default=2, help="--suite: processes running cells side by side")
     parser.add_argument("--plot", help="--suite: write a PNG heat map of the table here")
@@ -249,9 +256,9 @@ def _run(args: argparse.Namespace) -> int:
                               teacher_view_deg=args.teacher_view_deg, teacher_memory=args.teacher_memory,
                               teacher_escape=args.teacher_escape, forward_quantile=args.forward_quantile,
                               max_speed=args.max_speed, world=world, camera=camera, teacher=args.teacher,
-                              surprise=args.surprise)
+                              surprise=args.surprise, supervised=args.supervised)
         summary.update({"arena": arena, "seed": args.seed, "max_steps": args.max_steps, "method": args.method,
-                        "world": args.world, "surprise": args.surprise})
+                        "world": args.world, "surprise": args.surprise, "supervised": args.supervised})
         rows.append((Path(arena).stem if arena.endswith(".toml") else arena, summary))
     if args.update_card and args.method == "policy":
         from tello_npe.policy.runtime import card_path_for, load_card
@@ -272,6 +279,7 @@ def _run(args: argparse.Namespace) -> int:
             title += f" (view ±{args.teacher_view_deg:g} deg" + (
                 f", memory {args.frame_stack} frames {args.frame_spacing} steps apart)" if args.teacher_memory else ")")
         extra = f", up to {args.surprise} boxes in the way" if args.surprise else ""
+        extra += ", through the flight's supervisor" if args.supervised else ""
         print(f"{title}: {args.episodes} episodes per arena, seed {args.seed}, limit {args.max_steps} steps{extra}")
         print(format_table(rows))
     return 0
