@@ -220,8 +220,9 @@ class Settings:
     previous release's, which imitated the routed teacher in the same randomised world, unsupervised)"""
     supervised: bool = True
     """every command goes through the flight's supervisor (sim/envs.py `supervised`): the keep-out of the arena's
-    obstacles (not the surprise boxes), the geofence and the held-command check slow and slide the drone as `fly`
-    does, so that the policy meets the states the flight's supervisor puts it in (held off a box it heads at)"""
+    obstacles (not the surprise boxes) and the held-command check slow and slide the drone as `fly` does, so that
+    the policy meets the states the flight's supervisor puts it in (held off a box it heads at). The geofence is
+    left out: the bounds end the episode"""
     mirror_augment: float = 0.5
     """probability that a sampled transition is replaced by its left-right mirror image (image flipped, goal
     bearing, lateral levels and the teacher's lateral velocity negated: tello_npe.learn.mirror); 0: never"""
