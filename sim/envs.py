@@ -11,12 +11,12 @@ Observation, actions, reward and episode ends follow the method
   by `actions.hold_altitude_and_heading`, the flight's own controllers.
 - `supervised=True`: every command first goes through the flight's own
   supervisor clamp (`Supervisor.clamped_command`: speed caps, the keep-out
-  of the mapped obstacles, the held-command check), re-applied every
-  `SUPERVISOR_TICK_S` of the step, as `fly` does at every tick. The surprise
-  boxes are not mapped: as in `fly --sim --surprise`, nothing holds the drone
-  off them. The geofence is left out: the bounds end the episode, as without
-  the supervisor (with the fence in the loop, a student learnt to fly along
-  it: docs/lab-notes/supervised-round.md).
+  of the mapped obstacles, the geofence, the held-command check), re-applied
+  every `SUPERVISOR_TICK_S` of the step, as `fly` does at every tick: the
+  twin flown as `fly --sim` flies it (`tello-npe eval --supervised`). The
+  surprise boxes are not mapped: as in `fly --sim --surprise`, nothing holds
+  the drone off them. Training does not use it (measured:
+  docs/lab-notes/supervised-round.md).
 - reward: 0.1 * (previous distance - distance) - 0.002 per step; +10 and
   the end on reaching the goal; -1 and the end on a collision (clearance to
   an obstacle below the arena's collision clearance) or leaving the bounds;
@@ -111,11 +111,10 @@ class TelloNPEEnv(gym.Env):
         # The world each episode is flown in (sim/randomize.py): the camera (this one, or drawn around it), the
         # picture, colours, light, video latency, the drone's response and the altitude it holds.
         self.surprise = int(surprise)  # at most this many unmapped boxes per episode (0 to this, drawn)
-        # supervised: the flight's supervisor clamps every command (built at each reset from the mapped obstacles),
-        # the geofence left out
+        # supervised: the flight's supervisor clamps every command (built at each reset from the mapped obstacles)
         self.supervised = bool(supervised)
         self._supervisor: Supervisor | None = None
-        self.kept_out_steps = 0  # this episode's steps whose command the keep-out changed
+        self.kept_out_steps = 0  # this episode's steps whose command the keep-out or the geofence changed
         # The policy sees through the canonical camera: frames of any other are re-projected into it.
         self.canonical = canonical or CameraParams()
         self.reproject = reproject  # False: frames as the camera takes them (a policy from before re-projection)
@@ -335,10 +334,9 @@ class TelloNPEEnv(gym.Env):
         for _ in range(chunks):
             vx, vy, vz, yaw_rate = velocity
             if self._supervisor is not None:
-                command = self._supervisor.clamped_command(self.twin.position, self.twin.yaw, velocity, steer=True,
-                                                           fence=False)
+                command = self._supervisor.clamped_command(self.twin.position, self.twin.yaw, velocity, steer=True)
                 vx, vy, vz, yaw_rate = command.velocity
-                self._kept_out = self._kept_out or command.kept_out
+                self._kept_out = self._kept_out or command.kept_out or command.fenced
             self.twin.set_velocity_target(k * vx, k * vy, k * vz, yaw_rate)
             self.twin.step(seconds / chunks)
 

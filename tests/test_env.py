@@ -173,9 +173,9 @@ def test_supervised_steps_leave_the_surprise_boxes_to_the_policy():
     assert hits[0] == hits[1] and hits[0][0] == "collision"
 
 
-def test_supervised_steps_leave_the_bounds_to_the_episode():
-    """The geofence is not in the training's loop (a student learnt to fly along it): leaving the bounds ends a
-    supervised episode as it ends any."""
+def test_supervised_steps_keep_inside_the_geofence():
+    """Flown into a wall, a supervised drone is held inside the flight's geofence where an unsupervised one leaves
+    the room."""
     ends = []
     for supervised in (False, True):
         env = TelloNPEEnv(OPEN, image_size=16, max_steps=60, render_frames=False, supervised=supervised)
@@ -184,9 +184,10 @@ def test_supervised_steps_leave_the_bounds_to_the_episode():
             obs, reward, terminated, truncated, info = env.step([HOVER_INDEX, 4])  # left, into the wall
             if terminated or truncated:
                 break
-        ends.append((info["outcome"], info["steps"], env.kept_out_steps))
+        ends.append((info["outcome"], env.kept_out_steps))
         env.close()
-    assert ends[0] == ends[1] and ends[0][0] == "out_of_bounds" and ends[0][2] == 0
+    assert ends[0] == ("out_of_bounds", 0)
+    assert ends[1][0] == "timeout" and ends[1][1] > 0
 
 
 def test_seeded_episodes_are_identical():

@@ -61,20 +61,3 @@ def test_world_clamp_never_moves_further_out(pos, vel, horizon):
         assert p <= max(fence.hi[i], pos[i]) + 1e-9 and p >= min(fence.lo[i], pos[i]) - 1e-9
         if fence.lo[i] <= pos[i] <= fence.hi[i]:
             assert fence.lo[i] <= p <= fence.hi[i]
-
-
-def test_the_training_clamp_without_the_fence_keeps_the_keep_out():
-    """`clamped_command(fence=False)` (sim/envs.py's supervised steps) leaves a command at the wall as it is, and
-    still slows one heading at a box; with the fence (the flight's) the wall stops it too."""
-    from tello_npe.arena import Box
-
-    fence = Geofence.from_bounds((-5, -5, 0), (5, 5, 3), 0.3)
-    s = Supervisor(SupervisorConfig(), fence, obstacles=[Box(2.0, 0.0, (0.6, 0.6, 1.8))], body_radius=0.1,
-                   hold_horizon=6.0)
-    at_wall = ((0.0, 4.6, 1.0), 0.0, (0.0, 0.5, 0.0, 0.0))  # left, into the wall 0.1 m inside the fence
-    assert s.clamped_command(*at_wall, steer=True).fenced
-    free = s.clamped_command(*at_wall, steer=True, fence=False)
-    assert not free.fenced and free.velocity == (0.0, 0.5, 0.0, 0.0)
-    at_box = ((0.0, 0.0, 1.0), 0.0, (1.0, 0.0, 0.0, 0.0))  # forward, at the box 1.6 m ahead
-    held = s.clamped_command(*at_box, steer=True, fence=False)
-    assert held.kept_out and 0.0 <= held.velocity[0] < 0.5

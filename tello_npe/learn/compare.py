@@ -27,8 +27,7 @@ run folders (METHOD_sS_Mmin), so nothing trained is overwritten. The methods (`M
   the shipped policy's teacher); no training, one row.
 - `bc`, `d3qn-lfd`, `npe-paper`: the recipes of docs/training.md's comparison (bc.toml, d3qn_lfd.toml, npe_paper.toml).
 - `imitation`, `d3qn`: the shipped recipe from random weights with the plain APF, as imitation and as D3QN
-  without the teacher; `imitation-routed`: the shipped recipe from random weights, its routed teacher. Every arm
-  trains with no supervisor in the loop (`--no-supervised`, as the recipes of the kept runs did).
+  without the teacher; `imitation-routed`: the shipped recipe from random weights, its routed teacher.
 - `npe-best`: NPE-DRL with the best schedule measured here (the guided recipe's: alpha 0 for 3,000 updates, then
   +0.05 every 3,000 up to 0.3), otherwise the shipped recipe from random weights, as npe-paper.
 - `ppo-OBS-REWARD`: Stable-Baselines3 PPO (ppo.toml) on the laser or the camera observation, with the seed's
@@ -87,21 +86,17 @@ METHODS: dict[str, Method] = {m.name: m for m in [
            teacher="routed"),
     Method("bc", "behaviour cloning of the teacher's demonstrations (bc.toml)", "q", ("--config", "bc"), "bc"),
     Method("imitation", "the shipped method, DAgger-style imitation of the plain APF, from random weights", "q",
-           ("--teacher", "apf", "--init-from", "", "--no-supervised"), "imitation",
-           (("teacher", "apf"), ("supervised", False))),
+           ("--teacher", "apf", "--init-from", ""), "imitation", (("teacher", "apf"),)),
     Method("imitation-routed", "DAgger-style imitation of the routed APF (the shipped recipe), from random weights",
-           "q", ("--teacher", "routed", "--init-from", "", "--no-supervised"), "imitation",
-           (("teacher", "routed"), ("supervised", False))),
-    Method("d3qn", "D3QN without the teacher", "q", ("--method", "d3qn", "--init-from", "", "--no-supervised"), "d3qn",
-           (("supervised", False),)),
+           "q", ("--teacher", "routed", "--init-from", ""), "imitation", (("teacher", "routed"),)),
+    Method("d3qn", "D3QN without the teacher", "q", ("--method", "d3qn", "--init-from", ""), "d3qn"),
     Method("d3qn-lfd", "D3QN-LfD, DQfD-style learning from demonstrations (d3qn_lfd.toml)", "q",
            ("--config", "d3qn_lfd"), "d3qn-lfd"),
     Method("npe-paper", "NPE-DRL with the paper's schedule (alpha 0.1, +0.05 / 500 updates, to 0.9)", "q",
            ("--config", "npe_paper"), "npe"),
     Method("npe-best", "NPE-DRL with the best schedule measured here (alpha 0, +0.05 / 3,000 updates, to 0.3)", "q",
            ("--method", "npe", "--alpha-start", "0", "--alpha-increment", "0.05", "--alpha-interval", "3000",
-            "--alpha-cap", "0.3", "--teacher", "apf", "--init-from", "", "--no-supervised"), "npe",
-           (("teacher", "apf"), ("supervised", False))),
+            "--alpha-cap", "0.3", "--teacher", "apf", "--init-from", ""), "npe", (("teacher", "apf"),)),
     *[Method(f"ppo-{obs}-{reward}", f"Stable-Baselines3 PPO, {obs} observation, {reward} reward", "ppo",
              ("--config", "ppo", *(("--observation", "camera") if obs == "camera" else ()), "--ppo-reward", reward),
              "ppo", (("observation", obs), ("ppo_reward", reward)))

@@ -106,7 +106,7 @@ class Settings:
     """training episodes (an upper bound when max_minutes ends the run first)"""
     seed: int = 0
     """seeds torch, numpy, Python and the layouts of the training episodes"""
-    max_minutes: float = 40.0
+    max_minutes: float = 50.0
     """minutes of wall clock after which the run stops (and saves); 0 = no limit"""
 
     image_size: int = 48
@@ -214,15 +214,10 @@ class Settings:
     surprise: int = 2
     """at most this many boxes the arena file does not have, mostly on the way to the goal, added to each episode
     (0 to this many, drawn; sim/surprise.py): obstacles the policy must see, not remember"""
-    init_from: str = "models/npe_routed.onnx"
+    init_from: str = "models/npe_apf.onnx"
     """an exported policy (ONNX) whose network the online and target networks start from (member `seed` modulo
-    the members of an ensemble); empty: random weights. The shipped policy fine-tunes models/npe_routed.onnx (the
-    previous release's, which imitated the routed teacher in the same randomised world, unsupervised)"""
-    supervised: bool = True
-    """every command goes through the flight's supervisor (sim/envs.py `supervised`): the keep-out of the arena's
-    obstacles (not the surprise boxes) and the held-command check slow and slide the drone as `fly` does, so that
-    the policy meets the states the flight's supervisor puts it in (held off a box it heads at). The geofence is
-    left out: the bounds end the episode"""
+    the members of an ensemble); empty: random weights. The shipped policy fine-tunes models/npe_apf.onnx (the
+    previous release's, which imitated the plain APF in the same randomised world) with the routed teacher"""
     mirror_augment: float = 0.5
     """probability that a sampled transition is replaced by its left-right mirror image (image flipped, goal
     bearing, lateral levels and the teacher's lateral velocity negated: tello_npe.learn.mirror); 0: never"""
@@ -388,7 +383,6 @@ DEMO_METHODS = ("bc", "d3qn-lfd")
 """The methods that collect the teacher's demonstrations first (tello_npe/learn/demonstrations.py)."""
 
 ADDED_SETTINGS = {"randomization": "nominal", "camera": "", "surprise": 0, "init_from": "", "teacher": "apf",
-                  "supervised": False,
                   **{key: f.default for key, f in Settings.__dataclass_fields__.items()
                      if key in PPO_KEYS + BC_KEYS + LFD_KEYS + DEMO_KEYS}}
 """Settings added after some kept runs were trained, and the value that is what the code did before them."""
@@ -707,7 +701,7 @@ def make_env(arena: str, s: Settings, max_steps: int | None = None, render_frame
                        camera=load_camera(s.camera) if s.camera else None, randomization=WORLDS[s.randomization],
                        max_steps=max_steps or s.max_steps, step_seconds=s.step_seconds, max_speed=s.max_speed,
                        frame_spacing=s.frame_spacing, teacher=s.teacher, teacher_escape=s.teacher_escape,
-                       surprise=s.surprise, supervised=s.supervised, render_frames=render_frames)
+                       surprise=s.surprise, render_frames=render_frames)
 
 
 def env_description(env, s: Settings) -> dict:
