@@ -23,8 +23,9 @@ Observation, actions, reward and episode ends follow the method
   truncation at max_steps.
 - info: outcome, clearance, distance, teacher_action (the APF teacher's
   action for the new state) and teacher_velocity (its continuous velocity,
-  forward and left, as fractions of max_speed), path_length, energy, steps, kept_out_steps (the steps whose
-  command the supervisor changed; 0 unless supervised).
+  forward and left, as fractions of max_speed), path_length, energy, steps,
+  kept_out_steps (the episode's steps whose command the supervisor changed;
+  0 unless supervised).
 
 Energy (our definition; the paper's formula is not public): the integral of
 the squared commanded speed over time, sum(|v_cmd|^2 * dt) in m^2/s, i.e.
@@ -290,13 +291,13 @@ class TelloNPEEnv(gym.Env):
                                                  self.twin.layout.start_yaw)
         # Video latency: the frame this step ends with was taken `latency` before the step's end.
         latency = min(self.conditions.latency_s, self.step_seconds)
-        self._kept_out = False
+        kept_out = False
         if self.step_seconds - latency > 1e-9:
-            self._fly((vx, vy, vz, yaw_rate), self.step_seconds - latency)
+            kept_out = self._fly((vx, vy, vz, yaw_rate), self.step_seconds - latency)
         if latency > 0:
             frame = self._picture()
-            self._fly((vx, vy, vz, yaw_rate), latency)
-        self.kept_out_steps += self._kept_out
+            kept_out = self._fly((vx, vy, vz, yaw_rate), latency) or kept_out
+        self.kept_out_steps += kept_out
         self._steps += 1
         after = self.twin.position
         self._path_length += float(np.linalg.norm(after - before))
@@ -326,19 +327,22 @@ class TelloNPEEnv(gym.Env):
         self._look()
         return self._observation(), reward, terminated, truncated, self._info(outcome)
 
-    def _fly(self, velocity, seconds: float) -> None:
+    def _fly(self, velocity, seconds: float) -> bool:
         """Fly the commanded body velocity for `seconds`: through the supervisor's clamp, re-applied every
-        SUPERVISOR_TICK_S at the new pose, when supervised. The drone moves rc_scale times what it is told."""
+        SUPERVISOR_TICK_S at the new pose, when supervised. The drone moves rc_scale times what it is told.
+        Returns whether the supervisor's keep-out or geofence changed the command."""
         k = self.conditions.rc_scale  # the drone's real speed per command
         chunks = 1 if self._supervisor is None else max(1, math.ceil(seconds / SUPERVISOR_TICK_S - 1e-9))
+        changed = False
         for _ in range(chunks):
             vx, vy, vz, yaw_rate = velocity
             if self._supervisor is not None:
                 command = self._supervisor.clamped_command(self.twin.position, self.twin.yaw, velocity, steer=True)
                 vx, vy, vz, yaw_rate = command.velocity
-                self._kept_out = self._kept_out or command.kept_out or command.fenced
+                changed = changed or command.kept_out or command.fenced
             self.twin.set_velocity_target(k * vx, k * vy, k * vz, yaw_rate)
             self.twin.step(seconds / chunks)
+        return changed
 
     def render(self):
         return self._last_frame

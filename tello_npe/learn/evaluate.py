@@ -50,7 +50,8 @@ def summarise(results: list[dict]) -> dict:
         "mean_min_clearance": mean([r["min_clearance"] for r in results]),
         "min_clearance": float(min(r["min_clearance"] for r in results)) if results else float("nan"),
         # of all steps, those whose command the flight's supervisor changed (0 unless --supervised)
-        "kept_out_fraction": sum(r.get("kept_out_steps", 0) for r in results) / max(1, sum(r["steps"] for r in results)),
+        "kept_out_fraction": sum(r.get("kept_out_steps", 0) for r in results)
+        / max(1, sum(r["steps"] for r in results)),
     }
 
 
@@ -95,7 +96,8 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
         env = TelloNPEEnv(arena=arena, image_size=policy.image_size, frame_stack=policy.frame_stack,
                           max_steps=max_steps, step_seconds=policy.step_seconds, frame_spacing=policy.frame_spacing,
                           max_speed=policy.max_speed, randomization=world, camera=camera, surprise=surprise,
-                          supervised=supervised, canonical=policy.canonical_camera, reproject=policy.canonical_camera is not None)
+                          supervised=supervised, canonical=policy.canonical_camera,
+                          reproject=policy.canonical_camera is not None)
 
         def act(image, goal):
             a = policy.act(image, goal)
@@ -162,8 +164,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "arena's obstacles (not the surprise boxes), the geofence, the held-command check")
     parser.add_argument("--suite", choices=["robustness"], default=None,
                         help="robustness: the policy and its teacher on the home arenas, the held-out room families, "
-                             "each perturbation alone and everything at once (tello_npe/learn/suite.py); --arena, --supervised, "
-                             "--world and --method are then ignored")
+                             "each perturbation alone and everything at once (tello_npe/learn/suite.py); --arena, "
+                             "--supervised, --world and --method are then ignored")
     parser.add_argument("--jobs", type=int, default=2, help="--suite: processes running cells side by side")
     parser.add_argument("--plot", help="--suite: write a PNG heat map of the table here")
     parser.add_argument("--teacher-from", metavar="SUITE.json",
