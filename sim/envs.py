@@ -13,7 +13,8 @@ Observation, actions, reward and episode ends follow the method
   supervisor clamp (`Supervisor.clamped_command`: speed caps, the keep-out
   of the mapped obstacles, the geofence, the held-command check), re-applied
   every `SUPERVISOR_TICK_S` of the step, as `fly` does at every tick: the
-  twin flown as `fly --sim` flies it (`tello-npe eval --supervised`). The
+  twin flown as `fly --sim` flies it (`tello-npe eval --supervised`, which
+  also chooses actions through the flight's shield, `supervisor_speeds`). The
   surprise boxes are not mapped: as in `fly --sim --surprise`, nothing holds
   the drone off them. Training does not use it (measured:
   docs/lab-notes/supervised-round.md).
@@ -49,6 +50,7 @@ from tello_npe.apf import APFParams, apf_velocity, in_view, remembered, velocity
 from tello_npe.arena import DEFAULT_ALTITUDE, Arena, load_arena
 from tello_npe.geometry import goal_vector
 from tello_npe.camera import CameraParams, same_view
+from tello_npe.flight.shield import speeds_under
 from tello_npe.flight.supervisor import Geofence, Supervisor, SupervisorConfig
 from tello_npe.flight.tello_link import RC_HOLD_S
 from tello_npe.observation import DEFAULT_DISTANCE_SCALE, CanonicalView, FrameStack, goal_features, preprocess_frame
@@ -343,6 +345,17 @@ class TelloNPEEnv(gym.Env):
             self.twin.set_velocity_target(k * vx, k * vy, k * vz, yaw_rate)
             self.twin.step(seconds / chunks)
         return changed
+
+    def supervisor_speeds(self, forward: int, lateral: int) -> tuple[float, float]:
+        """This action's (asked, let through) horizontal speed under the flight's supervisor at the current pose
+        (the same twice when not supervised): the shield's question (tello_npe.flight.shield), asked as `fly`
+        asks it."""
+        vx, vy = action_to_velocity(int(forward), int(lateral), self.max_speed)
+        if self._supervisor is None:
+            return math.hypot(vx, vy), math.hypot(vx, vy)
+        vz, yaw_rate = hold_altitude_and_heading(self.twin.position[2], self.twin.yaw, self.altitude,
+                                                 self.twin.layout.start_yaw)
+        return speeds_under(self._supervisor, self.twin.position, self.twin.yaw, (vx, vy, vz, yaw_rate), steer=True)
 
     def render(self):
         return self._last_frame

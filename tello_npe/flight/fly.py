@@ -65,6 +65,7 @@ from tello_npe.actions import HOVER_INDEX, RcScale, action_to_velocity, hold_alt
 from tello_npe.flight.supervisor import (Action, Decision, Geofence, Inputs, State, Supervisor, SupervisorConfig,
                                          SupervisorConfigError)
 from tello_npe.flight.log import FlightLogWriter
+from tello_npe.flight.shield import shielded_action, speeds_under
 from tello_npe.flight.summary import FlightSummary, PathMeter, obstacles_to_json, percentile
 from tello_npe.flight.tello_link import RC_HOLD_S
 from tello_npe.geometry import ObstacleIndex, goal_vector, yaw_from_quaternion
@@ -405,6 +406,7 @@ class Flight:
         self._valid_pose: dict[str, tuple] = {}
         self._last_status = 0.0
         self._last_action = None
+        self.shielded_count = 0  # decisions whose action the shield replaced (tello_npe.flight.shield)
         self._last_decision: Decision | None = None
         self._loop_times: list[float] = []
         self._battery: float | None = None
@@ -659,18 +661,29 @@ class Flight:
         if not finite:  # a model that answers NaN once is broken, not unlucky: the supervisor lands
             self.policy_fault = "non-finite Q-values"
         heading = yaw if self._heading is None else self._heading
-        forward, lateral = (act.forward, act.lateral) if finite else (HOVER_INDEX, HOVER_INDEX)
-        vx, vy, vz, wz = command_velocity(forward, lateral, position[2], yaw, heading, altitude=self.settings.altitude,
-                                          max_speed=self.policy.max_speed,
-                                          max_vertical_speed=self.cfg.max_vertical_speed,
-                                          max_yaw_rate=self.cfg.max_yaw_rate)
+
+        def velocity_of(forward: int, lateral: int) -> tuple[float, float, float, float]:
+            return command_velocity(forward, lateral, position[2], yaw, heading, altitude=self.settings.altitude,
+                                    max_speed=self.policy.max_speed, max_vertical_speed=self.cfg.max_vertical_speed,
+                                    max_yaw_rate=self.cfg.max_yaw_rate)
+
+        def speeds(forward: int, lateral: int) -> tuple[float, float]:  # asked and let through, here
+            return speeds_under(self.supervisor, position, yaw, velocity_of(forward, lateral))
+
+        forward, lateral, shielded = HOVER_INDEX, HOVER_INDEX, False
+        if finite:
+            (forward, lateral), shielded = shielded_action((act.forward, act.lateral), act.q_forward, act.q_lateral,
+                                                           speeds)
+            self.shielded_count += shielded
+        vx, vy, vz, wz = velocity_of(forward, lateral)
         if not finite:
             vx = vy = math.nan  # the supervisor hovers on it and counts it
         velocity = (vx, vy, vz, wz)
-        self._last_action = (act.forward, act.lateral)
+        self._last_action = (forward, lateral)
         record = {"frame_ns": self.ns(t_frame), "stack_ns": stamps, "distance": distance, "bearing": bearing,
                   "goal_features": gf, "q_forward": act.q_forward, "q_lateral": act.q_lateral,
-                  "action": [act.forward, act.lateral], "velocity": list(velocity), "finite": finite,
+                  "action": [act.forward, act.lateral], "flown": [forward, lateral], "shielded": shielded,
+                  "velocity": list(velocity), "finite": finite,
                   "inference_ms": inference, "since_frame_ms": (t0 - t_frame) * 1e3,
                   "preprocess_ms": self._preprocess_ms}
         return velocity, record
@@ -851,7 +864,8 @@ class Flight:
                 "inference_ms_p50": percentile(self.inference_ms, 50) if self.inference_ms else None,
                 "camera_frames": self.frames.count, "dropped_log_frames": self.log.dropped_frames,
                 "nonfinite_outputs": self.supervisor.nonfinite_count, "clamped_commands": self.supervisor.clamp_count,
-                "keep_out_commands": self.supervisor.keep_out_count, "poses": self.poses.counters(),
+                "keep_out_commands": self.supervisor.keep_out_count, "shielded_decisions": self.shielded_count,
+                "poses": self.poses.counters(),
                 "transitions": [[round(t.time - self._mono0, 3), t.state.value, t.reason]
                                 for t in self.supervisor.transitions]}
 

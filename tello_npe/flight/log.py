@@ -63,12 +63,13 @@ _JSON_SCHEMAS: dict[str, tuple[str, dict]] = {
         "properties": {"age_s": _NUM, "fields": {"type": "object", "additionalProperties": True}},
     }),
     POLICY: ("tello_npe.PolicyStep", {
-        "type": "object", "title": "One policy decision: goal vector, Q-values per head, chosen action",
+        "type": "object", "title": "One policy decision: goal vector, Q-values per head, the policy's action and the one flown",
         "properties": {
             "frame_ns": {"type": "integer"}, "stack_ns": {"type": "array", "items": {"type": "integer"}},
             "distance": _NUM, "bearing": _NUM, "goal_features": _NUMS,
             "q_forward": _NUMS, "q_lateral": _NUMS,
             "action": {"type": "array", "items": {"type": "integer"}},
+            "flown": {"type": "array", "items": {"type": "integer"}}, "shielded": {"type": "boolean"},
             "velocity": _NUMS, "finite": {"type": "boolean"}, "inference_ms": _NUM,
         },
     }),

@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from tello_npe.apf import ESCAPE_SIDES
+from tello_npe.flight.shield import shielded_action
 from tello_npe.route import TEACHERS
 from tello_npe.learn.episodes import eval_seeds, run_episodes
 
@@ -70,7 +71,8 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
     seed, so the teacher and every policy meet the same worlds; `camera` (tello_npe.camera.CameraParams) is the
     camera of a nominal world. `surprise` adds 0 to that many boxes to each layout, mostly on the line to the goal
     (sim/surprise.py, drawn from the layout seed as training draws them). `supervised`: every command goes through
-    the flight's supervisor (the keep-out of the arena's obstacles, not the surprises; sim/envs.py), as in `fly`.
+    the flight's supervisor (the keep-out of the arena's obstacles, not the surprises; sim/envs.py), and a policy's
+    actions through the flight's shield (tello_npe.flight.shield), as in `fly`.
     """
     from sim.envs import TelloNPEEnv
 
@@ -101,7 +103,9 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
 
         def act(image, goal):
             a = policy.act(image, goal)
-            return (a.forward, a.lateral)
+            if not supervised:
+                return (a.forward, a.lateral)
+            return shielded_action((a.forward, a.lateral), a.q_forward, a.q_lateral, env.supervisor_speeds)[0]
 
     try:
         results = run_episodes(act, env, eval_seeds(seed, episodes), use_teacher=(method == "apf"))
