@@ -138,6 +138,7 @@ def analyse(data: FlightLogData) -> dict:
         "distance_m": round(path_length(flown), 3),
         "min_clearance_m": None if clearance is None else round(clearance, 3),
         "decisions": len(policy),
+        "shielded_decisions": sum(bool(m.data.get("shielded")) for m in policy),
         "decision_rate_hz": round((len(policy) - 1) / span, 2) if span > 0 else None,
         "latency_ms_p50": pct(50),
         "latency_ms_p90": pct(90),
@@ -280,7 +281,9 @@ def summary_lines(report: dict) -> list[str]:
     sent = sum(kinds.values())
     what = ", ".join(f"{n} {k}" for k, n in sorted(kinds.items(), key=lambda kv: (-kv[1], kv[0])))
     crate = "" if r.get("command_rate_hz") is None else f"; rc and hover at {r['command_rate_hz']:.1f} Hz"
-    out.append(f"  loop         {r['decisions']} policy decisions{rate}; {sent} commands sent"
+    shielded = r.get("shielded_decisions") or 0
+    out.append(f"  loop         {r['decisions']} policy decisions{rate}"
+               + (f" ({shielded} changed by the shield)" if shielded else "") + f"; {sent} commands sent"
                + (f" ({what}){crate}" if sent else ""))
     if r["latency_ms_p50"] is None:
         out.append("  latency      n/a (no policy decision reached the drone)")
