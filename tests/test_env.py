@@ -173,6 +173,31 @@ def test_supervised_steps_leave_the_surprise_boxes_to_the_policy():
     assert hits[0] == hits[1] and hits[0][0] == "collision"
 
 
+def test_supervisor_speeds_asks_the_flights_supervisor_what_the_shield_asks():
+    """In front of a mapped box, full speed ahead is held still and half speed sideways is not; without the
+    supervisor nothing is cut."""
+    import dataclasses
+
+    from tello_npe.arena import Box
+    from tello_npe.flight.shield import STALL_SPEED
+
+    for supervised in (False, True):
+        env = TelloNPEEnv(OPEN, image_size=16, frame_stack=1, render_frames=False, supervised=supervised)
+        env.reset(seed=0)
+        x, y = (float(v) for v in env.twin.position[:2])
+        layout = dataclasses.replace(env.twin.layout, obstacles=(Box(x + 0.9, y, (0.6, 1.0, 1.8)),))
+        env.reset(seed=0, options={"layout": layout})
+        for _ in range(4 if supervised else 0):  # drift towards the face until the held check stops the drone
+            env.step([4, HOVER_INDEX])
+        ahead, aside = env.supervisor_speeds(4, HOVER_INDEX), env.supervisor_speeds(HOVER_INDEX, 3)
+        assert ahead[0] == pytest.approx(1.0) and aside[0] == pytest.approx(0.5)
+        if supervised:
+            assert ahead[1] < STALL_SPEED and aside[1] >= STALL_SPEED
+        else:
+            assert ahead[1] == ahead[0] and aside[1] == aside[0]
+        env.close()
+
+
 def test_supervised_steps_keep_inside_the_geofence():
     """Flown into a wall, a supervised drone is held inside the flight's geofence where an unsupervised one leaves
     the room."""
