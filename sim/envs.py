@@ -346,13 +346,13 @@ class TelloNPEEnv(gym.Env):
             self.twin.step(seconds / chunks)
         return changed
 
-    def supervisor_speeds(self, forward: int, lateral: int) -> tuple[float, float]:
-        """This action's (asked, let through) horizontal speed under the flight's supervisor at the current pose
-        (the same twice when not supervised): the shield's question (tello_npe.flight.shield), asked as `fly`
-        asks it."""
+    def supervisor_speeds(self, forward: int, lateral: int) -> tuple[float, float, bool]:
+        """This action's (asked, let through) horizontal speed under the flight's supervisor at the current pose,
+        and whether an obstacle cut it (the same speed twice, False, when not supervised): the shield's question
+        (tello_npe.flight.shield), asked as `fly` asks it."""
         vx, vy = action_to_velocity(int(forward), int(lateral), self.max_speed)
         if self._supervisor is None:
-            return math.hypot(vx, vy), math.hypot(vx, vy)
+            return math.hypot(vx, vy), math.hypot(vx, vy), False
         vz, yaw_rate = hold_altitude_and_heading(self.twin.position[2], self.twin.yaw, self.altitude,
                                                  self.twin.layout.start_yaw)
         return speeds_under(self._supervisor, self.twin.position, self.twin.yaw, (vx, vy, vz, yaw_rate), steer=True)

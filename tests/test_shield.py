@@ -30,12 +30,14 @@ def test_ranked_actions_orders_joint_actions_by_the_sum_of_the_heads():
     assert ranked_actions(np.zeros(5), np.zeros(5))[:3] == [(0, 0), (0, 1), (0, 2)]
 
 
-def _speeds(rule):
-    """(asked, flown) for the level pair under a made-up supervisor: `rule(f, l, asked)` is the flown speed."""
+def _speeds(rule, by_obstacle=True):
+    """(asked, flown, cut by an obstacle) for the level pair under a made-up supervisor: `rule(f, l, asked)` is
+    the flown speed."""
     def speeds(f, l):
         vx, vy = action_to_velocity(f, l, 1.0)
         asked = math.hypot(vx, vy)
-        return asked, rule(f, l, asked)
+        flown = rule(f, l, asked)
+        return asked, flown, by_obstacle and flown < asked
     return speeds
 
 
@@ -60,6 +62,9 @@ def test_shielded_action_steps_in_only_at_a_stall():
     assert shielded_action((HOVER_INDEX, HOVER_INDEX), qf, ql, ahead_held) == ((2, 2), False)
     # the decision rule's choice need not be the greedy one (a cautious forward): it is asked first
     assert shielded_action((3, 2), qf, ql, _speeds(lambda f, l, a: a)) == ((3, 2), False)
+    # held still by the geofence alone: a goal near a wall is reached by that creep, so it is not a stall
+    assert shielded_action((4, 2), qf, ql, _speeds(lambda f, l, a: 0.02 if f > HOVER_INDEX else a,
+                                                   by_obstacle=False)) == ((4, 2), False)
     # nothing moves (boxed in): the choice stays, and the supervisor's cut is what flies
     assert shielded_action((4, 2), qf, ql, _speeds(lambda f, l, a: 0.0)) == ((4, 2), False)
 
@@ -76,16 +81,20 @@ def test_speeds_under_the_real_supervisor_in_front_of_a_box():
 
     def flown(forward, lateral):
         vx, vy = action_to_velocity(forward, lateral, 1.0)
-        asked, out = speeds_under(s, here, 0.0, (vx, vy, 0.0, 0.0))
+        asked, out, by_obstacle = speeds_under(s, here, 0.0, (vx, vy, 0.0, 0.0))
         assert asked == pytest.approx(math.hypot(vx, vy))
         return out
 
     assert flown(4, 2) < STALL_SPEED and flown(3, 2) < STALL_SPEED
+    assert speeds_under(s, here, 0.0, (1.0, 0.0, 0.0, 0.0))[2]  # the box is what holds it
     assert flown(2, 3) >= STALL_SPEED and flown(2, 1) >= STALL_SPEED  # half speed along the face
     assert flown(0, 2) >= STALL_SPEED  # backing away
     assert flown(2, 2) == 0.0
     # far from every obstacle and wall, nothing is cut
-    assert speeds_under(s, (-2.0, 2.0, 1.0), -math.pi / 2, (0.5, 0.0, 0.0, 0.0)) == (0.5, pytest.approx(0.5))
+    assert speeds_under(s, (-2.0, 2.0, 1.0), -math.pi / 2, (0.5, 0.0, 0.0, 0.0)) == (0.5, pytest.approx(0.5), False)
+    # at the geofence, flying out is held still, by the fence and not by an obstacle
+    asked, flown, by_obstacle = speeds_under(s, (3.65, 0.0, 1.0), 0.0, (1.0, 0.0, 0.0, 0.0))
+    assert flown < STALL_SPEED and not by_obstacle
     # a dry run does not steer: nothing to keep out of
     dry = Supervisor(CFG, FENCE, dry_run=True, obstacles=[BOX], body_radius=0.1, hold_horizon=RC_HOLD_S)
     assert speeds_under(dry, here, 0.0, (1.0, 0.0, 0.0, 0.0))[1] >= 0.5

@@ -667,7 +667,7 @@ class Flight:
                                     max_speed=self.policy.max_speed, max_vertical_speed=self.cfg.max_vertical_speed,
                                     max_yaw_rate=self.cfg.max_yaw_rate)
 
-        def speeds(forward: int, lateral: int) -> tuple[float, float]:  # asked and let through, here
+        def speeds(forward: int, lateral: int) -> tuple[float, float, bool]:  # asked, let through, by an obstacle
             return speeds_under(self.supervisor, position, yaw, velocity_of(forward, lateral))
 
         forward, lateral, shielded = HOVER_INDEX, HOVER_INDEX, False

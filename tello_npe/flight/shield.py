@@ -9,7 +9,7 @@ routed-teacher policy; docs/lab-notes/shield-round.md).
 
 The shield asks the supervisor first, as shielded reinforcement learning does (Alshiekh et al., "Safe
 Reinforcement Learning via Shielding", AAAI 2018), and steps in only at such a stall: when the decision rule's
-action asks to move but the supervisor would let it move slower than `STALL_SPEED`, the drone flies the
+action asks to move but an obstacle's keep-out would let it move slower than `STALL_SPEED`, the drone flies the
 policy's best-ranked action that the supervisor lets move at least that fast. A hover the policy chose itself
 is left alone. Actions are ranked by the sum of the two heads' Q-values: for a policy trained by imitation,
 softmax(Q / T) per head is its belief about the teacher's level, so the sum orders joint actions by that
@@ -36,10 +36,12 @@ def horizontal_speed(velocity: Sequence[float]) -> float:
 
 
 def speeds_under(supervisor, position: Sequence[float], yaw: float, asked: Sequence[float],
-                 steer: bool | None = None) -> tuple[float, float]:
+                 steer: bool | None = None) -> tuple[float, float, bool]:
     """(asked, flown) horizontal speed (m/s) of the body velocity `asked` (vx, vy, vz, yaw rate) under
-    `supervisor.clamped_command` at this pose (`steer` as there)."""
-    return horizontal_speed(asked), horizontal_speed(supervisor.clamped_command(position, yaw, asked, steer).velocity)
+    `supervisor.clamped_command` at this pose (`steer` as there), and whether an obstacle's keep-out or held
+    check cut it (not only the geofence)."""
+    command = supervisor.clamped_command(position, yaw, asked, steer)
+    return horizontal_speed(asked), horizontal_speed(command.velocity), bool(command.kept_out)
 
 
 def ranked_actions(q_forward: np.ndarray, q_lateral: np.ndarray) -> list[tuple[int, int]]:
@@ -54,14 +56,15 @@ def ranked_actions(q_forward: np.ndarray, q_lateral: np.ndarray) -> list[tuple[i
 
 
 def shielded_action(chosen: tuple[int, int], q_forward: np.ndarray, q_lateral: np.ndarray,
-                    speeds: Callable[[int, int], tuple[float, float]],
+                    speeds: Callable[[int, int], tuple[float, float, bool]],
                     stall: float = STALL_SPEED) -> tuple[tuple[int, int], bool]:
     """The action to fly and whether the shield replaced `chosen` (the decision rule's action).
 
     `speeds(forward, lateral)` is that action's (asked, flown) horizontal speed under the supervisor at this
-    pose (`speeds_under`)."""
-    asked, flown = speeds(*chosen)
-    if asked <= stall or flown >= stall:
+    pose and whether an obstacle cut it (`speeds_under`). Only an obstacle's hold is a stall: the geofence's
+    held check also slows every approach to a wall to a creep, and a goal near a wall is reached by creeping."""
+    asked, flown, by_obstacle = speeds(*chosen)
+    if asked <= stall or flown >= stall or not by_obstacle:
         return chosen, False
     for action in ranked_actions(q_forward, q_lateral):
         if action != chosen and speeds(*action)[1] >= stall:
