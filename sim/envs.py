@@ -284,13 +284,17 @@ class TelloNPEEnv(gym.Env):
         self._look()
         return self._observation(), self._info(None)
 
-    def step(self, action):
-        forward, lateral = int(action[0]), int(action[1])
-        vx, vy = action_to_velocity(forward, lateral, self.max_speed)
-        before = self.twin.position.copy()
-        # Hold altitude and heading as the flight does; the twin's lag does the rest.
-        vz, yaw_rate = hold_altitude_and_heading(before[2], self.twin.yaw, self.altitude,
+    def _command(self, forward: int, lateral: int) -> tuple[float, float, float, float]:
+        """The body velocity (vx, vy, vz, yaw rate) an action asks for at the current pose: the levels, and the
+        altitude and heading held as the flight holds them (the twin's lag does the rest)."""
+        vx, vy = action_to_velocity(int(forward), int(lateral), self.max_speed)
+        vz, yaw_rate = hold_altitude_and_heading(float(self.twin.position[2]), self.twin.yaw, self.altitude,
                                                  self.twin.layout.start_yaw)
+        return vx, vy, vz, yaw_rate
+
+    def step(self, action):
+        before = self.twin.position.copy()
+        vx, vy, vz, yaw_rate = self._command(action[0], action[1])
         # Video latency: the frame this step ends with was taken `latency` before the step's end.
         latency = min(self.conditions.latency_s, self.step_seconds)
         kept_out = False
@@ -350,12 +354,11 @@ class TelloNPEEnv(gym.Env):
         """This action's (asked, let through) horizontal speed under the flight's supervisor at the current pose,
         and whether an obstacle cut it (the same speed twice, False, when not supervised): the shield's question
         (tello_npe.flight.shield), asked as `fly` asks it."""
-        vx, vy = action_to_velocity(int(forward), int(lateral), self.max_speed)
+        command = self._command(forward, lateral)
         if self._supervisor is None:
-            return math.hypot(vx, vy), math.hypot(vx, vy), False
-        vz, yaw_rate = hold_altitude_and_heading(self.twin.position[2], self.twin.yaw, self.altitude,
-                                                 self.twin.layout.start_yaw)
-        return speeds_under(self._supervisor, self.twin.position, self.twin.yaw, (vx, vy, vz, yaw_rate), steer=True)
+            speed = math.hypot(command[0], command[1])
+            return speed, speed, False
+        return speeds_under(self._supervisor, self.twin.position, self.twin.yaw, command, steer=True)
 
     def render(self):
         return self._last_frame
