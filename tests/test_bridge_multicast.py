@@ -13,6 +13,8 @@ import pytest
 
 from netns import ip, network_namespace
 
+pytestmark = pytest.mark.host_netns
+
 REPO = Path(__file__).resolve().parents[1]
 
 CHILD = r"""

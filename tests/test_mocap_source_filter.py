@@ -231,6 +231,7 @@ def netns():
         yield name
 
 
+@pytest.mark.host_netns
 def test_multicast_takes_only_the_servers_stream(netns):
     env = dict(os.environ, PYTHONPATH=str(REPO) + os.pathsep + os.environ.get("PYTHONPATH", ""))
     r = subprocess.run(["ip", "netns", "exec", netns, sys.executable, "-c", CHILD], cwd=REPO, env=env,

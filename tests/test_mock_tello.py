@@ -131,27 +131,26 @@ def test_video_frames_are_rgb_960x720_and_show_the_twins_scene(tello_rig):
     tello.streamon()
     reader = tello.get_frame_read()
 
-    def settled_frame():
-        time.sleep(0.4)
-        return reader.frame.copy()
-
     def rendered():
         with mock.lock:
             small = twin.render(*mock.config.render_size)
         return cv2.resize(small, (960, 720), interpolation=cv2.INTER_LINEAR)
 
+    def shows(picture):  # the stream has caught up with the twin (up to compression); a loaded CPU lags it
+        return lambda: np.abs(reader.frame.astype(int) - picture.astype(int)).mean() < 8
+
     assert tello_rig.wait_until(lambda: reader.frame.shape == (720, 960, 3), 3.0)
-    open_view = settled_frame()
+    open_scene = rendered()
+    assert tello_rig.wait_until(shows(open_scene), 5.0)
+    open_view = reader.frame.copy()
     assert open_view.dtype == np.uint8
-    diff = np.abs(open_view.astype(int) - rendered().astype(int)).mean()
-    assert diff < 8, diff  # what arrives is the twin's picture (up to compression)
     with mock.lock:  # a box 1 m ahead of the camera
         twin.reset(layout=empty_layout([Box(x=-2.0, y=0.0, size=(0.6, 0.6, 1.8))]))
-    blocked_view = settled_frame()
+    assert tello_rig.wait_until(shows(rendered()), 5.0)
+    blocked_view = reader.frame.copy()
     centre = (slice(240, 480), slice(320, 640))
     change = np.abs(blocked_view[centre].astype(int) - open_view[centre].astype(int)).mean()
     assert change > 25, change
-    assert np.abs(blocked_view.astype(int) - rendered().astype(int)).mean() < 8
     frames = mock.stats.video_frames
     tello.streamoff()  # nothing is sent after streamoff
     time.sleep(0.3)
@@ -223,6 +222,7 @@ def test_clean_shutdown_leaves_no_thread_or_port_behind():
             s.close()
 
 
+@pytest.mark.quiet
 def test_video_settings_apply_setresolution_setfps_setbitrate(tello_rig):
     from djitellopy import Tello
 

@@ -95,6 +95,7 @@ def test_dropped_state_packets(tello_rig):
     assert abs(lossy - sent) <= 1 and 8 <= dropped <= 22 and lossy <= 22, (lossy, sent, dropped)
 
 
+@pytest.mark.quiet
 def test_video_frozen_for_n_seconds(tello_rig):
     tello, mock = tello_rig.tello, tello_rig.mock
     tello.streamon()

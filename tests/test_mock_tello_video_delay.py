@@ -74,6 +74,7 @@ def _stamp(rgb, _index):
 
 
 @pytest.mark.tello
+@pytest.mark.quiet
 @pytest.mark.parametrize("tello_rig, latency", [
     ({"frame_hook": _stamp}, 0.0),
     ({"frame_hook": _stamp, "video_latency_s": 0.25}, 0.25),
