@@ -15,8 +15,6 @@
 set -uo pipefail
 cd "$(dirname "$0")/.."
 
-in_own_namespace() { unshare -rn sh -c 'ip link set lo up && exec "$@"' sh "$@"; }
-
 # verdict RC_OUTSIDE_TELLO... -- RC_TELLO...: rc 5 is pytest's "no test selected", which a narrowed run (a
 # file, -k) gives a part legitimately; the run fails on any other failure, or if nothing ran outside the
 # tello group at all.
@@ -33,7 +31,10 @@ verdict() {
   return "$worst"
 }
 
-if ! command -v unshare >/dev/null || ! in_own_namespace true 2>/dev/null; then
+# A network namespace of its own (loopback only) for the command that follows.
+NAMESPACE=(unshare -rn sh -c 'ip link set lo up && exec "$@"' sh)
+
+if ! command -v unshare >/dev/null || ! "${NAMESPACE[@]}" true 2>/dev/null; then
   echo "no network namespace here (unshare -rn): running the two groups in turn"
   python -m pytest -m "not tello" "$@"; outside=$?
   python -m pytest -m tello "$@"; tello=$?
@@ -42,18 +43,23 @@ if ! command -v unshare >/dev/null || ! in_own_namespace true 2>/dev/null; then
 fi
 
 work=$(mktemp -d -t tello-npe-tests.XXXXXX)
-common=(-p no:cacheprovider)  # parallel processes must not race on .pytest_cache
+# part N host|own PYTEST_ARGS...: becomes one pytest process (exec, so that `$!` of `part ... &` is that
+# process and a kill reaches it; run it in a subshell otherwise), its temporary files in $work/tmpN and no
+# .pytest_cache, which parallel processes would race on.
+part() {
+  local n=$1 where=$2; shift 2
+  local cmd=(python -m pytest -p no:cacheprovider --basetemp "$work/tmp$n" "$@")
+  [ "$where" = own ] && cmd=("${NAMESPACE[@]}" "${cmd[@]}")
+  exec "${cmd[@]}"
+}
 names=("tests outside the tello group, part 1 of 2 (host namespace)"
        "tests outside the tello group, part 2 of 2 (own namespace)"
        "the tello group (own namespace)")
-python -m pytest "${common[@]}" --basetemp "$work/tmp0" -m "not tello and not quiet" --shard 0/2 "$@" \
-  >"$work/0.log" 2>&1 &
+part 0 host -m "not tello and not quiet" --shard 0/2 "$@" >"$work/0.log" 2>&1 &
 pids=($!)
-in_own_namespace python -m pytest "${common[@]}" --basetemp "$work/tmp1" -m "not tello and not quiet" --shard 1/2 \
-  "$@" >"$work/1.log" 2>&1 &
+part 1 own -m "not tello and not quiet" --shard 1/2 "$@" >"$work/1.log" 2>&1 &
 pids+=($!)
-in_own_namespace python -m pytest "${common[@]}" --basetemp "$work/tmp2" -m "tello and not quiet" "$@" \
-  >"$work/2.log" 2>&1 &
+part 2 own -m "tello and not quiet" "$@" >"$work/2.log" 2>&1 &
 pids+=($!)
 # Background jobs of a script ignore Ctrl-C: pass an interrupt on, or they would run on unseen.
 trap 'kill "${pids[@]}" 2>/dev/null; exit 130' INT TERM
@@ -67,8 +73,8 @@ for i in 0 1 2; do
 done
 trap - INT TERM
 echo "=== the quiet tests (wall-clock timing), alone"
-in_own_namespace python -m pytest "${common[@]}" --basetemp "$work/tmp3" -m "quiet and not tello" "$@"; quiet_outside=$?
-in_own_namespace python -m pytest "${common[@]}" --basetemp "$work/tmp4" -m "quiet and tello" "$@"; quiet_tello=$?
+(part 3 own -m "quiet and not tello" "$@"); quiet_outside=$?
+(part 4 own -m "quiet and tello" "$@"); quiet_tello=$?
 echo "=== all done $(( $(date +%s) - start )) s after the start"
 verdict "${codes[0]}" "${codes[1]}" "$quiet_outside" -- "${codes[2]}" "$quiet_tello"; rc=$?
 if [ "$rc" -eq 0 ]; then rm -rf "$work"; else echo "the tests' temporary files are kept in $work"; fi

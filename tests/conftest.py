@@ -41,7 +41,7 @@ def pytest_collection_modifyitems(config, items):
     if text is None:
         return
     index, count = parse_shard(text)
-    files = sorted({str(item.path) for item in items})
+    files = list({str(item.path) for item in items})
     parts = [part_of(str(item.path), files, count, item.get_closest_marker("host_netns") is not None)
              for item in items]
     kept = [item for item, part in zip(items, parts) if part == index]
