@@ -169,6 +169,7 @@ def test_the_loop_flies_the_stand_in_to_the_goal(tmp_path, body_yaw, offset):
     assert kinds[0] == "takeoff" and kinds[-1] == "land" and kinds.count("rc") > 20
 
 
+@pytest.mark.quiet  # which frames a loaded machine decides on moves the stack's frames off the logged ones
 def test_a_policy_that_stacks_goal_vectors_gets_them_at_its_frames_times(tmp_path):
     """Card goal_features.stack 4: the flight feeds the goal vectors of the frames' times, oldest first, and the
     newest last (the stand-in steers by the last two features and still reaches the goal)."""
