@@ -193,9 +193,12 @@ def test_two_mocks_at_once(tello_rigs):
     b.tello.change_vs_udp(11112)  # `port 8890 11112`: b's video to another port
     ra, rb = a.tello.get_frame_read(), b.tello.get_frame_read()
     assert a.wait_until(lambda: ra.frame.shape == (720, 960, 3) and rb.frame.shape == (720, 960, 3), 4.0)
-    time.sleep(0.4)
     centre = (slice(240, 480), slice(320, 640))
-    assert np.abs(ra.frame[centre].astype(int) - rb.frame[centre].astype(int)).mean() > 25  # b sees its box
+
+    def b_sees_its_box():  # waited for, not slept on: a loaded CPU lags the streams
+        return np.abs(ra.frame[centre].astype(int) - rb.frame[centre].astype(int)).mean() > 25
+
+    assert a.wait_until(b_sees_its_box, 5.0)
     b.tello.land()
     assert a.tello.query_battery() > 0 and b.tello.query_battery() > 0
 

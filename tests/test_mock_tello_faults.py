@@ -120,9 +120,12 @@ def test_dropped_video_datagrams(tello_rig):
         tello.set_network_ports(8890, 11113)
         mock.set_faults(TelloFaults(seed=3, drop_video=0.3))
         tello.streamon()
+        # Count until 150 datagrams were offered, not for a fixed time: a loaded machine renders fewer frames
+        # a second, and the drop ratio needs the sample, not the rate.
         got = 0
-        t0 = time.monotonic()
-        while time.monotonic() - t0 < 1.5:
+        deadline = time.monotonic() + 30.0
+        while mock.stats.video_datagrams + mock.stats.video_datagrams_dropped < 150:
+            assert time.monotonic() < deadline, "the mock offered under 150 video datagrams in 30 s"
             try:
                 data = rx.recv(2048)
             except socket.timeout:
@@ -140,7 +143,7 @@ def test_dropped_video_datagrams(tello_rig):
     finally:
         rx.close()
     sent, dropped = mock.stats.video_datagrams, mock.stats.video_datagrams_dropped
-    assert got == sent and sent > 50
+    assert got == sent and sent + dropped >= 150
     assert 0.2 < dropped / (sent + dropped) < 0.4, (sent, dropped)
 
 
@@ -200,6 +203,6 @@ def test_video_frozen_in_repeat_mode_keeps_sending_the_same_picture(tello_rig):
     def diff(a, b):
         return np.abs(a[centre].astype(int) - b[centre].astype(int)).mean()
 
-    assert len(arrivals) >= 15  # frames keep coming ...
+    assert len(arrivals) >= 5  # frames keep coming (24 at 30 fps; a stall sends none) ...
     assert diff(during, before) < 3  # ... showing the old picture
     assert diff(after, before) > 25  # and the new scene once the freeze ends

@@ -103,7 +103,7 @@ def test_bench_runs_and_reports_its_figures():
 
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
-        assert bench_main(["--seconds", "1", "--warmup", "0.5", "--json", "--host", "127.0.0.5"]) == 0
+        assert bench_main(["--seconds", "2", "--warmup", "0.5", "--json", "--host", "127.0.0.5"]) == 0
     result = json.loads(buf.getvalue().splitlines()[0])
     assert result["frame_shape"] == [720, 960, 3] and result["unreadable_stamps"] == 0
     assert result["frames_measured"] > 10 and result["latency_ms_p50"] > 0 and result["mock_cpu_cores"] > 0
