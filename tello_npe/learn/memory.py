@@ -255,21 +255,26 @@ class DemoReplay:
 
 
 _NOISE_BANK_SIZE = 1 << 22
-"""Standard-normal samples kept for augmentation noise (16 MB): a batch takes a random window of them."""
+"""Normal samples kept for augmentation noise (16 MB): a batch takes a random window of them."""
 _noise_bank = None
+_noise_bank_std = None
 
 
-def _noise_window(n: int, generator=None):
-    """n standard-normal values: a random window of a bank drawn once from torch's (seeded) generator.
+def _noise_window(n: int, std: float, generator=None):
+    """n normal values of standard deviation `std`: a random window of a bank drawn once from torch's (seeded)
+    generator and kept scaled by `std` (so that the noise costs no pass of its own).
 
     Drawing 2 x 660k fresh normals per update cost 10 of its 28 ms on this CPU; a window at a random offset
     is as good for augmentation and costs nothing.
     """
     import torch
 
-    global _noise_bank
+    global _noise_bank, _noise_bank_std
     if _noise_bank is None or _noise_bank.numel() < 2 * n:
-        _noise_bank = torch.randn(max(_NOISE_BANK_SIZE, 2 * n), generator=generator)
+        _noise_bank, _noise_bank_std = torch.randn(max(_NOISE_BANK_SIZE, 2 * n), generator=generator), 1.0
+    if _noise_bank_std != std:
+        _noise_bank.mul_(std / _noise_bank_std)
+        _noise_bank_std = std
     start = int(torch.randint(0, _noise_bank.numel() - n + 1, (1,), generator=generator))
     return _noise_bank[start:start + n]
 
@@ -277,14 +282,23 @@ def _noise_window(n: int, generator=None):
 def augment_torch(images, stack: int, brightness: tuple[float, float] = (0.7, 1.3), noise_std: float = 5.0,
                   generator=None):
     """Per-frame brightness x U(lo, hi) and Gaussian noise (std in 0..255 units): uint8 tensor in, float32 in
-    [0, 255] out. `images` is (B, stack*3, S, S); each of the `stack` frames of each sample gets its own factor."""
+    [0, 255] out, laid out channels-last as the learner's networks are. `images` is (B, stack*3, S, S); each of
+    the `stack` frames of each sample gets its own factor.
+
+    Two passes over the float batch: x * factor + noise in one `addcmul`, then the clamp written straight into
+    the channels-last result. Five (convert, scale, add, clamp, transpose) took 6.5 ms on a (32, 12, 48, 48)
+    batch on this CPU; these take 2.4 (docs/training.md, throughput).
+    """
     import torch
 
     b, c, h, w = images.shape
     x = images.to(torch.float32).view(b, stack, c // stack, h, w)
     lo, hi = brightness
-    if hi > lo or lo != 1.0:
-        x.mul_(torch.empty(b, stack, 1, 1, 1).uniform_(lo, hi, generator=generator))
+    factors = torch.empty(b, stack, 1, 1, 1).uniform_(lo, hi, generator=generator) if hi > lo or lo != 1.0 else None
     if noise_std > 0:
-        x.add_(_noise_window(x.numel(), generator).view(x.shape), alpha=noise_std)
-    return x.clamp_(0.0, 255.0).view(b, c, h, w)
+        noise = _noise_window(x.numel(), noise_std, generator).view(x.shape)
+        x = torch.addcmul(noise, x, factors) if factors is not None else x.add_(noise)
+    elif factors is not None:
+        x.mul_(factors)
+    out = torch.empty((b, c, h, w), memory_format=torch.channels_last)
+    return torch.clamp(x.view(b, c, h, w), 0.0, 255.0, out=out)
