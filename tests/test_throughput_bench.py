@@ -48,15 +48,23 @@ def test_sb3_gets_our_trunk_and_a_joint_dueling_head_over_the_25_actions():
 
 
 def test_a_tiny_run_of_both_reports_positive_rates(capsys):
-    assert cli.main(["bench", "dqn", "--episodes", "3", "--learning-starts", "10", "--buffer", "500", "--json"]) == 0
+    assert cli.main(["bench", "dqn", "--episodes", "3", "--learning-starts", "10", "--buffer", "500", "--repeats", "2",
+                     "--json"]) == 0
     m = json.loads(capsys.readouterr().out)
-    ours, theirs = m["runs"]
+    ours, theirs, theirs2, ours2 = m["runs"]  # the second pair runs SB3 first
     assert ours["learner"].startswith("ours: npe") and theirs["learner"].startswith("SB3 ")
+    assert ours2["learner"] == ours["learner"] and theirs2["learner"] == theirs["learner"]
+    assert theirs2["env_steps"] == theirs["env_steps"]  # both SB3 runs make as many steps as our first run
+    assert m["pair_ratios"] == [ours["steps_per_second"] / theirs["steps_per_second"],
+                                ours2["steps_per_second"] / theirs2["steps_per_second"]]
+    assert m["ratio_median"] == sum(m["pair_ratios"]) / 2
     assert theirs["env_steps"] - ours["env_steps"] in (0, 1, 2)  # SB3 steps in rounds of train_freq (3)
     for r in (ours, theirs):
         assert r["env_steps"] > 10 and r["updates"] > 0 and r["seconds"] > 0
         assert r["steps_per_second"] > 0 and r["updates_per_second"] > 0
-    assert m["ours"]["steps_per_second"] == ours["steps_per_second"] and m["sb3"]["updates_per_second"] > 0
+    assert m["ours"]["steps_per_second"] == (ours["steps_per_second"] + ours2["steps_per_second"]) / 2
+    assert m["sb3"]["updates_per_second"] > 0
     report = format_report(m)
     assert "batch 32, one update every 3 steps after 10, replay 500" in report
-    assert "ours / SB3 (medians over 1 repeat): steps/s " in report
+    assert "ours / SB3 (medians over 2 repeats): steps/s " in report
+    assert f"their median {m['ratio_median']:.2f}x" in report

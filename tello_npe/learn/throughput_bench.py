@@ -174,16 +174,31 @@ def run_sb3(s: Settings, steps: int) -> dict:
 
 def measure(episodes: int = 20, arena: str = "simple", buffer: int = 10_000, learning_starts: int = 200,
             repeats: int = 1, plain: bool = False) -> dict:
-    """Ours then SB3 for the same steps, `repeats` times in turn; every run's figures and each learner's medians."""
+    """`repeats` pairs of runs, ours and SB3 for the same steps; every run's figures, each learner's medians and
+    the median of the pairs' ratios.
+
+    The pairs alternate which learner goes first (ours first in pairs 1, 3, ...), so that a machine that speeds
+    up or slows down during the measurement (this one's speed drifts by 10-30% over minutes) does not favour
+    one side. SB3 runs for as many steps as our first run made (our runs are seeded: the same episodes make
+    the same steps, give or take a few)."""
     s = bench_settings(episodes, arena, buffer, learning_starts, plain)
-    runs = []
-    for _ in range(repeats):
-        ours = run_ours(s)
-        theirs = run_sb3(s, ours["env_steps"])
-        runs += [ours, theirs]
+    runs, pairs = [], []
+    steps = None
+    for i in range(repeats):
+        if i % 2 == 0 or steps is None:
+            ours = run_ours(s)
+            steps = steps or ours["env_steps"]
+            theirs = run_sb3(s, steps)
+            runs += [ours, theirs]
+        else:
+            theirs = run_sb3(s, steps)
+            ours = run_ours(s)
+            runs += [theirs, ours]
+        pairs.append((ours, theirs))
     for r in runs:
         r["steps_per_second"] = r["env_steps"] / r["seconds"]
         r["updates_per_second"] = r["updates"] / r["seconds"]
+    pair_ratios = [o["steps_per_second"] / t["steps_per_second"] for o, t in pairs]
 
     def median(who: str, key: str) -> float:
         return statistics.median(r[key] for r in runs if r["learner"].startswith(who))
@@ -196,6 +211,7 @@ def measure(episodes: int = 20, arena: str = "simple", buffer: int = 10_000, lea
         "parameters_ours": count_parameters(QNetwork(cfg)), "runs": runs,
         "ours": {k: median("ours", k) for k in ("steps_per_second", "updates_per_second")},
         "sb3": {k: median("SB3", k) for k in ("steps_per_second", "updates_per_second")},
+        "pair_ratios": pair_ratios, "ratio_median": statistics.median(pair_ratios),
     }
 
 
@@ -215,6 +231,8 @@ def format_report(m: dict) -> str:
     lines.append(f"ours / SB3 (medians over {m['repeats']} repeat{'s' if m['repeats'] > 1 else ''}): steps/s "
                  f"{ratio('steps_per_second'):.2f}x, updates/s {ratio('updates_per_second'):.2f}x "
                  "(target: at least 1x; load: the 1-minute load average when each run started)")
+    each = " / ".join(f"{r:.2f}" for r in m["pair_ratios"])
+    lines.append(f"steps/s ratio of each pair: {each}; their median {m['ratio_median']:.2f}x")
     return "\n".join(lines)
 
 
@@ -224,7 +242,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--arena", default="simple", help="arena name or .toml")
     parser.add_argument("--buffer", type=int, default=10_000, help="replay capacity of both, transitions")
     parser.add_argument("--learning-starts", type=int, default=200, help="environment steps before the first update")
-    parser.add_argument("--repeats", type=int, default=1, help="ours then SB3, this many times (medians reported)")
+    parser.add_argument("--repeats", type=int, default=1,
+                        help="pairs of runs, ours and SB3, alternating which goes first (medians reported)")
     parser.add_argument("--plain", action="store_true", help="ours without augmentation and mirror (as SB3)")
     parser.add_argument("--json", action="store_true", help="print the figures as JSON")
     args = parser.parse_args(argv)
