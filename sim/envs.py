@@ -48,7 +48,7 @@ from gymnasium import spaces
 from tello_npe.actions import N_LEVELS, action_to_velocity, hold_altitude_and_heading
 from tello_npe.apf import APFParams, apf_velocity, in_view, remembered, velocity_levels
 from tello_npe.arena import DEFAULT_ALTITUDE, Arena, load_arena
-from tello_npe.geometry import goal_vector
+from tello_npe.geometry import bearing_of_nearest, goal_vector, world_to_body
 from tello_npe.camera import CameraParams, same_view
 from tello_npe.flight.shield import speeds_under
 from tello_npe.flight.supervisor import Geofence, Supervisor, SupervisorConfig
@@ -331,7 +331,29 @@ class TelloNPEEnv(gym.Env):
         self.frames.push(self._last_frame)
         self._goal_now = np.asarray(self._goal_features(), np.float32)
         self._look()
-        return self._observation(), reward, terminated, truncated, self._info(outcome)
+        info = self._info(outcome)
+        if outcome in ("collision", "out_of_bounds"):
+            info["hit"] = self.hit_report(wall=outcome == "out_of_bounds")
+        return self._observation(), reward, terminated, truncated, info
+
+    def hit_report(self, wall: bool = False) -> dict[str, Any]:
+        """What the drone hit, as it hit it: the bearing from the nose (deg, CCW positive) of the nearest
+        obstacle, or with `wall` of the nearest wall of the room; whether that lay inside the episode's camera's
+        horizontal field of view; and whether it was a wall, one of the arena's obstacles or a surprise box."""
+        x, y = float(self.twin.position[0]), float(self.twin.position[1])
+        if wall:  # the nearest of the four walls, straight out through it
+            lo, hi = self.arena.bounds_min, self.arena.bounds_max
+            gaps = {(-1.0, 0.0): x - lo[0], (1.0, 0.0): hi[0] - x, (0.0, -1.0): y - lo[1], (0.0, 1.0): hi[1] - y}
+            wx, wy = min(gaps, key=gaps.get)
+            bx, by = world_to_body(wx, wy, self.twin.yaw)
+            bearing, kind = math.atan2(by, bx), "wall"
+        else:
+            obstacle, bearing, _ = bearing_of_nearest(self.twin.position, self.twin.yaw, self.twin.layout.obstacles)
+            kind = "surprise" if getattr(obstacle, "kind", None) == "surprise" else "obstacle"
+        half_view = self.camera.with_fov(self.conditions.diagonal_fov_deg).horizontal_fov_deg / 2.0
+        degrees = math.degrees(bearing)
+        return {"bearing_deg": round(degrees, 1), "in_view": bool(abs(degrees) <= half_view),
+                "half_view_deg": round(half_view, 1), "what": kind}
 
     def _fly(self, velocity, seconds: float) -> bool:
         """Fly the commanded body velocity for `seconds`: through the supervisor's clamp, re-applied every

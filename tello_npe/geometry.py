@@ -98,6 +98,30 @@ def clearance(point, obstacles: Iterable, body_radius: float = 0.0) -> float:
     return best - body_radius
 
 
+def bearing_of_nearest(point, yaw: float, obstacles: Iterable):
+    """Where the obstacle nearest to a 3-D point is, seen from a drone there with heading `yaw`: (obstacle,
+    bearing in rad of its footprint's nearest point from the body x axis, CCW positive; distance, as
+    `distance_to_obstacle`). (None, nan, inf) when there are none. The point is taken to be outside the footprint
+    (a drone's centre, which collides before it gets in).
+
+    At a collision it says which way the drone was looking when it hit: a bearing beyond half the camera's
+    horizontal field of view is an obstacle the camera could not see then.
+    """
+    best, distance = None, math.inf
+    for obstacle in obstacles:
+        d = distance_to_obstacle(point, obstacle)
+        if d < distance:
+            best, distance = obstacle, d
+    if best is None:
+        return None, math.nan, math.inf
+    px, py = float(point[0]), float(point[1])
+    x, y, _ = horizontal_nearest_point(px, py, best)
+    if math.hypot(x - px, y - py) < 1e-9:  # on the footprint's edge: its centre gives the side
+        x, y = best.x, best.y
+    bx, by = world_to_body(x - px, y - py, yaw)
+    return best, math.atan2(by, bx), distance
+
+
 def nearest_obstacle(point_xy, obstacles: Iterable):
     """The obstacle whose footprint is nearest to a horizontal point: (obstacle, (x, y), distance).
 

@@ -277,3 +277,49 @@ def test_stable_baselines3_ppo_trains_on_it():
     action, _ = model.predict(env.reset(seed=0)[0], deterministic=True)
     assert env.action_space.contains(action)
     env.close()
+
+
+def _fly(env, action, layout, steps=200):
+    env.reset(seed=0, options={"layout": layout})
+    for _ in range(steps):
+        obs, reward, terminated, truncated, info = env.step(action)
+        if terminated or truncated:
+            break
+    return info
+
+
+def test_a_collision_says_where_the_obstacle_was_and_whether_the_camera_saw_it():
+    """Flown into a box ahead, the hit is in view at a bearing near 0; slid sideways into a box on its left, out
+    of view at about +90 deg (CCW positive); into the wall on its right, a wall at about -90 deg."""
+    import dataclasses
+
+    from tello_npe.arena import Box
+
+    env = TelloNPEEnv(OPEN, image_size=16, frame_stack=1, render_frames=False)
+    env.reset(seed=0)
+    x, y = (float(v) for v in env.twin.layout.start_xy)
+    start = dataclasses.replace(env.twin.layout, start_yaw=0.0)
+    ahead = _fly(env, [4, HOVER_INDEX], dataclasses.replace(start, obstacles=(Box(x + 2.0, y, (0.5, 0.5, 1.5)),)))
+    left = _fly(env, [HOVER_INDEX, 4],
+                dataclasses.replace(start, obstacles=(Box(x, y + 1.5, (0.5, 0.5, 1.5), kind="surprise"),)))
+    wall = _fly(env, [HOVER_INDEX, 0], dataclasses.replace(start, obstacles=()))
+    env.close()
+    assert ahead["outcome"] == "collision" and ahead["hit"]["what"] == "obstacle"
+    assert abs(ahead["hit"]["bearing_deg"]) < 5 and ahead["hit"]["in_view"]
+    assert 30 < ahead["hit"]["half_view_deg"] < 40  # the twin's 82.6 deg diagonal: 70 deg across
+    assert left["outcome"] == "collision" and left["hit"]["what"] == "surprise"
+    assert abs(left["hit"]["bearing_deg"] - 90) < 5 and not left["hit"]["in_view"]
+    assert wall["outcome"] == "out_of_bounds" and wall["hit"]["what"] == "wall"
+    assert abs(wall["hit"]["bearing_deg"] + 90) < 1e-6 and not wall["hit"]["in_view"]
+
+
+def test_eval_counts_the_hits_out_of_view():
+    from tello_npe.learn.evaluate import summarise
+
+    base = {"steps": 10, "path_length": 1.0, "energy": 1.0, "min_clearance": 0.0}
+    results = [dict(base, outcome="success"), dict(base, outcome="timeout"),
+               dict(base, outcome="collision", hit={"bearing_deg": 80.0, "in_view": False, "what": "surprise"}),
+               dict(base, outcome="collision", hit={"bearing_deg": 5.0, "in_view": True, "what": "obstacle"}),
+               dict(base, outcome="out_of_bounds", hit={"bearing_deg": 180.0, "in_view": False, "what": "wall"})]
+    s = summarise(results)
+    assert (s["hits"], s["hits_out_of_view"], s["hits_wall"], s["hits_surprise"]) == (3, 2, 1, 1)

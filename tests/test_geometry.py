@@ -90,3 +90,25 @@ def test_depth_rays_hit_boxes_cylinders_and_walls():
     assert ray_distances((0.0, 0.0), math.pi / 2, [-math.pi / 2], [box], (-5, -5), (5, 5), 4.0)[0] == pytest.approx(1.5)
     assert ray_distances((2.0, 0.0), 0.0, [0.0], [box], (-5, -5), (5, 5), 4.0)[0] == 0.0  # from inside
     assert ray_distances((0.0, 0.0), 0.0, [0.0], [Box(2.0, 3.0, (1.0, 1.0, 2.0))], (-5, -5), (5, 5), 4.0)[0] == 4.0
+
+
+def test_bearing_of_nearest_is_the_nearest_footprints_side_seen_from_the_nose():
+    import math
+
+    from tello_npe.arena import Box, Cylinder
+    from tello_npe.geometry import bearing_of_nearest
+
+    post = Cylinder(x=0.0, y=1.0, radius=0.3, height=2.0)
+    shelf = Box(x=2.0, y=0.0, size=(1.0, 1.0, 2.0))
+    obstacle, bearing, distance = bearing_of_nearest((0.0, 0.0, 1.0), 0.0, [shelf, post])
+    assert obstacle is post and math.isclose(bearing, math.pi / 2) and math.isclose(distance, 0.7)
+    # turned to face +y, the post is straight ahead; turned to face -x, it is on the right
+    assert math.isclose(bearing_of_nearest((0.0, 0.0, 1.0), math.pi / 2, [shelf, post])[1], 0.0, abs_tol=1e-12)
+    assert math.isclose(bearing_of_nearest((0.0, 0.0, 1.0), math.pi, [shelf, post])[1], -math.pi / 2)
+    # a box's nearest point, not its centre: beside a long box's end, the side it lies on
+    wall = Box(x=0.0, y=-1.0, size=(6.0, 0.2, 2.0))
+    assert math.isclose(bearing_of_nearest((2.5, 0.0, 1.0), 0.0, [wall])[1], -math.pi / 2)
+    # the nearest in 3-D: a low table under the drone is farther than a post beside it
+    table = Box(x=0.0, y=0.0, size=(1.0, 1.0, 0.4))
+    assert bearing_of_nearest((0.0, 0.0, 1.2), 0.0, [table, Cylinder(x=0.7, y=0.0, radius=0.1, height=2.0)])[1] == 0.0
+    assert bearing_of_nearest((0.0, 0.0, 1.0), 0.0, [])[0] is None

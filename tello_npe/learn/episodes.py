@@ -52,4 +52,6 @@ def run_episodes(act, env, seeds, use_teacher: bool = False) -> list[dict]:
                         "path_length": float(info.get("path_length", float("nan"))),
                         "energy": float(info.get("energy", float("nan"))), "min_clearance": min_clear,
                         "kept_out_steps": int(info.get("kept_out_steps", 0))})
+        if "hit" in info:  # a collision (an obstacle or a wall): where it was (sim/envs.py, hit_report)
+            results[-1]["hit"] = info["hit"]
     return results

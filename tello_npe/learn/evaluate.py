@@ -37,6 +37,7 @@ def summarise(results: list[dict]) -> dict:
     n = len(results)
     outcomes = [r["outcome"] for r in results]
     ok = [r for r in results if r["outcome"] == "success"]
+    hits = [r["hit"] for r in results if "hit" in r]
     mean = lambda xs: float(np.mean(xs)) if len(xs) else float("nan")  # noqa: E731
     return {
         "episodes": n,
@@ -53,6 +54,12 @@ def summarise(results: list[dict]) -> dict:
         # of all steps, those whose command the flight's supervisor changed (0 unless --supervised)
         "kept_out_fraction": sum(r.get("kept_out_steps", 0) for r in results)
         / max(1, sum(r["steps"] for r in results)),
+        # the collisions (walls included), those outside the camera's view as the drone hit (sim/envs.py,
+        # hit_report), and what was hit
+        "hits": len(hits),
+        "hits_out_of_view": sum(not h["in_view"] for h in hits),
+        "hits_wall": sum(h["what"] == "wall" for h in hits),
+        "hits_surprise": sum(h["what"] == "surprise" for h in hits),
     }
 
 
@@ -288,4 +295,9 @@ def _run(args: argparse.Namespace) -> int:
         extra += ", through the flight's supervisor" if args.supervised else ""
         print(f"{title}: {args.episodes} episodes per arena, seed {args.seed}, limit {args.max_steps} steps{extra}")
         print(format_table(rows))
+        for name, s in rows:
+            if s["hits"]:
+                print(f"{name}: {s['hits_out_of_view']} of {s['hits']} collisions hit what lay outside the camera's "
+                      f"view at that moment ({s['hits_wall']} walls, {s['hits_surprise']} surprise boxes, "
+                      f"{s['hits'] - s['hits_wall'] - s['hits_surprise']} the arena's obstacles, in or out of view)")
     return 0
