@@ -28,6 +28,7 @@ side (`SimStack`) imports nothing heavy; only the child imports the twin (and Py
 from __future__ import annotations
 
 import json
+import math
 import os
 import socket
 import subprocess
@@ -244,7 +245,7 @@ def _child(argv: list[str]) -> int:
     surprise, mapped = rig.surprise, rig.mapped_count
 
     truth = {"min_clearance": float("inf"), "min_wall_distance": float("inf"), "max_altitude": 0.0,
-             "flew": False, "crash_position": None}
+             "flew": False, "crash_position": None, "crash_yaw": None}
     stop = threading.Event()
 
     def watch() -> None:  # ground truth while flying, sampled at 50 Hz
@@ -261,6 +262,7 @@ def _child(argv: list[str]) -> int:
                     truth["max_altitude"] = max(truth["max_altitude"], float(st.position[2]))
                 if st.crashed and truth["crash_position"] is None:  # where it touched (it then falls straight down)
                     truth["crash_position"] = [round(float(v), 3) for v in st.position]
+                    truth["crash_yaw"] = round(float(st.yaw), 4)
 
     threading.Thread(target=watch, daemon=True).start()
     signal.signal(signal.SIGTERM, lambda *_: stop.set())
@@ -285,12 +287,16 @@ def _child(argv: list[str]) -> int:
         out.update({k: (round(v, 3) if isinstance(v, float) else v) for k, v in truth.items()})
         out["collided_with"] = None
         if st.crashed and st.crash_reason == "hit an obstacle" and truth["crash_position"] is not None:
-            from tello_npe.geometry import nearest_obstacle
+            from tello_npe.geometry import bearing_of_nearest
 
-            hit, _, _ = nearest_obstacle(truth["crash_position"][:2], layout.obstacles)
+            # what it hit, and where that lay from the nose: beyond half the camera's horizontal view, the
+            # policy could not see it then (docs/lab-notes/blind-side-round.md)
+            hit, bearing, _ = bearing_of_nearest(truth["crash_position"], truth["crash_yaw"], layout.obstacles)
             k = next(i for i, o in enumerate(layout.obstacles) if o is hit)
+            degrees = math.degrees(bearing)
             out["collided_with"] = {"index": k, "surprise": k >= mapped, "kind": getattr(hit, "kind", hit.shape),
-                                    "x": round(hit.x, 3), "y": round(hit.y, 3)}
+                                    "x": round(hit.x, 3), "y": round(hit.y, 3), "bearing_deg": round(degrees, 1),
+                                    "in_view": abs(degrees) <= twin.camera.horizontal_fov_deg / 2.0}
         out["mock"] = {"rc": mock.stats.rc, "commands": mock.stats.commands, "auto_lands": mock.stats.auto_lands,
                        "video_frames": mock.stats.video_frames, "events": [e for _, e in mock.stats.events][-20:]}
         return out

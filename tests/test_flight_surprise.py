@@ -109,6 +109,8 @@ def test_a_flight_into_a_surprise_box_is_reported_as_a_collision(tmp_path):
     assert code == 1, err[-3000:]
     assert twin["crashed"] and twin["crash_reason"] == "hit an obstacle"
     assert twin["collided_with"]["surprise"] is True and twin["collided_with"]["kind"] == "surprise"
+    # flown straight at it: the box was ahead, in the camera's view, as it hit
+    assert abs(twin["collided_with"]["bearing_deg"]) < 20 and twin["collided_with"]["in_view"] is True
     assert out.startswith("outcome: collision: hit an obstacle (surprise obstacle at"), out
     data = read_flight_log(log_path)
     assert data.complete
@@ -121,3 +123,22 @@ def test_a_flight_into_a_surprise_box_is_reported_as_a_collision(tmp_path):
     assert s["twin"]["collided_with"]["surprise"] is True
     assert any(type(m.data).Level.Name(m.data.level) == "ERROR" and m.data.message.startswith("collision: hit an")
                for m in data.topic(flog.EVENTS))
+
+
+@pytest.mark.tello
+@pytest.mark.slow
+def test_the_success_bench_says_where_the_surprise_it_hit_lay(tmp_path):
+    """`tello-npe bench flight success`'s rows name the hit and its bearing from the nose: the goal seeker flies
+    straight into the box on its line, so it was in view; the flight is no success."""
+    from test_fly import OPEN_ARENA
+
+    from tello_npe.flight.benchmark import success
+    from tello_npe.flight.reference_policy import build
+
+    model = build(tmp_path / "seeker.onnx")
+    arena = tmp_path / "open.toml"
+    arena.write_text(OPEN_ARENA)
+    result = success(str(model), 1, str(arena), "3.0,0.0", tmp_path, surprise=1)
+    (row,) = result["rows"]
+    assert not row["success"] and row["surprise_collision"] and result["surprise_collisions"] == 1
+    assert abs(row["hit_bearing_deg"]) < 20 and row["hit_in_view"] is True and result["hits_out_of_view"] == 0

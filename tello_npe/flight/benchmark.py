@@ -123,12 +123,16 @@ def success(model: str, seeds: int, arena: str, goal: str, out_dir: Path, first_
                      "crashed": None if twin is None else twin["crashed"],
                      "crash_reason": None if twin is None else twin.get("crash_reason"),
                      "surprise_collision": bool(hit and hit.get("surprise")),
+                     "hit_bearing_deg": hit.get("bearing_deg") if hit else None,
+                     "hit_in_view": hit.get("in_view") if hit else None,
                      "goal_distance": None if twin is None else twin.get("goal_distance"),
                      "duration_s": summary.get("duration_s"), "distance_m": summary.get("distance_m"),
                      "min_clearance_m": summary.get("min_clearance_m"), "breach_events": breaches_log,
                      "keep_out_events": keep_outs, "twin_breach": breach_twin, "wall_s": round(time.monotonic() - t0, 1), "log": str(path)})
         r = rows[-1]
-        print(f"  seed {seed}: {'ok ' if ok else 'FAIL'} {r['outcome']} (crash: {r['crash_reason']}), "
+        seen = "" if hit is None else (f", hit at {r['hit_bearing_deg']} deg from the nose, "
+                                       f"{'in' if r['hit_in_view'] else 'out of'} the camera's view")
+        print(f"  seed {seed}: {'ok ' if ok else 'FAIL'} {r['outcome']} (crash: {r['crash_reason']}{seen}), "
               f"{r['duration_s'] or 0:.1f} s, min clearance {r['min_clearance_m']}, keep-out clamps {keep_outs}",
               file=sys.stderr)
     n = len(rows)
@@ -136,6 +140,8 @@ def success(model: str, seeds: int, arena: str, goal: str, out_dir: Path, first_
     return {"flights": n, "successes": ok, "success_rate": round(ok / n, 4) if n else None,
             "collisions": sum(1 for r in rows if r["crashed"]),
             "surprise_collisions": sum(1 for r in rows if r["surprise_collision"]), "surprise": surprise,
+            # of the obstacle hits, those outside the camera's view as the drone hit (the twin's account)
+            "hits_out_of_view": sum(1 for r in rows if r["hit_in_view"] is False),
             "min_clearance_m": min((r["min_clearance_m"] for r in rows if r["min_clearance_m"] is not None),
                                    default=None),
             # a drone that hit an obstacle falls through the fence's floor: that is the collision, not a breach
