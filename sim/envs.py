@@ -350,7 +350,7 @@ class TelloNPEEnv(gym.Env):
         else:
             obstacle, bearing, _ = bearing_of_nearest(self.twin.position, self.twin.yaw, self.twin.layout.obstacles)
             kind = "surprise" if getattr(obstacle, "kind", None) == "surprise" else "obstacle"
-        half_view = self.camera.with_fov(self.conditions.diagonal_fov_deg).horizontal_fov_deg / 2.0
+        half_view = self.twin.camera.horizontal_fov_deg / 2.0  # the episode's camera (`_apply_conditions`)
         degrees = math.degrees(bearing)
         return {"bearing_deg": round(degrees, 1), "in_view": bool(abs(degrees) <= half_view),
                 "half_view_deg": round(half_view, 1), "what": kind}

@@ -185,7 +185,7 @@ def measure(episodes: int = 20, arena: str = "simple", buffer: int = 10_000, lea
     runs, pairs = [], []
     steps = None
     for i in range(repeats):
-        if i % 2 == 0 or steps is None:
+        if i % 2 == 0:  # the first pair among them: it sets the steps
             ours = run_ours(s)
             steps = steps or ours["env_steps"]
             theirs = run_sb3(s, steps)
