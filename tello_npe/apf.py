@@ -42,6 +42,20 @@ def in_view(drone_xy, yaw: float, obstacles, half_angle: float) -> frozenset[int
     return frozenset(kept)
 
 
+def within_cone(vx: float, vy: float, half_angle: float | None) -> tuple[float, float]:
+    """The body velocity kept inside ± half_angle of the nose: a velocity outside keeps only its component
+    along the cone's nearer edge (none if it points behind that edge). None: unchanged.
+
+    Why: a teacher that slides sideways or backs up moves where the forward camera cannot look, and a
+    student copying it has nothing in its frames to tell it what lies there (docs/lab-notes/blind-side-round.md).
+    """
+    if half_angle is None or math.hypot(vx, vy) < 1e-9 or abs(math.atan2(vy, vx)) <= half_angle:
+        return vx, vy
+    ex, ey = math.cos(half_angle), math.copysign(math.sin(half_angle), vy)
+    along = max(0.0, vx * ex + vy * ey)
+    return along * ex, along * ey
+
+
 def remembered(seen_per_step, depth: int, spacing: int) -> frozenset[int]:
     """The obstacles in view at the times of a frame stack: steps t, t - spacing, ... (depth of them).
 

@@ -18,9 +18,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-TEACHERS = ("apf", "routed")
+TEACHERS = ("apf", "routed", "seen-routed")
 """The teachers a student can learn from: apf, the paper's non-expert field pulled straight at the goal; routed,
-the same field pulled at `RouteField.carrot`."""
+the same field pulled at `RouteField.carrot`; seen-routed, the routed teacher built on only the obstacles the
+student's frames could have shown (in the camera's view at the times of its frame stack), re-routed as that set
+grows: it knows nothing the student's observation cannot."""
 
 ROUTE_RESOLUTION = 0.15
 """m: grid cell side. Finer than the narrowest gap the generators leave (a 2 m door, 0.9 m aisles)."""

@@ -67,11 +67,12 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
              max_steps: int = EVAL_MAX_STEPS, image_size: int = 64, frame_stack: int = 1, frame_spacing: int = 1,
              teacher_view_deg: float | None = None, teacher_memory: bool = False,
              teacher_escape: str = "goal", forward_quantile: float | None = None,
-             max_speed: float = 1.0, world=None, camera=None, teacher: str = "apf",
+             max_speed: float = 1.0, world=None, camera=None, teacher: str = "apf", teacher_cone_deg: float = 0.0,
              surprise: int = 0, supervised: bool = False) -> tuple[dict, list[dict]]:
     """Run the episodes; returns (summary, per-episode results).
 
-    With method "apf" the teacher flies (`teacher`: apf, the plain field, or routed, tello_npe.route);
+    With method "apf" the teacher flies (`teacher`: apf, the plain field, routed or seen-routed, tello_npe.route),
+    its velocity kept within ± `teacher_cone_deg` of the nose when that is not 0;
     `teacher_view_deg` limits it to obstacles within that angle of the heading, and `teacher_memory` to those in view at the times of a `frame_stack` x `frame_spacing` stack;
     `max_speed` (m/s of the outer levels) is the teacher's only: a policy flies its card's. `world` (a
     sim.randomize.Randomization) draws each episode's camera, picture, colours and drone, seeded by its layout
@@ -87,7 +88,7 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
         env = TelloNPEEnv(arena=arena, image_size=image_size, frame_stack=frame_stack, max_steps=max_steps,
                           frame_spacing=frame_spacing, teacher_view_deg=teacher_view_deg,
                           teacher_memory=teacher_memory, teacher_escape=teacher_escape, teacher=teacher,
-                          max_speed=max_speed, randomization=world, camera=camera, surprise=surprise,
+                          teacher_cone_deg=teacher_cone_deg, max_speed=max_speed, randomization=world, camera=camera, surprise=surprise,
                           supervised=supervised)
         act = None
     else:
@@ -151,7 +152,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     apf = parser.add_argument_group("the teacher alone (--method apf)")
     apf.add_argument("--teacher", choices=list(TEACHERS), default="apf",
                      help="apf: the paper's non-expert field, pulled straight at the goal; routed: the same field "
-                          "pulled at a carrot on the shortest path (tello_npe.route), the shipped policy's teacher")
+                          "pulled at a carrot on the shortest path (tello_npe.route), the shipped policy's teacher; "
+                          "seen-routed: routed round only what the frames (--frame-stack, --frame-spacing) showed")
+    apf.add_argument("--teacher-cone-deg", type=float, default=0.0,
+                     help="keep its velocity within this angle of the nose (0: no cone)")
     apf.add_argument("--teacher-view-deg", type=float, default=None,
                      help="repel only from obstacles within this angle of the heading (the camera: about 35)")
     apf.add_argument("--teacher-memory", action="store_true",
@@ -269,7 +273,7 @@ def _run(args: argparse.Namespace) -> int:
                               teacher_view_deg=args.teacher_view_deg, teacher_memory=args.teacher_memory,
                               teacher_escape=args.teacher_escape, forward_quantile=args.forward_quantile,
                               max_speed=args.max_speed, world=world, camera=camera, teacher=args.teacher,
-                              surprise=args.surprise, supervised=args.supervised)
+                              teacher_cone_deg=args.teacher_cone_deg, surprise=args.surprise, supervised=args.supervised)
         summary.update({"arena": arena, "seed": args.seed, "max_steps": args.max_steps, "method": args.method,
                         "world": args.world, "surprise": args.surprise, "supervised": args.supervised})
         rows.append((Path(arena).stem if arena.endswith(".toml") else arena, summary))
