@@ -202,3 +202,58 @@ def test_memory_teacher_reacts_only_to_what_the_stack_could_show():
     empty.reset(seed=0, options={"layout": type(layout)(**{**layout.__dict__, "obstacles": ()})})
     assert np.array_equal(blind.teacher_action(), empty.teacher_action())
     assert not np.array_equal(seeing.teacher_action(), empty.teacher_action())
+
+
+def test_the_cone_keeps_a_velocity_within_its_angle_of_the_nose():
+    from tello_npe.apf import within_cone
+
+    cone = math.radians(60)
+    assert within_cone(0.8, 0.3, cone) == (0.8, 0.3)  # 20.6 deg: inside, unchanged
+    assert within_cone(0.0, 1.0, None) == (0.0, 1.0)  # no cone
+    # straight left: only its component along the +60 deg edge survives, |v| cos 30 = 0.866 of it
+    assert within_cone(0.0, 1.0, cone) == pytest.approx((0.866025 * 0.5, 0.866025 * 0.866025))
+    assert within_cone(0.0, -1.0, cone) == pytest.approx((0.866025 * 0.5, -0.866025 * 0.866025))  # the mirror
+    assert within_cone(-1.0, 0.0, cone) == pytest.approx((0.0, 0.0))  # backwards: nothing
+    assert within_cone(-1.0, 0.1, cone) == pytest.approx((0.0, 0.0))  # behind the edge: nothing
+
+
+@given(st.floats(-1, 1), st.floats(-1, 1), st.floats(5, 175))
+def test_the_coned_velocity_lies_in_the_cone_and_never_grows(vx, vy, degrees):
+    from tello_npe.apf import within_cone
+
+    cx, cy = within_cone(vx, vy, math.radians(degrees))
+    assert math.hypot(cx, cy) <= math.hypot(vx, vy) + 1e-9
+    if math.hypot(cx, cy) > 1e-9:
+        assert abs(math.degrees(math.atan2(cy, cx))) <= degrees + 1e-6
+
+
+def test_the_seen_routed_teacher_knows_only_what_the_frames_could_show():
+    """An obstacle beside the drone, never in view: the seen-routed teacher flies as if the room were empty, the
+    routed one (the whole map) steers off it; once the obstacle has been in view, the seen-routed one knows it."""
+    import dataclasses
+
+    import numpy as np
+
+    from sim.envs import TelloNPEEnv
+
+    kw = dict(arena="lab", image_size=16, frame_stack=4, frame_spacing=3, teacher_escape="drone",
+              render_frames=False)
+    seen, full, empty = (TelloNPEEnv(teacher=t, **kw) for t in ("seen-routed", "routed", "seen-routed"))
+    seen.reset(seed=0)
+    layout = seen.twin.layout
+    x, y = (float(v) for v in seen.twin.position[:2])
+    yaw = layout.start_yaw
+    side = Cylinder(x - 0.9 * math.sin(yaw), y + 0.9 * math.cos(yaw), 0.3, 2.0)  # just left of the drone
+    for env, obstacles in ((seen, (side,)), (full, (side,)), (empty, ())):
+        env.reset(seed=0, options={"layout": dataclasses.replace(layout, obstacles=obstacles)})
+    assert seen._seen == [frozenset()]
+    assert np.allclose(seen.teacher_velocity(), empty.teacher_velocity())
+    assert not np.allclose(full.teacher_velocity(), empty.teacher_velocity())
+    # the same layout with the drone facing the obstacle: it is in view (the canonical camera's ±35 deg), known
+    facing = dataclasses.replace(layout, start_yaw=layout.start_yaw + math.pi / 2)
+    seen.reset(seed=0, options={"layout": dataclasses.replace(facing, obstacles=(side,))})
+    empty.reset(seed=0, options={"layout": dataclasses.replace(facing, obstacles=())})
+    assert seen._seen == [{0}]
+    assert not np.allclose(seen.teacher_velocity(), empty.teacher_velocity())
+    for env in (seen, full, empty):
+        env.close()
