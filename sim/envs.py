@@ -102,6 +102,9 @@ class TelloNPEEnv(gym.Env):
             raise ValueError(f"TelloNPEEnv: teacher {teacher!r} is none of {', '.join(TEACHERS)}")
         if teacher != "apf" and teacher_memory:
             raise ValueError(f"TelloNPEEnv: teacher_memory limits the plain APF teacher; {teacher!r} sets its own")
+        if teacher == "seen-routed" and view is not None:
+            raise ValueError("TelloNPEEnv: teacher_view_deg limits the plain APF teacher; seen-routed sees what the "
+                             "episode's camera sees")
         self.teacher = teacher
         self._route: RouteField | None = None  # the routed teacher's, built at each reset
         # seen-routed: one route per set of obstacles the frames have shown, kept for the episode (the set flickers
@@ -110,8 +113,9 @@ class TelloNPEEnv(gym.Env):
         self._seen_routes: dict[frozenset[int], RouteField] = {}
         self._seen_half_angle = 0.0
         # teacher_cone_deg keeps the teacher's velocity within ± that angle of the nose (apf.within_cone): no
-        # sideways or backward slide into what the camera cannot see. 0: no cone.
-        if teacher_cone_deg < 0 or teacher_cone_deg > 180:
+        # fast sideways or backward slide into what the camera cannot see (a slow one can round to a sideways
+        # level). 0: no cone.
+        if not 0.0 <= teacher_cone_deg <= 180.0:
             raise ValueError(f"TelloNPEEnv: teacher_cone_deg {teacher_cone_deg} is not in 0..180")
         self.teacher_cone = math.radians(teacher_cone_deg) if teacher_cone_deg else None
         self._seen: list[frozenset[int]] = []  # per step: indices of the obstacles in the teacher's view
@@ -189,7 +193,7 @@ class TelloNPEEnv(gym.Env):
         return self._seen_routes[known]
 
     def teacher_action(self, velocity: np.ndarray | None = None) -> np.ndarray:
-        """The APF teacher's action for the current state (reads the true layout): its velocity's levels."""
+        """The teacher's action for the current state: its velocity's levels."""
         vx, vy = self.teacher_velocity() if velocity is None else velocity
         return np.array(velocity_levels(vx, vy, self.max_speed), dtype=np.int64)
 

@@ -21,8 +21,9 @@ import numpy as np
 TEACHERS = ("apf", "routed", "seen-routed")
 """The teachers a student can learn from: apf, the paper's non-expert field pulled straight at the goal; routed,
 the same field pulled at `RouteField.carrot`; seen-routed, the routed teacher built on only the obstacles the
-student's frames could have shown (in the camera's view at the times of its frame stack), re-routed as that set
-grows: it knows nothing the student's observation cannot."""
+student's frames could have shown, re-routed as that set grows. "Shown" is an approximation: an obstacle whose
+nearest point lay within the camera's horizontal field at the time of one of the stacked frames (no occlusion,
+range or height test; apf.in_view)."""
 
 ROUTE_RESOLUTION = 0.15
 """m: grid cell side. Finer than the narrowest gap the generators leave (a 2 m door, 0.9 m aisles)."""

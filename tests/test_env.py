@@ -101,10 +101,13 @@ def test_a_teacher_that_knows_only_what_it_saw_needs_the_cone_to_get_past_unmapp
 
 
 @pytest.mark.parametrize("kwargs, message", [
-    ({"teacher": "expert"}, "teacher 'expert' is none of apf, routed"),
+    ({"teacher": "expert"}, "teacher 'expert' is none of apf, routed, seen-routed$"),
     ({"teacher": "routed", "teacher_view_deg": 35.0, "teacher_memory": True}, "'routed' sets its own"),
     ({"teacher": "seen-routed", "teacher_view_deg": 35.0, "teacher_memory": True}, "'seen-routed' sets its own"),
+    ({"teacher": "seen-routed", "teacher_view_deg": 35.0}, "seen-routed sees what the episode's camera sees"),
     ({"teacher_cone_deg": -10.0}, "teacher_cone_deg -10.0 is not in 0..180"),
+    ({"teacher_cone_deg": 200.0}, "teacher_cone_deg 200.0 is not in 0..180"),
+    ({"teacher_cone_deg": float("nan")}, "teacher_cone_deg nan is not in 0..180"),
 ])
 def test_a_teacher_that_is_not_there_is_refused(kwargs, message):
     with pytest.raises(ValueError, match=message):

@@ -205,7 +205,7 @@ def test_memory_teacher_reacts_only_to_what_the_stack_could_show():
 
 
 def test_the_cone_keeps_a_velocity_within_its_angle_of_the_nose():
-    from tello_npe.apf import within_cone
+    from tello_npe.apf import velocity_levels, within_cone
 
     cone = math.radians(60)
     assert within_cone(0.8, 0.3, cone) == (0.8, 0.3)  # 20.6 deg: inside, unchanged
@@ -215,16 +215,19 @@ def test_the_cone_keeps_a_velocity_within_its_angle_of_the_nose():
     assert within_cone(0.0, -1.0, cone) == pytest.approx((0.866025 * 0.5, -0.866025 * 0.866025))  # the mirror
     assert within_cone(-1.0, 0.0, cone) == pytest.approx((0.0, 0.0))  # backwards: nothing
     assert within_cone(-1.0, 0.1, cone) == pytest.approx((0.0, 0.0))  # behind the edge: nothing
+    # the cone bounds the velocity, not the levels: slow on the edge, it rounds to a half-speed slide
+    assert velocity_levels(*within_cone(0.0, 0.45, cone)) == (LEVELS.index(0.0), LEVELS.index(0.5))
 
 
-@given(st.floats(-1, 1), st.floats(-1, 1), st.floats(5, 175))
-def test_the_coned_velocity_lies_in_the_cone_and_never_grows(vx, vy, degrees):
+@given(st.floats(-1.2, 1.2), st.floats(-1.2, 1.2), st.floats(5, 175))
+def test_the_coned_velocity_lies_in_the_cone_never_grows_and_mirrors(vx, vy, degrees):
     from tello_npe.apf import within_cone
 
     cx, cy = within_cone(vx, vy, math.radians(degrees))
     assert math.hypot(cx, cy) <= math.hypot(vx, vy) + 1e-9
     if math.hypot(cx, cy) > 1e-9:
         assert abs(math.degrees(math.atan2(cy, cx))) <= degrees + 1e-6
+    assert within_cone(vx, -vy, math.radians(degrees)) == pytest.approx((cx, -cy))  # left and right alike
 
 
 def test_the_seen_routed_teacher_knows_only_what_the_frames_could_show():
@@ -257,3 +260,56 @@ def test_the_seen_routed_teacher_knows_only_what_the_frames_could_show():
     assert not np.allclose(seen.teacher_velocity(), empty.teacher_velocity())
     for env in (seen, full, empty):
         env.close()
+
+
+def test_the_seen_routed_teacher_sees_through_the_narrower_of_its_camera_and_the_canonical_view():
+    """Two posts 3 m off, 30 and 40 deg left of the nose, on a fresh environment: the canonical camera (82.6 deg
+    diagonal, ±35.1 deg horizontal) shows the first only. A 100 deg camera (±43.7 deg) re-projected into the
+    canonical view still shows only the first; its frames taken as they are show both."""
+    import dataclasses
+
+    from sim.envs import TelloNPEEnv
+    from tello_npe.camera import CameraParams
+
+    def seen_at_start(**kw):
+        env = TelloNPEEnv(arena="lab", image_size=16, frame_stack=4, frame_spacing=3, teacher="seen-routed",
+                          render_frames=False, **kw)
+        env.reset(seed=0)
+        layout = env.twin.layout
+        x, y, yaw = (float(v) for v in (*env.twin.position[:2], layout.start_yaw))
+        posts = tuple(Cylinder(x + 3 * math.cos(yaw + math.radians(b)), y + 3 * math.sin(yaw + math.radians(b)),
+                               0.1, 2.0) for b in (30, 40))
+        env.reset(seed=0, options={"layout": dataclasses.replace(layout, obstacles=posts)})
+        seen = env._seen
+        env.close()
+        return seen
+
+    assert seen_at_start() == [{0}]
+    wide = CameraParams(diagonal_fov_deg=100.0)
+    assert seen_at_start(camera=wide) == [{0}]
+    assert seen_at_start(camera=wide, reproject=False) == [{0, 1}]
+
+
+def test_the_seen_routed_teacher_routes_each_episode_afresh():
+    """The route is kept per set of seen obstacles within an episode only: the next episode, with the same (empty)
+    set and another goal, flies to its own goal as a fresh environment does."""
+    import dataclasses
+
+    import numpy as np
+
+    from sim.envs import TelloNPEEnv
+
+    kw = dict(arena="lab", image_size=16, frame_stack=4, frame_spacing=3, teacher="seen-routed", render_frames=False)
+    reused, fresh = TelloNPEEnv(**kw), TelloNPEEnv(**kw)
+    reused.reset(seed=0)
+    layout = dataclasses.replace(reused.twin.layout, obstacles=())
+    x, y = (float(v) for v in reused.twin.position[:2])
+    goals = [dataclasses.replace(layout.goal, position=(x + 3.0, y + dy, 0.5), jitter=0.0) for dy in (2.5, -2.5)]
+    reused.reset(seed=0, options={"layout": dataclasses.replace(layout, goal=goals[0])})
+    first = reused.teacher_velocity()
+    reused.reset(seed=0, options={"layout": dataclasses.replace(layout, goal=goals[1])})
+    fresh.reset(seed=0, options={"layout": dataclasses.replace(layout, goal=goals[1])})
+    assert np.allclose(reused.teacher_velocity(), fresh.teacher_velocity())
+    assert not np.allclose(reused.teacher_velocity(), first)
+    reused.close()
+    fresh.close()

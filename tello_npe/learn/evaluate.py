@@ -138,6 +138,13 @@ def format_table(rows: list[tuple[str, dict]]) -> str:
     return "\n".join(out)
 
 
+def _cone_degrees(text: str) -> float:
+    value = float(text)
+    if not 0.0 <= value <= 180.0:  # a NaN fails too
+        raise argparse.ArgumentTypeError(f"{text}: a cone's half-angle in degrees, 0 (none) to 180")
+    return value
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", help="exported policy (models/NAME.onnx, card beside it); not needed with --method apf")
     parser.add_argument("--arena", default="simple", help="arena name or TOML file; several separated by commas")
@@ -154,7 +161,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="apf: the paper's non-expert field, pulled straight at the goal; routed: the same field "
                           "pulled at a carrot on the shortest path (tello_npe.route), the shipped policy's teacher; "
                           "seen-routed: routed round only what the frames (--frame-stack, --frame-spacing) showed")
-    apf.add_argument("--teacher-cone-deg", type=float, default=0.0,
+    apf.add_argument("--teacher-cone-deg", type=_cone_degrees, default=0.0,
                      help="keep its velocity within this angle of the nose (0: no cone)")
     apf.add_argument("--teacher-view-deg", type=float, default=None,
                      help="repel only from obstacles within this angle of the heading (the camera: about 35)")
@@ -209,6 +216,8 @@ def run_suite_command(args: argparse.Namespace, camera) -> int:
     settings = Policy(args.model).card.get("training", {}).get("settings", {})
     escape = settings.get("teacher_escape", "goal")  # the teacher the policy learnt from
     teacher = settings.get("teacher", "apf")  # cards from before the routed teacher learnt from the plain APF
+    cone = float(settings.get("teacher_cone_deg", 0.0))  # cards from before the cone: none
+    frames = (int(settings.get("frame_stack", 1)), int(settings.get("frame_spacing", 1)))
     cells = suite.robustness_cells()
     progress = (lambda line: print(line, file=sys.stderr, flush=True))  # noqa: E731
     lent = None
@@ -216,14 +225,16 @@ def run_suite_command(args: argparse.Namespace, camera) -> int:
         data = json.loads(Path(args.teacher_from).read_text())
         lent = data.get("cells", []) if isinstance(data, dict) else []
     rows = suite.run_suite(args.model, cells, args.episodes, args.seed, args.jobs, escape, camera, progress, lent,
-                           teacher)
+                           teacher, cone, frames)
     if args.plot:
         suite.heat_map(rows, Path(args.plot), f"{args.model}: {args.episodes} layouts a cell, seed {args.seed}")
     if args.json:
         print(json.dumps(_json_safe({"model": args.model, "episodes": args.episodes, "seed": args.seed,
-                                     "teacher": teacher, "teacher_escape": escape, "cells": rows}), indent=2))
+                                     "teacher": teacher, "teacher_escape": escape, "teacher_cone_deg": cone,
+                                     "cells": rows}), indent=2))
     else:
-        print(f"{args.model} and its teacher ({teacher} APF, escape {escape}): {args.episodes} layouts a cell, "
+        cone_text = f", cone ±{cone:g} deg" if cone else ""
+        print(f"{args.model} and its teacher ({teacher} APF, escape {escape}{cone_text}): {args.episodes} layouts a cell, "
               f"seed {args.seed}")
         print(suite.format_suite(rows))
     return 0
@@ -290,8 +301,10 @@ def _run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(_json_safe({name: s for name, s in rows}), indent=2))
     else:
-        title = ("routed APF teacher" if args.teacher == "routed" else "APF teacher") if args.method == "apf" \
-            else args.model
+        title = ({"routed": "routed APF teacher", "seen-routed": "seen-routed APF teacher"}.get(args.teacher, "APF teacher")
+                 if args.method == "apf" else args.model)
+        if args.method == "apf" and args.teacher_cone_deg:
+            title += f" (cone ±{args.teacher_cone_deg:g} deg)"
         if args.method == "apf" and args.teacher_view_deg:
             title += f" (view ±{args.teacher_view_deg:g} deg" + (
                 f", memory {args.frame_stack} frames {args.frame_spacing} steps apart)" if args.teacher_memory else ")")

@@ -185,11 +185,12 @@ class Settings:
     """the teacher: apf (the paper's non-expert artificial potential field, pulled straight at the goal: stalls
     where a box stands on the line to the goal, at a wall with a door, in a cup) or routed (the same field pulled
     at a carrot 1.5 m down the shortest collision-free path, tello_npe.route), both reading the true layout; or
-    seen-routed (the routed teacher built on only the obstacles the student's frames could have shown, in the
-    camera's view at the times of its frame stack: nothing hidden from the student)"""
+    seen-routed (the routed teacher built on only the obstacles the student's frames could have shown: those whose
+    nearest point lay within the episode camera's horizontal field at the times of its frame stack)"""
     teacher_cone_deg: float = 0.0
     """keep the teacher's velocity within ± this many degrees of the nose (tello_npe.apf.within_cone), so that it
-    never slides sideways or backs into what the forward camera cannot see; 0: no cone"""
+    does not slide fast sideways or back into what the forward camera cannot see (a slow velocity on the edge
+    still rounds to a half-speed sideways level); 0: no cone"""
     teacher_escape: str = "drone"
     """which way the teacher slides round the nearest obstacle: goal (the side the goal lies, seen from the
     drone; stalls in front of a flat face) or drone (the side of the obstacle the drone is on; tangent sign
