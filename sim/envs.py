@@ -46,7 +46,7 @@ import numpy as np
 from gymnasium import spaces
 
 from tello_npe.actions import N_LEVELS, action_to_velocity, hold_altitude_and_heading
-from tello_npe.apf import APFParams, apf_velocity, in_view, remembered, velocity_levels, within_cone
+from tello_npe.apf import APFParams, apf_velocity, in_view, remembered, velocity_levels
 from tello_npe.arena import DEFAULT_ALTITUDE, Arena, load_arena
 from tello_npe.geometry import bearing_of_nearest, goal_vector, world_to_body
 from tello_npe.camera import CameraParams, same_view
@@ -75,8 +75,7 @@ class TelloNPEEnv(gym.Env):
                  randomize_appearance: bool = True, physics_hz: float = 50.0,
                  motion: MotionParams | None = None, apf: APFParams | None = None,
                  teacher_view_deg: float | None = None, teacher_memory: bool = False, frame_spacing: int = 1,
-                 teacher_escape: str = "goal", teacher: str = "apf", teacher_cone_deg: float = 0.0,
-                 camera: CameraParams | None = None,
+                 teacher_escape: str = "goal", teacher: str = "apf", camera: CameraParams | None = None,
                  randomization: Randomization | None = None,
                  surprise: int = 0, canonical: CameraParams | None = None, reproject: bool = True,
                  render_frames: bool = True, supervised: bool = False, render_mode: str | None = None,
@@ -100,24 +99,10 @@ class TelloNPEEnv(gym.Env):
         # same field without its local minima (a box on the line to the goal, a wall with a door, a cup).
         if teacher not in TEACHERS:
             raise ValueError(f"TelloNPEEnv: teacher {teacher!r} is none of {', '.join(TEACHERS)}")
-        if teacher != "apf" and teacher_memory:
-            raise ValueError(f"TelloNPEEnv: teacher_memory limits the plain APF teacher; {teacher!r} sets its own")
-        if teacher == "seen-routed" and view is not None:
-            raise ValueError("TelloNPEEnv: teacher_view_deg limits the plain APF teacher; seen-routed sees what the "
-                             "episode's camera sees")
+        if teacher == "routed" and teacher_memory:
+            raise ValueError("TelloNPEEnv: teacher_memory limits the plain APF teacher; the routed one reads the map")
         self.teacher = teacher
         self._route: RouteField | None = None  # the routed teacher's, built at each reset
-        # seen-routed: one route per set of obstacles the frames have shown, kept for the episode (the set flickers
-        # as an edge crosses the view's border; a build is 10-140 ms). It sees what the episode's camera sees
-        # through the canonical view: the narrower of the two horizontal fields, set at each reset.
-        self._seen_routes: dict[frozenset[int], RouteField] = {}
-        self._seen_half_angle = 0.0
-        # teacher_cone_deg keeps the teacher's velocity within ± that angle of the nose (apf.within_cone): no
-        # fast sideways or backward slide into what the camera cannot see (a slow one can round to a sideways
-        # level). 0: no cone.
-        if not 0.0 <= teacher_cone_deg <= 180.0:
-            raise ValueError(f"TelloNPEEnv: teacher_cone_deg {teacher_cone_deg} is not in 0..180")
-        self.teacher_cone = math.radians(teacher_cone_deg) if teacher_cone_deg else None
         self._seen: list[frozenset[int]] = []  # per step: indices of the obstacles in the teacher's view
         # teacher_escape picks which way the teacher slides round an obstacle (apf.escape_sign): "drone"
         # ends its stall in front of a flat face (the lab's first box). Its repulsion gain is the authors' (1)
@@ -177,35 +162,25 @@ class TelloNPEEnv(gym.Env):
         obstacles, params = self.twin.layout.obstacles, self.apf_params
         if self.teacher == "routed":
             g = self._route.carrot(self.twin.position[:2])
-        if self.teacher_memory or self.teacher == "seen-routed":
+        if self.teacher_memory:
             known = remembered(self._seen, self.frame_stack, self.frame_spacing)
             obstacles = [o for i, o in enumerate(obstacles) if i in known]
             params = dataclasses.replace(params, view_half_angle=None)
-            if self.teacher == "seen-routed":
-                g = self._seen_route(known, obstacles).carrot(self.twin.position[:2])
-        vx, vy = apf_velocity(self.twin.position[:2], self.twin.yaw, g[:2], obstacles, params)
-        return np.array(within_cone(vx, vy, self.teacher_cone))
-
-    def _seen_route(self, known: frozenset[int], obstacles) -> RouteField:
-        if known not in self._seen_routes:
-            layout = dataclasses.replace(self.twin.layout, obstacles=tuple(obstacles))
-            self._seen_routes[known] = RouteField.build(self.arena, layout, self.altitude)
-        return self._seen_routes[known]
+        return np.array(apf_velocity(self.twin.position[:2], self.twin.yaw, g[:2], obstacles, params))
 
     def teacher_action(self, velocity: np.ndarray | None = None) -> np.ndarray:
-        """The teacher's action for the current state: its velocity's levels."""
+        """The APF teacher's action for the current state (reads the true layout): its velocity's levels."""
         vx, vy = self.teacher_velocity() if velocity is None else velocity
         return np.array(velocity_levels(vx, vy, self.max_speed), dtype=np.int64)
 
     def _look(self) -> None:
-        """Record which obstacles the teacher's view holds now (for teacher_memory and seen-routed)."""
-        if not (self.teacher_memory or self.teacher == "seen-routed"):
+        """Record which obstacles the teacher's view holds now (for teacher_memory)."""
+        if not self.teacher_memory:
             return
         if self._steps == 0:
             self._seen.clear()
         obstacles = self.twin.layout.obstacles
-        half = self.apf_params.view_half_angle if self.teacher_memory else self._seen_half_angle
-        self._seen.append(in_view(self.twin.position[:2], self.twin.yaw, obstacles, half))
+        self._seen.append(in_view(self.twin.position[:2], self.twin.yaw, obstacles, self.apf_params.view_half_angle))
 
     def _info(self, outcome: str | None) -> dict[str, Any]:
         velocity = self.teacher_velocity()
@@ -297,13 +272,8 @@ class TelloNPEEnv(gym.Env):
         self.kept_out_steps = 0
         if self.teacher == "routed":  # once per layout: 10-140 ms, a few steps' time
             self._route = RouteField.build(self.arena, self.twin.layout, self.altitude)
-        self._seen_routes.clear()
         self._apply_conditions()
         self._make_view()
-        seen_fov = self.twin.camera.horizontal_fov_deg
-        if self.reproject:
-            seen_fov = min(seen_fov, self.canonical.horizontal_fov_deg)
-        self._seen_half_angle = math.radians(seen_fov / 2.0)
         self._steps, self._path_length, self._energy = 0, 0.0, 0.0
         self._distance = self._goal()[0]
         self._clearance = self.twin.clearance()

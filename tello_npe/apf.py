@@ -42,24 +42,6 @@ def in_view(drone_xy, yaw: float, obstacles, half_angle: float) -> frozenset[int
     return frozenset(kept)
 
 
-def within_cone(vx: float, vy: float, half_angle: float | None) -> tuple[float, float]:
-    """The body velocity kept inside ± half_angle of the nose: a velocity outside keeps only its component
-    along the cone's nearer edge (none if it points behind that edge). None: unchanged.
-
-    Why: a teacher that slides sideways or backs up moves where the forward camera cannot look, and a
-    student copying it has nothing in its frames to tell it what lies there (docs/lab-notes/blind-side-round.md).
-    The cone bounds the velocity, not its levels: each head rounds its own axis, so a slow velocity on the edge
-    can fly as a pure half-speed slide ((0.19, 0.34) m/s at ±60 deg rounds to forward 0, left 0.5). Snapping to the
-    nearest level pair inside the cone instead pushes the teacher forward into the box it is dodging (lab with
-    two unmapped boxes: 31-33% against 96-98%; docs/lab-notes/cone-teacher-round.md).
-    """
-    if half_angle is None or math.hypot(vx, vy) < 1e-9 or abs(math.atan2(vy, vx)) <= half_angle:
-        return vx, vy
-    ex, ey = math.cos(half_angle), math.copysign(math.sin(half_angle), vy)
-    along = max(0.0, vx * ex + vy * ey)
-    return along * ex, along * ey
-
-
 def remembered(seen_per_step, depth: int, spacing: int) -> frozenset[int]:
     """The obstacles in view at the times of a frame stack: steps t, t - spacing, ... (depth of them).
 

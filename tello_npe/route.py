@@ -18,12 +18,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-TEACHERS = ("apf", "routed", "seen-routed")
+TEACHERS = ("apf", "routed")
 """The teachers a student can learn from: apf, the paper's non-expert field pulled straight at the goal; routed,
-the same field pulled at `RouteField.carrot`; seen-routed, the routed teacher built on only the obstacles the
-student's frames could have shown, re-routed as that set grows. "Shown" is an approximation: an obstacle whose
-nearest point lay within the camera's horizontal field at the time of one of the stacked frames (no occlusion,
-range or height test; apf.in_view)."""
+the same field pulled at `RouteField.carrot`."""
 
 ROUTE_RESOLUTION = 0.15
 """m: grid cell side. Finer than the narrowest gap the generators leave (a 2 m door, 0.9 m aisles)."""

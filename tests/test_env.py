@@ -82,32 +82,9 @@ def test_the_routed_teacher_flies_round_the_boxes_that_hold_the_plain_field():
     assert outcomes["routed"] == ["success"] * 8
 
 
-def test_a_teacher_that_knows_only_what_it_saw_needs_the_cone_to_get_past_unmapped_boxes():
-    """The same eight layouts: the seen-routed teacher (routed round only what the frames showed) hits three
-    boxes out of the camera's view, sliding sideways into them; kept within ±60 deg of the nose it reaches all
-    eight (docs/lab-notes/blind-side-round.md)."""
-    from tello_npe.learn.episodes import run_episodes
-
-    outcomes, blind = {}, {}
-    for cone in (0.0, 60.0):
-        env = TelloNPEEnv("lab", image_size=16, frame_stack=4, frame_spacing=3, max_steps=300, teacher_escape="drone",
-                          teacher="seen-routed", teacher_cone_deg=cone, surprise=2, render_frames=False)
-        results = run_episodes(None, env, range(8), use_teacher=True)
-        outcomes[cone] = [r["outcome"] for r in results]
-        blind[cone] = sum(not r["hit"]["in_view"] for r in results if "hit" in r)
-        env.close()
-    assert outcomes[0.0].count("collision") == 3 and blind[0.0] == 3
-    assert outcomes[60.0] == ["success"] * 8
-
-
 @pytest.mark.parametrize("kwargs, message", [
-    ({"teacher": "expert"}, "teacher 'expert' is none of apf, routed, seen-routed$"),
-    ({"teacher": "routed", "teacher_view_deg": 35.0, "teacher_memory": True}, "'routed' sets its own"),
-    ({"teacher": "seen-routed", "teacher_view_deg": 35.0, "teacher_memory": True}, "'seen-routed' sets its own"),
-    ({"teacher": "seen-routed", "teacher_view_deg": 35.0}, "seen-routed sees what the episode's camera sees"),
-    ({"teacher_cone_deg": -10.0}, "teacher_cone_deg -10.0 is not in 0..180"),
-    ({"teacher_cone_deg": 200.0}, "teacher_cone_deg 200.0 is not in 0..180"),
-    ({"teacher_cone_deg": float("nan")}, "teacher_cone_deg nan is not in 0..180"),
+    ({"teacher": "expert"}, "teacher 'expert' is none of apf, routed"),
+    ({"teacher": "routed", "teacher_view_deg": 35.0, "teacher_memory": True}, "reads the map"),
 ])
 def test_a_teacher_that_is_not_there_is_refused(kwargs, message):
     with pytest.raises(ValueError, match=message):

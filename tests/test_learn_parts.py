@@ -448,6 +448,10 @@ def test_an_older_record_reads_as_todays_settings():
     assert s == Settings()
     with pytest.raises(train_mod.ConfigError, match=r"runs/old/run.json: brake_lookahead = 2: that setting was "):
         train_mod.from_record({**record, "brake_lookahead": 2}, "runs/old/run.json")
+    # the cone-teacher round's runs (docs/lab-notes/cone-teacher-round.md) trained with a cone: refused
+    with pytest.raises(train_mod.ConfigError, match=r"x: teacher_cone_deg = 60.0: that setting was deleted"):
+        train_mod.from_record({**record, "teacher_cone_deg": 60.0}, "x")
+    assert train_mod.from_record({**record, "teacher_cone_deg": 0.0}, "x") == Settings()
     # inert alone: lr_final without a decay, the aux range without rays
     assert train_mod.from_record({**record, "lr_final": 3e-5, "aux_range": 2.0}, "x") == Settings()
     d3qn = train_mod.from_record({**record, "method": "d3qn", "alpha_start": 0.1, "alpha_cap": 0.5}, "x")

@@ -52,6 +52,7 @@ from pathlib import Path
 import numpy as np
 
 from tello_npe.learn.jobs import Job, JobError, Runner, summary_line
+from tello_npe.route import TEACHERS
 
 
 class CompareError(ValueError):
@@ -73,7 +74,7 @@ class Method:
     record: tuple[tuple[str, str], ...] = ()
     """settings the run's run.json must hold too (PPO's observation and reward, the teacher)"""
     teacher: str = "apf"
-    """kind apf: which teacher flies (apf or routed, tello_npe.route)"""
+    """kind apf: which teacher flies (tello_npe.route.TEACHERS)"""
 
 
 PPO_OBSERVATIONS = ("laser", "camera")
@@ -85,9 +86,9 @@ METHODS: dict[str, Method] = {m.name: m for m in [
            teacher="routed"),
     Method("bc", "behaviour cloning of the teacher's demonstrations (bc.toml)", "q", ("--config", "bc"), "bc"),
     Method("imitation", "the shipped method, DAgger-style imitation of the plain APF, from random weights", "q",
-           ("--teacher", "apf", "--init-from", ""), "imitation", (("teacher", "apf"), ("teacher_cone_deg", 0.0))),
+           ("--teacher", "apf", "--init-from", ""), "imitation", (("teacher", "apf"),)),
     Method("imitation-routed", "DAgger-style imitation of the routed APF (the shipped recipe), from random weights",
-           "q", ("--teacher", "routed", "--init-from", ""), "imitation", (("teacher", "routed"), ("teacher_cone_deg", 0.0))),
+           "q", ("--teacher", "routed", "--init-from", ""), "imitation", (("teacher", "routed"),)),
     Method("d3qn", "D3QN without the teacher", "q", ("--method", "d3qn", "--init-from", ""), "d3qn"),
     Method("d3qn-lfd", "D3QN-LfD, DQfD-style learning from demonstrations (d3qn_lfd.toml)", "q",
            ("--config", "d3qn_lfd"), "d3qn-lfd"),
@@ -95,7 +96,7 @@ METHODS: dict[str, Method] = {m.name: m for m in [
            ("--config", "npe_paper"), "npe"),
     Method("npe-best", "NPE-DRL with the best schedule measured here (alpha 0, +0.05 / 3,000 updates, to 0.3)", "q",
            ("--method", "npe", "--alpha-start", "0", "--alpha-increment", "0.05", "--alpha-interval", "3000",
-            "--alpha-cap", "0.3", "--teacher", "apf", "--init-from", ""), "npe", (("teacher", "apf"), ("teacher_cone_deg", 0.0))),
+            "--alpha-cap", "0.3", "--teacher", "apf", "--init-from", ""), "npe", (("teacher", "apf"),)),
     *[Method(f"ppo-{obs}-{reward}", f"Stable-Baselines3 PPO, {obs} observation, {reward} reward", "ppo",
              ("--config", "ppo", *(("--observation", "camera") if obs == "camera" else ()), "--ppo-reward", reward),
              "ppo", (("observation", obs), ("ppo_reward", reward)))
@@ -501,8 +502,7 @@ def trajectories_main(argv: list[str]) -> int:
     p.add_argument("--cells", required=True, help="ARENA=EVAL_SEED,... (tello-npe eval --seed of each arena)")
     p.add_argument("--layouts", type=int, default=2, help="the first this many layouts of each")
     p.add_argument("--out", required=True, help="JSON file to write")
-    p.add_argument("--teacher", choices=["apf", "routed"], default="apf",
-                   help="with --apf: which teacher flies (the whole map, one frame, no cone)")
+    p.add_argument("--teacher", choices=list(TEACHERS), default="apf", help="with --apf: which teacher flies")
     a = p.parse_args(argv)
     cells = [(k, int(v)) for k, v in parse_pairs([a.cells], "--cells")]
     source = {"apf": a.apf, "model": a.model, "ppo_run": a.ppo_run, **({"teacher": a.teacher} if a.apf else {})}

@@ -67,12 +67,11 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
              max_steps: int = EVAL_MAX_STEPS, image_size: int = 64, frame_stack: int = 1, frame_spacing: int = 1,
              teacher_view_deg: float | None = None, teacher_memory: bool = False,
              teacher_escape: str = "goal", forward_quantile: float | None = None,
-             max_speed: float = 1.0, world=None, camera=None, teacher: str = "apf", teacher_cone_deg: float = 0.0,
+             max_speed: float = 1.0, world=None, camera=None, teacher: str = "apf",
              surprise: int = 0, supervised: bool = False) -> tuple[dict, list[dict]]:
     """Run the episodes; returns (summary, per-episode results).
 
-    With method "apf" the teacher flies (`teacher`: apf, the plain field, routed or seen-routed, tello_npe.route),
-    its velocity kept within ± `teacher_cone_deg` of the nose when that is not 0;
+    With method "apf" the teacher flies (`teacher`: apf, the plain field, or routed, tello_npe.route);
     `teacher_view_deg` limits it to obstacles within that angle of the heading, and `teacher_memory` to those in view at the times of a `frame_stack` x `frame_spacing` stack;
     `max_speed` (m/s of the outer levels) is the teacher's only: a policy flies its card's. `world` (a
     sim.randomize.Randomization) draws each episode's camera, picture, colours and drone, seeded by its layout
@@ -88,7 +87,7 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
         env = TelloNPEEnv(arena=arena, image_size=image_size, frame_stack=frame_stack, max_steps=max_steps,
                           frame_spacing=frame_spacing, teacher_view_deg=teacher_view_deg,
                           teacher_memory=teacher_memory, teacher_escape=teacher_escape, teacher=teacher,
-                          teacher_cone_deg=teacher_cone_deg, max_speed=max_speed, randomization=world, camera=camera, surprise=surprise,
+                          max_speed=max_speed, randomization=world, camera=camera, surprise=surprise,
                           supervised=supervised)
         act = None
     else:
@@ -138,13 +137,6 @@ def format_table(rows: list[tuple[str, dict]]) -> str:
     return "\n".join(out)
 
 
-def _cone_degrees(text: str) -> float:
-    value = float(text)
-    if not 0.0 <= value <= 180.0:  # a NaN fails too
-        raise argparse.ArgumentTypeError(f"{text}: a cone's half-angle in degrees, 0 (none) to 180")
-    return value
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--model", help="exported policy (models/NAME.onnx, card beside it); not needed with --method apf")
     parser.add_argument("--arena", default="simple", help="arena name or TOML file; several separated by commas")
@@ -159,10 +151,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     apf = parser.add_argument_group("the teacher alone (--method apf)")
     apf.add_argument("--teacher", choices=list(TEACHERS), default="apf",
                      help="apf: the paper's non-expert field, pulled straight at the goal; routed: the same field "
-                          "pulled at a carrot on the shortest path (tello_npe.route), the shipped policy's teacher; "
-                          "seen-routed: routed round only what the frames (--frame-stack, --frame-spacing) showed")
-    apf.add_argument("--teacher-cone-deg", type=_cone_degrees, default=0.0,
-                     help="keep its velocity within this angle of the nose (0: no cone)")
+                          "pulled at a carrot on the shortest path (tello_npe.route), the shipped policy's teacher")
     apf.add_argument("--teacher-view-deg", type=float, default=None,
                      help="repel only from obstacles within this angle of the heading (the camera: about 35)")
     apf.add_argument("--teacher-memory", action="store_true",
@@ -216,8 +205,6 @@ def run_suite_command(args: argparse.Namespace, camera) -> int:
     settings = Policy(args.model).card.get("training", {}).get("settings", {})
     escape = settings.get("teacher_escape", "goal")  # the teacher the policy learnt from
     teacher = settings.get("teacher", "apf")  # cards from before the routed teacher learnt from the plain APF
-    cone = float(settings.get("teacher_cone_deg", 0.0))  # cards from before the cone: none
-    frames = (int(settings.get("frame_stack", 1)), int(settings.get("frame_spacing", 1)))
     cells = suite.robustness_cells()
     progress = (lambda line: print(line, file=sys.stderr, flush=True))  # noqa: E731
     lent = None
@@ -225,16 +212,14 @@ def run_suite_command(args: argparse.Namespace, camera) -> int:
         data = json.loads(Path(args.teacher_from).read_text())
         lent = data.get("cells", []) if isinstance(data, dict) else []
     rows = suite.run_suite(args.model, cells, args.episodes, args.seed, args.jobs, escape, camera, progress, lent,
-                           teacher, cone, frames)
+                           teacher)
     if args.plot:
         suite.heat_map(rows, Path(args.plot), f"{args.model}: {args.episodes} layouts a cell, seed {args.seed}")
     if args.json:
         print(json.dumps(_json_safe({"model": args.model, "episodes": args.episodes, "seed": args.seed,
-                                     "teacher": teacher, "teacher_escape": escape, "teacher_cone_deg": cone,
-                                     "cells": rows}), indent=2))
+                                     "teacher": teacher, "teacher_escape": escape, "cells": rows}), indent=2))
     else:
-        cone_text = f", cone ±{cone:g} deg" if cone else ""
-        print(f"{args.model} and its teacher ({teacher} APF, escape {escape}{cone_text}): {args.episodes} layouts a cell, "
+        print(f"{args.model} and its teacher ({teacher} APF, escape {escape}): {args.episodes} layouts a cell, "
               f"seed {args.seed}")
         print(suite.format_suite(rows))
     return 0
@@ -284,7 +269,7 @@ def _run(args: argparse.Namespace) -> int:
                               teacher_view_deg=args.teacher_view_deg, teacher_memory=args.teacher_memory,
                               teacher_escape=args.teacher_escape, forward_quantile=args.forward_quantile,
                               max_speed=args.max_speed, world=world, camera=camera, teacher=args.teacher,
-                              teacher_cone_deg=args.teacher_cone_deg, surprise=args.surprise, supervised=args.supervised)
+                              surprise=args.surprise, supervised=args.supervised)
         summary.update({"arena": arena, "seed": args.seed, "max_steps": args.max_steps, "method": args.method,
                         "world": args.world, "surprise": args.surprise, "supervised": args.supervised})
         rows.append((Path(arena).stem if arena.endswith(".toml") else arena, summary))
@@ -301,10 +286,8 @@ def _run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(_json_safe({name: s for name, s in rows}), indent=2))
     else:
-        title = ({"routed": "routed APF teacher", "seen-routed": "seen-routed APF teacher"}.get(args.teacher, "APF teacher")
-                 if args.method == "apf" else args.model)
-        if args.method == "apf" and args.teacher_cone_deg:
-            title += f" (cone ±{args.teacher_cone_deg:g} deg)"
+        title = ("routed APF teacher" if args.teacher == "routed" else "APF teacher") if args.method == "apf" \
+            else args.model
         if args.method == "apf" and args.teacher_view_deg:
             title += f" (view ±{args.teacher_view_deg:g} deg" + (
                 f", memory {args.frame_stack} frames {args.frame_spacing} steps apart)" if args.teacher_memory else ")")

@@ -9,8 +9,7 @@ One table, four groups of cells, 100 layouts a cell by default:
   0.3 s, rc scale x0.5 / x1.5, dim and bright light, vivid colours (never trained on);
 - everything: all of it at once, drawn at random per episode (sim/randomize.py STRESS).
 
-The teacher (the one the policy imitated, as its card's settings describe it: apf or routed with the true
-obstacle positions, or seen-routed with what the frames showed; within its cone, if any) flies the same layouts
+The teacher (the APF with the true obstacle positions, the one the policy imitated) flies the same layouts
 in the same worlds. It does not see the camera, so only the drone's response moves its figures.
 
 A cell meets the issue's target when the policy reaches at least 90% of the teacher's success there, and at
@@ -78,7 +77,7 @@ def robustness_cells(home=HOME_ARENAS, heldout=HELDOUT_ARENAS, perturbation_aren
 
 
 def _run_cell(job) -> tuple[int, str, dict]:
-    i, method, model, cell, episodes, seed, teacher_escape, camera, teacher, cone, (stack, spacing) = job
+    i, method, model, cell, episodes, seed, teacher_escape, camera, teacher = job
     import cv2
 
     from tello_npe.learn.evaluate import evaluate
@@ -86,36 +85,29 @@ def _run_cell(job) -> tuple[int, str, dict]:
     cv2.setNumThreads(1)  # one cell a process, the processes side by side
 
     summary, _ = evaluate(model if method == "policy" else None, cell.arena, episodes, seed, method,
-                          teacher_escape=teacher_escape, world=cell.world, camera=camera, teacher=teacher,
-                          teacher_cone_deg=cone, frame_stack=stack, frame_spacing=spacing)
+                          teacher_escape=teacher_escape, world=cell.world, camera=camera, teacher=teacher)
     return i, method, summary
 
 
 def run_suite(model: str, cells: list[Cell], episodes: int, seed: int, jobs: int = 2, teacher_escape: str = "drone",
-              camera=None, progress=print, teacher_rows: list[dict] | None = None, teacher: str = "apf",
-              teacher_cone_deg: float = 0.0, teacher_frames: tuple[int, int] = (1, 1)) -> list[dict]:
+              camera=None, progress=print, teacher_rows: list[dict] | None = None, teacher: str = "apf") -> list[dict]:
     """Every cell with the policy and the teacher; rows in cell order with both summaries and the verdict.
 
     `teacher_rows` (another run's rows, e.g. of another policy) lend their teacher figures to cells run on the
     same layouts, worlds and teacher: the teacher never sees the policy, so it need not fly them again.
-    `teacher` is the one the policy learnt from (apf, routed or seen-routed, sim.envs.TelloNPEEnv), kept within
-    ± `teacher_cone_deg` of the nose (0: no cone); `teacher_frames` (stack, spacing) is what seen-routed remembers.
+    `teacher` is the one the policy learnt from (apf or routed, sim.envs.TelloNPEEnv).
     """
-    if teacher != "seen-routed":
-        teacher_frames = (1, 1)  # only seen-routed reads the frame stack
     lent = {}
     for r in teacher_rows or ():
         if r.get("episodes") == episodes and r.get("seed") == seed and r.get("teacher_escape") == teacher_escape \
-                and r.get("teacher_kind", "apf") == teacher and r.get("teacher_cone_deg", 0.0) == teacher_cone_deg \
-                and tuple(r.get("teacher_frames", (1, 1))) == tuple(teacher_frames):
+                and r.get("teacher_kind", "apf") == teacher:
             lent[(r["group"], r["cell"], json.dumps(r["world"], sort_keys=True))] = r["teacher"]
     results: dict[tuple[int, str], dict] = {}
     for i, c in enumerate(cells):
         key = (c.group, c.name, json.dumps(c.world.to_dict(), sort_keys=True))
         if key in lent:
             results[(i, "apf")] = lent[key]
-    work = [(i, m, model, c, episodes, seed, teacher_escape, camera, teacher, teacher_cone_deg, teacher_frames)
-            for i, c in enumerate(cells)
+    work = [(i, m, model, c, episodes, seed, teacher_escape, camera, teacher) for i, c in enumerate(cells)
             for m in ("policy", "apf") if (i, m) not in results]
     with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
         futures = [pool.submit(_run_cell, job) for job in work]
@@ -129,7 +121,6 @@ def run_suite(model: str, cells: list[Cell], episodes: int, seed: int, jobs: int
         p, t = results[(i, "policy")], results[(i, "apf")]
         rows.append({"group": c.group, "cell": c.name, "arena": c.arena, "world": c.world.to_dict(),
                      "episodes": episodes, "seed": seed, "teacher_escape": teacher_escape, "teacher_kind": teacher,
-                     "teacher_cone_deg": teacher_cone_deg, "teacher_frames": list(teacher_frames),
                      "policy": p, "teacher": t, **verdict(c.group, p["success_rate"], t["success_rate"])})
     return rows
 

@@ -184,13 +184,7 @@ class Settings:
     teacher: str = "routed"
     """the teacher: apf (the paper's non-expert artificial potential field, pulled straight at the goal: stalls
     where a box stands on the line to the goal, at a wall with a door, in a cup) or routed (the same field pulled
-    at a carrot 1.5 m down the shortest collision-free path, tello_npe.route), both reading the true layout; or
-    seen-routed (the routed teacher built on only the obstacles the student's frames could have shown: those whose
-    nearest point lay within the episode camera's horizontal field at the times of its frame stack)"""
-    teacher_cone_deg: float = 0.0
-    """keep the teacher's velocity within ± this many degrees of the nose (tello_npe.apf.within_cone), so that it
-    does not slide fast sideways or back into what the forward camera cannot see (a slow velocity on the edge
-    still rounds to a half-speed sideways level); 0: no cone"""
+    at a carrot 1.5 m down the shortest collision-free path, tello_npe.route). Both read the true layout"""
     teacher_escape: str = "drone"
     """which way the teacher slides round the nearest obstacle: goal (the side the goal lies, seen from the
     drone; stalls in front of a flat face) or drone (the side of the obstacle the drone is on; tangent sign
@@ -356,7 +350,7 @@ LIMITS = {
     "learning_rate": ">0", "batch_size": ">=1", "gamma": "0..1", "buffer_size": ">=1", "learning_starts": ">=0",
     "train_frequency": ">=1", "gradient_steps": ">=1", "target_update_interval": ">=1", "max_grad_norm": ">=0",
     "alpha_start": "0..1", "alpha_interval": ">=1", "alpha_cap": "0..1", "imitation_temperature": ">0",
-    "eps_start": "0..1", "eps_end": "0..1", "eps_steps": ">=0", "teacher_act_start": "0..1", "teacher_cone_deg": "0..180",
+    "eps_start": "0..1", "eps_end": "0..1", "eps_steps": ">=0", "teacher_act_start": "0..1",
     "teacher_act_end": "0..1", "teacher_act_steps": ">=0", "brightness_low": ">0", "brightness_high": ">0",
     "noise_std": ">=0", "mirror_augment": "0..1", "threads": ">=1", "checkpoint_every": ">=1", "eval_every": ">=0",
     "eval_episodes": ">=1", "success_window": ">=1", "log_every": ">=0",
@@ -388,7 +382,7 @@ DEMO_KEYS = ("demo_eval_updates",)
 DEMO_METHODS = ("bc", "d3qn-lfd")
 """The methods that collect the teacher's demonstrations first (tello_npe/learn/demonstrations.py)."""
 
-ADDED_SETTINGS = {"randomization": "nominal", "camera": "", "surprise": 0, "init_from": "", "teacher": "apf", "teacher_cone_deg": 0.0,
+ADDED_SETTINGS = {"randomization": "nominal", "camera": "", "surprise": 0, "init_from": "", "teacher": "apf",
                   **{key: f.default for key, f in Settings.__dataclass_fields__.items()
                      if key in PPO_KEYS + BC_KEYS + LFD_KEYS + DEMO_KEYS}}
 """Settings added after some kept runs were trained, and the value that is what the code did before them."""
@@ -397,7 +391,7 @@ DELETED_SETTINGS = {
     "brake_lookahead": 0, "lr_decay_updates": 0, "lr_final": 1e-5, "shift_pixels": 0, "imitation_balance": 0.0,
     "aux_rays": 0, "aux_range": 4.0, "aux_weight": 10.0, "goal_stack": False, "weight_averages": "",
     "snapshot_minutes": 0.0, "teacher_repulsion_gain": 1.0, "teacher_extra_margin": 0.0, "teacher_swirl": 1.0,
-    "teacher_view_deg": 0.0, "teacher_memory": False,
+    "teacher_view_deg": 0.0, "teacher_memory": False, "teacher_cone_deg": 0.0,
 }
 """Settings measured as no gain or worse and deleted (docs/lab-notes/training-rounds.md), with the value at which
 each did nothing: a run record or model card that holds that value trained as today's code does."""
@@ -707,7 +701,7 @@ def make_env(arena: str, s: Settings, max_steps: int | None = None, render_frame
                        camera=load_camera(s.camera) if s.camera else None, randomization=WORLDS[s.randomization],
                        max_steps=max_steps or s.max_steps, step_seconds=s.step_seconds, max_speed=s.max_speed,
                        frame_spacing=s.frame_spacing, teacher=s.teacher, teacher_escape=s.teacher_escape,
-                       teacher_cone_deg=s.teacher_cone_deg, surprise=s.surprise, render_frames=render_frames)
+                       surprise=s.surprise, render_frames=render_frames)
 
 
 def env_description(env, s: Settings) -> dict:
