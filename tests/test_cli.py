@@ -37,7 +37,7 @@ def test_train_help_shows_a_percent_from_a_settings_docstring():
 DELETED_TRAIN_FLAGS = ("--preset", "--brake-lookahead", "--lr-decay-updates", "--lr-final", "--shift-pixels",
                        "--imitation-balance", "--aux-rays", "--aux-range", "--aux-weight", "--goal-stack",
                        "--weight-averages", "--snapshot-minutes", "--teacher-repulsion-gain", "--teacher-extra-margin",
-                       "--teacher-swirl", "--teacher-view-deg", "--teacher-memory")
+                       "--teacher-swirl", "--teacher-view-deg", "--teacher-memory", "--teacher-cone-deg")
 """Training settings measured as no gain or worse, deleted (docs/lab-notes/training-rounds.md keeps them), and
 the presets that became tello_npe/configs/train/*.toml."""
 
@@ -55,4 +55,5 @@ def test_train_help_lists_no_deleted_setting_and_names_the_recipes():
 def test_eval_help_keeps_the_teachers_view_but_not_the_wide_berth():
     text = dict(_all_helps(cli.build_parser("eval"), "tello-npe"))["tello-npe eval"]
     assert "--teacher-view-deg" in text and "--teacher-memory" in text and "--teacher-escape" in text
-    assert not any(f in text for f in ("--teacher-repulsion-gain", "--teacher-extra-margin", "--teacher-swirl"))
+    assert not any(f in text for f in ("--teacher-repulsion-gain", "--teacher-extra-margin", "--teacher-swirl",
+                                       "--teacher-cone-deg", "seen-routed"))
