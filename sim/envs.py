@@ -350,10 +350,10 @@ class TelloNPEEnv(gym.Env):
         else:
             obstacle, bearing, _ = bearing_of_nearest(self.twin.position, self.twin.yaw, self.twin.layout.obstacles)
             kind = "surprise" if getattr(obstacle, "kind", None) == "surprise" else "obstacle"
-        half_view = self.twin.camera.horizontal_fov_deg / 2.0  # the episode's camera (`_apply_conditions`)
+        camera = self.twin.camera  # the episode's camera (`_apply_conditions`)
         degrees = math.degrees(bearing)
-        return {"bearing_deg": round(degrees, 1), "in_view": bool(abs(degrees) <= half_view),
-                "half_view_deg": round(half_view, 1), "what": kind}
+        return {"bearing_deg": round(degrees, 1), "in_view": camera.sees_bearing(degrees),
+                "half_view_deg": round(camera.horizontal_fov_deg / 2.0, 1), "what": kind}
 
     def _fly(self, velocity, seconds: float) -> bool:
         """Fly the commanded body velocity for `seconds`: through the supervisor's clamp, re-applied every

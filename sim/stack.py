@@ -296,7 +296,7 @@ def _child(argv: list[str]) -> int:
             degrees = math.degrees(bearing)
             out["collided_with"] = {"index": k, "surprise": k >= mapped, "kind": getattr(hit, "kind", hit.shape),
                                     "x": round(hit.x, 3), "y": round(hit.y, 3), "bearing_deg": round(degrees, 1),
-                                    "in_view": abs(degrees) <= twin.camera.horizontal_fov_deg / 2.0}
+                                    "in_view": twin.camera.sees_bearing(degrees)}
         out["mock"] = {"rc": mock.stats.rc, "commands": mock.stats.commands, "auto_lands": mock.stats.auto_lands,
                        "video_frames": mock.stats.video_frames, "events": [e for _, e in mock.stats.events][-20:]}
         return out

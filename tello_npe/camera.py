@@ -65,6 +65,10 @@ class CameraParams:
         half_diag = math.tan(math.radians(self.diagonal_fov_deg) / 2)
         return math.degrees(2 * math.atan(half_diag * self.aspect / math.hypot(self.aspect, 1.0)))
 
+    def sees_bearing(self, bearing_deg: float) -> bool:
+        """Whether a bearing from the nose (deg) lies inside the horizontal field of view."""
+        return abs(bearing_deg) <= self.horizontal_fov_deg / 2.0
+
     def with_fov(self, diagonal_fov_deg: float | None = None, pitch_deg: float | None = None) -> "CameraParams":
         change = {}
         if diagonal_fov_deg is not None:

@@ -468,21 +468,14 @@ def record_trajectories(source: dict, cells: list[tuple[str, int]], layouts: int
             finally:
                 rec.close()
         else:
+            from tello_npe.learn.evaluate import policy_actor, policy_env
             from tello_npe.policy.runtime import Policy
 
             policy = Policy(source["model"])
-            env = TelloNPEEnv(arena=arena, image_size=policy.image_size, frame_stack=policy.frame_stack,
-                              max_steps=EVAL_LIMIT_STEPS, step_seconds=policy.step_seconds,
-                              frame_spacing=policy.frame_spacing, max_speed=policy.max_speed,
-                              canonical=policy.canonical_camera, reproject=policy.canonical_camera is not None)
+            env = policy_env(policy, arena, EVAL_LIMIT_STEPS)
             rec = _Recorder(env, lambda env=env: env)
-
-            def act(image, goal):
-                a = policy.act(image, goal)
-                return (a.forward, a.lateral)
-
             try:
-                run_episodes(act, rec, seeds)
+                run_episodes(policy_actor(policy, env), rec, seeds)
             finally:
                 rec.close()
         for ep in rec.episodes:

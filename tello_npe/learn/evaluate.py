@@ -63,6 +63,29 @@ def summarise(results: list[dict]) -> dict:
     }
 
 
+def policy_env(policy, arena: str, max_steps: int = EVAL_MAX_STEPS, env_class=None, **kwargs):
+    """The twin's environment (sim.envs.TelloNPEEnv, or `env_class`) as `policy`'s card sees and flies it: its
+    image size, frame stack and spacing, step, speed and canonical camera; `kwargs` set the rest (world,
+    surprises, supervision)."""
+    from sim.envs import TelloNPEEnv
+
+    return (env_class or TelloNPEEnv)(
+        arena=arena, image_size=policy.image_size, frame_stack=policy.frame_stack, max_steps=max_steps,
+        step_seconds=policy.step_seconds, frame_spacing=policy.frame_spacing, max_speed=policy.max_speed,
+        canonical=policy.canonical_camera, reproject=policy.canonical_camera is not None, **kwargs)
+
+
+def policy_actor(policy, env):
+    """`act(image, goal) -> (forward, lateral)` for run_episodes: the policy's decision, through the flight's
+    shield (tello_npe.flight.shield) when `env` is supervised, as `fly` chooses."""
+    def act(image, goal):
+        a = policy.act(image, goal)
+        if not env.supervised:
+            return (a.forward, a.lateral)
+        return shielded_action((a.forward, a.lateral), a.q_forward, a.q_lateral, env.supervisor_speeds)[0]
+    return act
+
+
 def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: str = "policy",
              max_steps: int = EVAL_MAX_STEPS, image_size: int = 64, frame_stack: int = 1, frame_spacing: int = 1,
              teacher_view_deg: float | None = None, teacher_memory: bool = False,
@@ -102,17 +125,9 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
         if policy.goal_stack > 1:
             raise ValueError(f"{model}: its card stacks {policy.goal_stack} goal vectors (goal_features.stack); the "
                              "twin's environment gives the newest only (goal stacking was deleted from training)")
-        env = TelloNPEEnv(arena=arena, image_size=policy.image_size, frame_stack=policy.frame_stack,
-                          max_steps=max_steps, step_seconds=policy.step_seconds, frame_spacing=policy.frame_spacing,
-                          max_speed=policy.max_speed, randomization=world, camera=camera, surprise=surprise,
-                          supervised=supervised, canonical=policy.canonical_camera,
-                          reproject=policy.canonical_camera is not None)
-
-        def act(image, goal):
-            a = policy.act(image, goal)
-            if not supervised:
-                return (a.forward, a.lateral)
-            return shielded_action((a.forward, a.lateral), a.q_forward, a.q_lateral, env.supervisor_speeds)[0]
+        env = policy_env(policy, arena, max_steps, randomization=world, camera=camera, surprise=surprise,
+                         supervised=supervised)
+        act = policy_actor(policy, env)
 
     try:
         results = run_episodes(act, env, eval_seeds(seed, episodes), use_teacher=(method == "apf"))

@@ -16,9 +16,8 @@ import numpy as np
 
 from sim.envs import TelloNPEEnv
 from sim.surprise import surprise_layout
-from tello_npe.flight.shield import shielded_action
 from tello_npe.learn.episodes import run_episodes
-from tello_npe.learn.evaluate import EVAL_MAX_STEPS, eval_seeds, summarise
+from tello_npe.learn.evaluate import eval_seeds, policy_actor, policy_env, summarise
 from tello_npe.policy.runtime import Policy
 
 model, seed = sys.argv[1], int(sys.argv[2]) if len(sys.argv) > 2 else 0
@@ -40,21 +39,9 @@ class TwoSurprises(TelloNPEEnv):
 
 
 policy = Policy(model)
-env = TwoSurprises(arena="lab", image_size=policy.image_size, frame_stack=policy.frame_stack,
-                   max_steps=EVAL_MAX_STEPS, step_seconds=policy.step_seconds, frame_spacing=policy.frame_spacing,
-                   max_speed=policy.max_speed, canonical=policy.canonical_camera,
-                   reproject=policy.canonical_camera is not None, supervised=supervised)
-
-
-def act(image, goal):
-    a = policy.act(image, goal)
-    if not supervised:
-        return a.forward, a.lateral
-    return shielded_action((a.forward, a.lateral), a.q_forward, a.q_lateral, env.supervisor_speeds)[0]
-
-
+env = policy_env(policy, "lab", env_class=TwoSurprises, supervised=supervised)
 try:
-    results = run_episodes(act, env, eval_seeds(seed, 100))
+    results = run_episodes(policy_actor(policy, env), env, eval_seeds(seed, 100))
 finally:
     env.close()
 s = summarise(results)

@@ -11,11 +11,10 @@ import json
 import math
 import sys
 
-from sim.envs import TelloNPEEnv
 from tello_npe.actions import LEVELS
 from tello_npe.flight.shield import ranked_actions
 from tello_npe.learn.episodes import run_episodes
-from tello_npe.learn.evaluate import EVAL_MAX_STEPS, eval_seeds, summarise
+from tello_npe.learn.evaluate import eval_seeds, policy_env, summarise
 from tello_npe.policy.runtime import Policy
 
 model, arena, seed, cone, creep = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4]), sys.argv[5] == "creep"
@@ -33,10 +32,7 @@ def allowed(f: int, l: int) -> bool:
 
 
 policy = Policy(model)
-env = TelloNPEEnv(arena=arena, image_size=policy.image_size, frame_stack=policy.frame_stack,
-                  max_steps=EVAL_MAX_STEPS, step_seconds=policy.step_seconds, frame_spacing=policy.frame_spacing,
-                  max_speed=policy.max_speed, surprise=surprise, canonical=policy.canonical_camera,
-                  reproject=policy.canonical_camera is not None)
+env = policy_env(policy, arena, surprise=surprise)
 changed = [0, 0]
 
 
