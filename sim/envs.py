@@ -78,7 +78,8 @@ class TelloNPEEnv(gym.Env):
                  teacher_escape: str = "goal", teacher: str = "apf", camera: CameraParams | None = None,
                  randomization: Randomization | None = None,
                  surprise: int = 0, canonical: CameraParams | None = None, reproject: bool = True,
-                 render_frames: bool = True, supervised: bool = False, render_mode: str | None = None,
+                 render_frames: bool = True, supervised: bool = False,
+                 supervisor: SupervisorConfig | None = None, render_mode: str | None = None,
                  seed: int | None = None):
         self.arena = arena if isinstance(arena, Arena) else load_arena(arena)
         self.image_size, self.frame_stack = image_size, frame_stack
@@ -114,8 +115,10 @@ class TelloNPEEnv(gym.Env):
         # The world each episode is flown in (sim/randomize.py): the camera (this one, or drawn around it), the
         # picture, colours, light, video latency, the drone's response and the altitude it holds.
         self.surprise = int(surprise)  # at most this many unmapped boxes per episode (0 to this, drawn)
-        # supervised: the flight's supervisor clamps every command (built at each reset from the mapped obstacles)
+        # supervised: the flight's supervisor clamps every command (built at each reset from the mapped obstacles),
+        # with `supervisor` as a flight.toml's [supervisor] sets it (default: the flight's defaults)
         self.supervised = bool(supervised)
+        self.supervisor_config = supervisor or SupervisorConfig()
         self._supervisor: Supervisor | None = None
         self.kept_out_steps = 0  # this episode's steps whose command the keep-out or the geofence changed
         # The policy sees through the canonical camera: frames of any other are re-projected into it.
@@ -263,7 +266,7 @@ class TelloNPEEnv(gym.Env):
                     continue
         self.twin.reset(layout=layout, flying=True, altitude=self.altitude)
         if self.supervised:  # what `fly` hands its supervisor: the arena file's obstacles, the surprises left out
-            a, config = self.arena, SupervisorConfig()
+            a, config = self.arena, self.supervisor_config
             self._supervisor = Supervisor(config, Geofence.from_bounds(a.bounds_min, a.bounds_max,
                                                                        config.geofence_margin),
                                           obstacles=[o for o in self.twin.layout.obstacles

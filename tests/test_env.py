@@ -215,6 +215,23 @@ def test_supervised_steps_keep_inside_the_geofence():
     assert ends[1][0] == "timeout" and ends[1][1] > 0
 
 
+
+def test_supervised_steps_take_the_flights_supervisor_config():
+    """`supervisor=` is a flight.toml's [supervisor]: a horizontal speed cap of 0.3 m/s holds a full-speed step to
+    it, where the default config lets the drone reach its full speed."""
+    from tello_npe.flight.supervisor import SupervisorConfig
+
+    speeds = []
+    for config in (None, SupervisorConfig(max_horizontal_speed=0.3)):
+        env = TelloNPEEnv(OPEN, image_size=16, frame_stack=1, render_frames=False, supervised=True, supervisor=config)
+        env.reset(seed=0)
+        start = env.twin.position.copy()
+        for _ in range(5):
+            env.step([4, 2])  # full speed ahead, in the open
+        speeds.append(float(np.hypot(*(env.twin.position - start)[:2])) / (5 * env.step_seconds))
+        env.close()
+    assert speeds[0] > 0.6 and speeds[1] <= 0.3 + 1e-6, speeds
+
 def test_seeded_episodes_are_identical():
     def run():
         env = TelloNPEEnv("complex", image_size=32)
