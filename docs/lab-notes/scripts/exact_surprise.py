@@ -1,7 +1,7 @@
 """Exploratory (not product code): `tello-npe eval --surprise 2` with always two surprise boxes, as a flight has.
 
     python docs/lab-notes/scripts/exact_surprise.py MODEL [EVAL_SEED] [supervised] [contact] [cap=M_PER_S]
-        [boxes=2] [episodes=100] [seeds=flight]
+        [boxes=2] [episodes=100] [seeds=flight] [latency=S]
 
 An evaluation episode with `--surprise 2` draws 0, 1 or 2 boxes (sim/envs.py); `fly --sim --surprise 2` always
 has two, near its line from the start to the goal box (sim/surprise.py). Here each of 100 lab layouts (goal
@@ -11,7 +11,7 @@ the body within the arena's collision clearance, which the keep-out lets the dro
 "contact" ends an episode at contact only (the body touching a surface), as `tello-npe bench flight success`
 judges a flight by the twin's crash; the layouts are drawn with the arena's own clearance all the same.
 "cap=0.6" sets the supervisor's `max_horizontal_speed` (a flight.toml's `[supervisor]`; default 1.0).
-`seeds=flight` flies the layouts (and surprise boxes) of `tello-npe bench flight success --first-seed EVAL_SEED`'s
+`latency=0.16` delays the video as the rig does (sim.mock_tello.RIG_VIDEO_LATENCY_S). `seeds=flight` flies the layouts (and surprise boxes) of `tello-npe bench flight success --first-seed EVAL_SEED`'s
 flights instead of eval's: layout seed EVAL_SEED + k for episode k.
 Prints one JSON line: the summary with the collision report.
 """
@@ -22,6 +22,7 @@ import sys
 import numpy as np
 
 from sim.envs import TelloNPEEnv
+from sim.randomize import NOMINAL
 from sim.surprise import surprise_layout
 from tello_npe.flight.supervisor import SupervisorConfig
 from tello_npe.learn.episodes import run_episodes
@@ -35,6 +36,7 @@ supervised, contact = "supervised" in sys.argv[1:], "contact" in sys.argv[1:]
 config = SupervisorConfig(**({"max_horizontal_speed": float(options["cap"])} if "cap" in options else {}))
 episodes = int(options.get("episodes", 100))
 boxes = int(options.get("boxes", 2))
+latency = float(options.get("latency", 0.0))  # s of video latency (the rig's default: sim.mock_tello.RIG_VIDEO_LATENCY_S)
 flight_seeds = options.get("seeds") == "flight"  # layouts 0..episodes-1: bench flight success's seeds' layouts
 counts = []
 
@@ -59,7 +61,8 @@ class TwoSurprises(TelloNPEEnv):
 
 
 policy = Policy(model)
-env = policy_env(policy, "lab", env_class=TwoSurprises, supervised=supervised, supervisor=config)
+env = policy_env(policy, "lab", env_class=TwoSurprises, supervised=supervised, supervisor=config,
+                 randomization=NOMINAL.fixed(latency_s=latency) if latency else None)
 try:
     seeds = range(seed, seed + episodes) if flight_seeds else eval_seeds(seed, episodes)
     results = run_episodes(policy_actor(policy, env), env, seeds)
@@ -67,7 +70,7 @@ finally:
     env.close()
 s = summarise(results)
 print(json.dumps({"model": model, "seed": seed, "seeds": "flight" if flight_seeds else "eval", "supervised": supervised, "contact": contact,
-                  "cap": config.max_horizontal_speed, "boxes": {k: counts.count(k) for k in range(1, boxes + 1)},
+                  "cap": config.max_horizontal_speed, "latency_s": latency, "boxes": {k: counts.count(k) for k in range(1, boxes + 1)},
                   **{k: s[k] for k in ("success_rate", "collision_rate", "timeout_rate", "hits", "hits_out_of_view",
                                         "hits_wall", "hits_surprise") if k in s},
                   # one letter an episode, in seed order: s success, c collision, o out of bounds, t timeout
