@@ -150,6 +150,14 @@ class TimedStack:
     def newest_time(self) -> float:
         return self._history[-1][0]
 
+    def restart(self) -> None:
+        """Start an episode: keep only the newest entry, which then fills every older slot of the stacks until
+        newer entries are `interval` apart, as the first frame of a training episode fills its stack
+        (FrameStack.reset). `fly` restarts when the policy first decides in the air, so the frames of the
+        ground and the climb, which training never shows, are not stacked."""
+        while len(self._history) > 1:
+            self._history.popleft()
+
     def stacked(self, t: float | None = None) -> np.ndarray:
         if not self._history:
             raise ValueError("no entry yet")

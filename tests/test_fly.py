@@ -176,6 +176,11 @@ def test_lab_flight_reaches_the_goal_lands_and_logs_everything(work, capsys):
     assert flog.decode_jpeg(data.topic(flog.CAMERA)[-1].data).ndim == 3
     pol = data.topic(flog.POLICY)[10].data
     assert len(pol["q_forward"]) == 5 and len(pol["stack_ns"]) == 4 and pol["finite"] is True
+    # the policy's episode starts in the air: its first frame fills the first decision's stack, as in training
+    # (no frame of the ground or the climb), and every later stack holds no frame older than that one
+    first = data.topic(flog.POLICY)[0].data["stack_ns"]
+    assert len(set(first)) == 1 and first[0] == data.topic(flog.POLICY)[0].data["frame_ns"]
+    assert min(min(m.data["stack_ns"]) for m in data.topic(flog.POLICY)) == first[0]
 
     # replay: the same model on the logged inputs chooses exactly the logged actions
     from tello_npe import cli

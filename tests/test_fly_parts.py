@@ -15,7 +15,7 @@ from tello_npe.arena import load_arena
 from tello_npe.flight.fly import FlightSettings, _stack_stamps, load_config, parse_goal
 from tello_npe.flight.supervisor import SupervisorConfigError
 from tello_npe.flight.tello_link import parse_address
-from tello_npe.observation import TimedFrameStack
+from tello_npe.observation import TimedFrameStack, TimedStack
 
 LAB = load_arena("lab")
 
@@ -146,6 +146,19 @@ def test_logged_stack_stamps_are_the_frames_the_stack_uses():
         expected = np.concatenate([frames[s] for s in stamps], axis=0)
         assert np.array_equal(stack.stacked(t), expected), k
 
+
+def test_timed_stack_restart_fills_the_stack_with_the_newest_entry():
+    """An episode's first frame fills the stack (as FrameStack.reset does in training): after restart, the older
+    slots hold the newest entry, not what came before it (the flight's ground and climb), until newer entries
+    are `interval` apart."""
+    stack = TimedStack(depth=3, interval=1.0)
+    for t in range(5):
+        stack.push(float(t), np.full((1, 1), t))
+    assert stack.stacked(4.0).ravel().tolist() == [2, 3, 4]
+    stack.restart()
+    assert len(stack) == 1 and stack.stacked(4.0).ravel().tolist() == [4, 4, 4]
+    stack.push(5.0, np.full((1, 1), 5))
+    assert stack.stacked(5.0).ravel().tolist() == [4, 4, 5]
 
 def test_flight_code_imports_no_torch_pybullet_or_sim():
     code = ("import sys, tello_npe.flight.fly, tello_npe.flight.replay, tello_npe.flight.log, "

@@ -535,8 +535,9 @@ class Flight:
             self._stack_stamps.append((t_frame, self.ns(t_frame)))
             del self._stack_stamps[: max(0, len(self._stack_stamps) - self._stack.capacity)]
             if self._goal_stack is not None and s.position is not None and s.goal is not None:
-                # the goal vector of every frame, as the image stack keeps every frame (before takeoff too: both
-                # stacks hold what the drone saw and where it was, whatever rate the policy decides at)
+                # the goal vector of every frame, as the image stack keeps every frame (both stacks hold what the
+                # drone saw and where it was, whatever rate the policy decides at; the first decision in the air
+                # restarts both, `_restart_stacks`)
                 self._push_goal(t_frame, s.position, s.yaw, s.goal, goal_vector)
         if self.settings.rate_hz <= 0:  # at the video rate: on every new frame
             due = s.frame is not None
@@ -546,10 +547,23 @@ class Flight:
                 t_frame = self._stack_stamps[-1][0]
         airborne = self.supervisor.state in (State.FLYING, State.HOLDING)
         if due and airborne and self.policy is not None and s.position is not None and s.goal is not None:
+            if self._last_decision_t == -math.inf:  # the policy's episode starts: its first frame fills the stack
+                self._restart_stacks()
+                t_frame = self._stack_stamps[-1][0]
             self._last_decision_t = now
             velocity, record = self._decide(t_frame, s.position, s.yaw, s.goal, goal_vector)
             return velocity, record, t_frame, chw
         return None, None, t_frame, chw
+
+    def _restart_stacks(self) -> None:
+        """The first decision in the air starts the policy's episode, as a training episode starts in the air
+        with its first frame filling the stack: the frames (and goal vectors) of the ground and the climb are
+        dropped, the newest kept (TimedStack.restart). Before, the first 2.7 s of a flight stacked frames taken
+        0-1 m above the floor (docs/lab-notes/decision-rate-round.md)."""
+        self._stack.restart()
+        del self._stack_stamps[:-1]
+        if self._goal_stack is not None:
+            self._goal_stack.restart()
 
     def _inputs(self, now: float, s: "Sensed", velocity) -> Inputs:
         """What the supervisor decides from."""

@@ -197,11 +197,15 @@ def agreement(data: FlightLogData, policy) -> dict:
     goal_times = goal_times[order]
     goal_rows = [(float(records[i].data["distance"]), float(records[i].data["bearing"])) for i in order]
 
+    # the policy's episode starts at the flight's first decision, whose newest frame fills the stack (fly's
+    # `_restart_stacks`): older frames (the ground, the climb) are never stacked
+    start = min((int(m.data["stack_ns"][-1]) for m in records), default=0)
+
     def camera_frame(t: int) -> np.ndarray | None:
-        """The policy's preprocessed frame from the newest camera frame at or before t."""
+        """The policy's preprocessed frame from the newest camera frame at or before t (not before the start)."""
         if len(cam_times) == 0:
             return None
-        i = int(np.searchsorted(cam_times, t, side="right")) - 1
+        i = int(np.searchsorted(cam_times, max(t, start), side="right")) - 1
         stamp = int(cam_times[max(i, 0)])
         if stamp not in cache:
             cache[stamp] = preprocess_frame(flog.decode_jpeg(cams[stamp]), policy.image_size)
