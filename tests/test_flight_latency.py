@@ -197,7 +197,8 @@ def _stand_in(tmp_path, arena, goal="-1.5,-2.5", obstacles=None, guard=None):
     flight = Flight(arena=arena, goal=parse_goal(goal, arena), link=drone, poses=StandInMotive(drone),
                     policy=Policy(build(tmp_path / "seeker.onnx", image_size=32)), model_error=None,
                     supervisor_config=SupervisorConfig(geofence_margin=arena.geofence_margin),
-                    settings=FlightSettings(), drone="tello1", dry_run=False, log_path=tmp_path / "loop.mcap",
+                    settings=FlightSettings(rate_hz=30.0),  # a decision every frame: the loop's heaviest rate
+                    drone="tello1", dry_run=False, log_path=tmp_path / "loop.mcap",
                     metadata={"twin": False}, obstacles=arena.obstacles if obstacles is None else obstacles,
                     body_radius=0.1, wake=wake, frames=frames, quiet=True, guard=guard)
     stop = threading.Event()

@@ -163,8 +163,8 @@ def test_lab_flight_reaches_the_goal_lands_and_logs_everything(work, capsys):
         assert s in seq
     assert "goal reached" in reasons(data, "HOLDING")
     assert data.summary["outcome"] == "success" and data.summary["distance_m"] > 2.0
-    # a flight of over 2 m takes dozens of decisions; how many depends on how fast this machine renders frames
-    assert data.summary["latency_ms_p50"] is not None and data.summary["decisions"] > 20
+    # a flight of over 2 m at about 1 m/s takes a dozen or more of the policy's 0.3 s steps
+    assert data.summary["latency_ms_p50"] is not None and data.summary["decisions"] > 10
     assert data.summary["decisions"] == len(data.topic(flog.POLICY))
     assert data.meta("flight", "twin") is True and data.meta("flight", "model_card")["sha256"]
     assert data.meta("flight", "config")["supervisor"]["pose_hold_age"] == 0.3

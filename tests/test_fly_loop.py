@@ -175,7 +175,7 @@ def test_a_policy_that_stacks_goal_vectors_gets_them_at_its_frames_times(tmp_pat
     newest last (the stand-in steers by the last two features and still reaches the goal)."""
     from tello_npe.observation import goal_features
 
-    flight, drone, stop = _flight(tmp_path, {}, goal_stack=4)
+    flight, drone, stop = _flight(tmp_path, {}, FlightSettings(rate_hz=30.0), goal_stack=4)  # every frame
     try:
         code = flight.run()
     finally:
@@ -223,6 +223,21 @@ def test_a_loop_that_keeps_failing_lands_by_hand_and_still_closes_its_log(tmp_pa
     assert len([i for i in hovers if i < first_land]) >= FlightSettings().failures_before_hand_landing
     data = read_flight_log(tmp_path / "loop.mcap")
     assert data.complete and data.summary is not None
+
+
+def test_by_default_the_policy_decides_once_per_its_training_step(tmp_path):
+    """The reference card's step is 0.3 s: the loop ticks at every 30 Hz frame but decides about 3.3 times a
+    second, and its first decision's stack is that decision's frame alone (the episode starts in the air)."""
+    flight, drone, stop = _flight(tmp_path, {})
+    try:
+        code = flight.run()
+    finally:
+        stop.set()
+    assert code == 0
+    pol = read_flight_log(tmp_path / "loop.mcap").topic(flog.POLICY)
+    rate = (len(pol) - 1) / ((pol[-1].log_time - pol[0].log_time) / 1e9)
+    assert 2.8 <= rate <= 3.45, rate
+    assert len(set(pol[0].data["stack_ns"])) == 1
 
 
 def test_a_configured_rate_decides_at_that_rate(tmp_path):

@@ -3,10 +3,14 @@
     tello-npe fly --goal box --arena lab --model models/NAME.onnx            # the real drone
     tello-npe fly --sim --goal box --arena lab --model models/NAME.onnx      # the twin, same code path
 
-The loop is driven by arriving camera frames (or, with `--rate`, by a
-configured rate over the newest frame), never by a fixed sleep per step; a
-short watchdog wakes it when nothing arrives, so the supervisor still
-decides when the video stalls. Each frame goes through the training
+The loop is driven by arriving camera frames, never by a fixed sleep per
+step; a short watchdog wakes it when nothing arrives, so the supervisor still
+decides when the video stalls. The policy decides once per its training step
+(the card's `step_seconds`, over the newest frame; `--rate` sets another
+rate), and the supervisor re-clamps the held command at every frame, as in a
+supervised training step. The policy's episode starts at its first decision
+in the air: that frame fills the image stack, as an episode's first frame
+does in training. Each frame goes through the training
 observation code (`tello_npe.observation`), the policy runtime, the action
 mapping (`tello_npe.actions`), small P controllers holding altitude and
 heading from mocap, and then the safety supervisor, which decides every
@@ -84,7 +88,9 @@ class FlightSettings:
     the file and key before takeoff (a 0 s watchdog would flood the drone with rc datagrams)."""
 
     rate_hz: float = field(default=0.0, metadata=within(0, 60, "Hz"))
-    """Decide at this rate over the newest frame (0: at every new video frame, the video rate)."""
+    """Decide at this rate over the newest frame (0: once per the policy's training step, 1 / its card's
+    `step_seconds`, 3.3 Hz for 0.3 s; 30 or more: at every new video frame). Between decisions the command is
+    held and the supervisor re-clamps it at every frame, as in a supervised training step."""
     altitude: float = field(default=1.0, metadata=within(0.2, 10, "m"))
     """Altitude held (m), as in training; it must lie inside the geofence, which `load_config` checks."""
     heading: float | None = field(default=None, metadata=within(-180, 180, "deg", degrees=True))
@@ -400,6 +406,10 @@ class Flight:
 
                 self._goal_stack = TimedStack(policy.goal_stack, self._interval)
         self._last_decision_t = -math.inf
+        # the policy decides once per its training step unless told otherwise: deciding at every frame, ten
+        # times per trained step, flew 26-27/40 unmapped-box flights against 34/40 (decision-rate-round.md)
+        self._decision_rate_hz = settings.rate_hz or (1.0 / policy.step_seconds if policy is not None
+                                                      else VIDEO_RATE_HZ)
         self._heading = settings.heading
         self._goal_last: tuple[float, float, float] | None = goal.position
         self._last_pose_frame: dict[str, int] = {}
@@ -431,7 +441,8 @@ class Flight:
         points = [start] if target is None else [
             (start[0] + f * (target[0] - start[0]), start[1] + f * (target[1] - start[1]), start[2])
             for f in (0.0, 0.25, 0.5, 0.75, 1.0)]
-        period = 1.0 / (settings.rate_hz if settings.rate_hz > 0 else VIDEO_RATE_HZ)
+        # the supervisor (and a decision's shield) runs within one video frame's pass, however rarely it decides
+        period = 1.0 / max(self._decision_rate_hz, VIDEO_RATE_HZ)
         seconds = arena_check_seconds(self.supervisor, self._clearance_index, points, self.body_radius,
                                       stop_above=period * ARENA_BUDGET_FRACTION)
         self.arena_check_ms = seconds * 1e3
@@ -539,10 +550,11 @@ class Flight:
                 # drone saw and where it was, whatever rate the policy decides at; the first decision in the air
                 # restarts both, `_restart_stacks`)
                 self._push_goal(t_frame, s.position, s.yaw, s.goal, goal_vector)
-        if self.settings.rate_hz <= 0:  # at the video rate: on every new frame
+        if self._decision_rate_hz >= VIDEO_RATE_HZ:  # at the video rate: on every new frame
             due = s.frame is not None
-        else:  # at the configured rate, over the newest frame (its arrival starts the latency clock)
-            due = bool(self._stack_stamps) and now - self._last_decision_t >= 1.0 / self.settings.rate_hz - 1e-4
+        else:  # at the policy's step (or a configured rate), over the newest frame (its arrival starts the
+            # latency clock)
+            due = bool(self._stack_stamps) and now - self._last_decision_t >= 1.0 / self._decision_rate_hz - 1e-4
             if due:
                 t_frame = self._stack_stamps[-1][0]
         airborne = self.supervisor.state in (State.FLYING, State.HOLDING)
@@ -907,7 +919,7 @@ class Flight:
 
 
 VIDEO_RATE_HZ = 30.0
-"""Hz: the Tello's video rate, at which the loop decides unless `rate_hz` says otherwise."""
+"""Hz: the Tello's video rate, at which the loop ticks (supervisor, log); it decides at the policy's step."""
 ARENA_BUDGET_FRACTION = 0.25
 """Of the decision period (33 ms at the video rate): the most the arena's obstacle checks may take per decision
 before takeoff is refused. Inference, preprocessing and a busy machine need the rest; beyond it the loop falls
@@ -1075,7 +1087,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--config", default=None, metavar="TOML",
                         help="settings file with [supervisor] thresholds and [flight] loop settings")
     parser.add_argument("--rate", type=float, default=None, metavar="HZ",
-                        help="decide at this rate (default: at every video frame)")
+                        help="decide at this rate over the newest frame (default: once per the policy's training "
+                             "step, 1 / its card's step_seconds; 30: at every video frame)")
     parser.add_argument("--dry-run", action="store_true", help="run everything except takeoff (drone on the ground)")
     parser.add_argument("--sim", action="store_true",
                         help="fly the PyBullet twin through a mock Tello, simulated Motive and the bridge")
