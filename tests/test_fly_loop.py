@@ -225,10 +225,13 @@ def test_a_loop_that_keeps_failing_lands_by_hand_and_still_closes_its_log(tmp_pa
     assert data.complete and data.summary is not None
 
 
-def test_by_default_the_policy_decides_once_per_its_training_step(tmp_path):
-    """The reference card's step is 0.3 s: the loop ticks at every 30 Hz frame but decides about 3.3 times a
-    second, and its first decision's stack is that decision's frame alone (the episode starts in the air)."""
-    flight, drone, stop = _flight(tmp_path, {})
+@pytest.mark.parametrize("settings, low, high", [(FlightSettings(), 2.8, 3.45), (FlightSettings(rate_hz=10.0), 8.0, 10.5)],
+                         ids=["the card's step", "a configured 10 Hz"])
+def test_the_policy_decides_once_per_its_training_step_or_at_a_configured_rate(tmp_path, settings, low, high):
+    """The reference card's step is 0.3 s: by default the loop ticks at every 30 Hz frame but decides about 3.3
+    times a second; `rate_hz` sets another rate. The first decision's stack is that decision's frame alone (the
+    policy's episode starts in the air)."""
+    flight, drone, stop = _flight(tmp_path, {}, settings)
     try:
         code = flight.run()
     finally:
@@ -236,20 +239,8 @@ def test_by_default_the_policy_decides_once_per_its_training_step(tmp_path):
     assert code == 0
     pol = read_flight_log(tmp_path / "loop.mcap").topic(flog.POLICY)
     rate = (len(pol) - 1) / ((pol[-1].log_time - pol[0].log_time) / 1e9)
-    assert 2.8 <= rate <= 3.45, rate
+    assert low <= rate <= high, rate
     assert len(set(pol[0].data["stack_ns"])) == 1
-
-
-def test_a_configured_rate_decides_at_that_rate(tmp_path):
-    flight, drone, stop = _flight(tmp_path, {}, FlightSettings(rate_hz=10.0))
-    try:
-        code = flight.run()
-    finally:
-        stop.set()
-    assert code == 0
-    pol = read_flight_log(tmp_path / "loop.mcap").topic(flog.POLICY)
-    rate = (len(pol) - 1) / ((pol[-1].log_time - pol[0].log_time) / 1e9)
-    assert 8.0 <= rate <= 10.5, rate
 
 
 def test_the_status_line_shows_state_goal_action_rate_latency_battery_and_pose_age(tmp_path):
