@@ -1,7 +1,7 @@
 """Exploratory (not product code): `tello-npe eval --surprise 2` with always two surprise boxes, as a flight has.
 
     python docs/lab-notes/scripts/exact_surprise.py MODEL [EVAL_SEED] [supervised] [contact] [cap=M_PER_S]
-        [boxes=2] [episodes=100] [seeds=flight] [latency=S]
+        [boxes=2] [episodes=100] [seeds=flight] [latency=S] [colors=arena]
 
 An evaluation episode with `--surprise 2` draws 0, 1 or 2 boxes (sim/envs.py); `fly --sim --surprise 2` always
 has two, near its line from the start to the goal box (sim/surprise.py). Here each of 100 lab layouts (goal
@@ -37,7 +37,10 @@ config = SupervisorConfig(**({"max_horizontal_speed": float(options["cap"])} if 
 episodes = int(options.get("episodes", 100))
 boxes = int(options.get("boxes", 2))
 latency = float(options.get("latency", 0.0))  # s of video latency (the rig's default: sim.mock_tello.RIG_VIDEO_LATENCY_S)
-flight_seeds = options.get("seeds") == "flight"  # layouts 0..episodes-1: bench flight success's seeds' layouts
+flight_seeds = options.get("seeds") == "flight"
+# colors=arena: the arena file's own colours, as the flight rig's twin renders them; by default TelloNPEEnv's twin
+# jitters every layout's colours (Twin(randomize_appearance=True)), the nominal world of eval and training
+arena_colors = options.get("colors") == "arena"  # layouts 0..episodes-1: bench flight success's seeds' layouts
 counts = []
 
 
@@ -62,7 +65,8 @@ class TwoSurprises(TelloNPEEnv):
 
 policy = Policy(model)
 env = policy_env(policy, "lab", env_class=TwoSurprises, supervised=supervised, supervisor=config,
-                 randomization=NOMINAL.fixed(latency_s=latency) if latency else None)
+                 randomization=NOMINAL.fixed(latency_s=latency) if latency else None,
+                 randomize_appearance=not arena_colors)
 try:
     seeds = range(seed, seed + episodes) if flight_seeds else eval_seeds(seed, episodes)
     results = run_episodes(policy_actor(policy, env), env, seeds)
@@ -70,7 +74,7 @@ finally:
     env.close()
 s = summarise(results)
 print(json.dumps({"model": model, "seed": seed, "seeds": "flight" if flight_seeds else "eval", "supervised": supervised, "contact": contact,
-                  "cap": config.max_horizontal_speed, "latency_s": latency, "boxes": {k: counts.count(k) for k in range(1, boxes + 1)},
+                  "cap": config.max_horizontal_speed, "latency_s": latency, "colors": "arena" if arena_colors else "jittered", "boxes": {k: counts.count(k) for k in range(1, boxes + 1)},
                   **{k: s[k] for k in ("success_rate", "collision_rate", "timeout_rate", "hits", "hits_out_of_view",
                                         "hits_wall", "hits_surprise") if k in s},
                   # one letter an episode, in seed order: s success, c collision, o out of bounds, t timeout
