@@ -9,7 +9,7 @@ the colours and light to its scene, `apply_picture` to every frame, the
 latency, rc scale and lag to the drone, the altitude to the hold.
 
 `TRAINING` is what the shipped policy trains with, recorded in its card;
-`NOMINAL` is the twin as it was (one camera, the arena's colours). The
+`NOMINAL` is the twin as it was (one camera, the arena's colours jittered per layout). The
 robustness suite (tello_npe/learn/suite.py) fixes one field at a time at the
 edges of its realistic range, and draws everything at once from `STRESS`,
 which reaches beyond the training ranges where the real world may.
@@ -147,7 +147,8 @@ class Randomization:
 
 
 NOMINAL = Randomization()
-"""The twin's one camera (82.6 deg diagonal, level) and the arena's own colours."""
+"""The twin's one camera (82.6 deg diagonal, level) and the arena's colours, which TelloNPEEnv's twin jitters per
+layout (Twin(randomize_appearance=True): x0.75-1.25 and +-0.15 a channel); the flight rig's twin renders them exact."""
 
 TRAINING = Randomization(
     diagonal_fov_deg=(58.0, 88.0), pitch_deg=(-16.0, 6.0),

@@ -722,7 +722,7 @@ def write_page(plan: Plan, results: dict[str, dict], runner: Runner | None = Non
         L.append(f"- **Extra training flags** for every run: `{' '.join(plan.train_args)}`.")
     L.append(f"- **Evaluation**: {plan.episodes} layouts per arena, the same for every method "
              f"(`tello-npe eval --seed`: " + ", ".join(f"{a} {plan.eval_seeds[a]}" for a in plan.arenas)
-             + f"), {EVAL_LIMIT_STEPS}-step limit, the nominal world (the twin's camera, the arenas' colours), the "
+             + f"), {EVAL_LIMIT_STEPS}-step limit, the nominal world (the twin's camera, the arenas' colours jittered per layout), the "
              "final weights (policy.pt / policy.zip). No run trained on these layouts; the held-out families "
              "(`heldout/...`) no run trained in at all.")
     if any(m.kind == "apf" for m in plan.methods):

@@ -179,7 +179,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help="which way it slides round an obstacle (tello_npe.apf.escape_sign; goal: the first teacher)")
     parser.add_argument("--world", choices=["nominal", "training", "stress"], default="nominal",
                         help="the world each episode is drawn in (sim/randomize.py): nominal (the twin's camera, the "
-                             "arena's colours), training (the shipped policy's training ranges), stress (everything "
+                             "arena's colours jittered per layout), training (the shipped policy's training ranges), stress (everything "
                              "at once, beyond training where the real world may be)")
     parser.add_argument("--camera", help="camera.toml the twin renders with (tello-npe camera calibrate)")
     parser.add_argument("--surprise", type=int, default=0, metavar="N",

@@ -2,7 +2,8 @@
 
 One table, four groups of cells, 100 layouts a cell by default:
 
-- home: the arenas it trained in, in the nominal world (the twin's camera, the arena's colours);
+- home: the arenas it trained in, in the nominal world (the twin's camera, the arena's colours jittered per
+  layout);
 - held-out: room families no training run uses (tello_npe/arenas/heldout/);
 - perturbation: one thing changed at a time, at the edge of its realistic range, in the nominal world of each
   of `PERTURBATION_ARENAS`: camera pitch -15 / +5 deg, diagonal field of view 60 / 85 deg, video latency

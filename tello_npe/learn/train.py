@@ -206,7 +206,7 @@ class Settings:
     """Gaussian noise std in 0..255 units"""
     randomization: str = "training"
     """the world each training episode is drawn in (sim/randomize.py): nominal (the twin's one camera and the
-    arena's colours) or training (camera field of view and pitch, exposure, white balance, blur, noise, JPEG,
+    arena's colours jittered per layout) or training (camera field of view and pitch, exposure, white balance, blur, noise, JPEG,
     colours, light, video latency, the drone's rc scale and lag, altitude: the ranges go in the card)"""
     camera: str = ""
     """camera.toml the twin renders with (tello-npe camera calibrate); empty: the twin's default camera. With
