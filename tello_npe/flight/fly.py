@@ -407,7 +407,8 @@ class Flight:
                 self._goal_stack = TimedStack(policy.goal_stack, self._interval)
         self._last_decision_t = -math.inf
         # the policy decides once per its training step unless told otherwise: deciding at every frame, ten
-        # times per trained step, flew 26-27/40 unmapped-box flights against 34/40 (decision-rate-round.md)
+        # times per trained step, flew 33/40 unmapped-box flights and stalled once in ten mapped ones, against
+        # 34/40 and none (with the stack restarted either way; docs/lab-notes/decision-rate-round.md)
         self._decision_rate_hz = settings.rate_hz or (1.0 / policy.step_seconds if policy is not None
                                                       else VIDEO_RATE_HZ)
         self._heading = settings.heading
