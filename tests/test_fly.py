@@ -294,6 +294,9 @@ def test_video_freeze_hovers_and_the_flight_goes_on(work):
     stall = next(i for i, m in enumerate(changes(data)) if m.data["reason"].startswith("video stalled"))
     assert seq[stall + 1] == "FLYING"  # it resumed
     assert twin["phase"] == "landed"
+    # no two decisions on one frame: the frozen picture is decided on once, not again at every step
+    frames = [m.data["frame_ns"] for m in data.topic(flog.POLICY)]
+    assert len(frames) == len(set(frames)) and len(frames) > 10
 
 
 @pytest.mark.slow

@@ -406,6 +406,7 @@ class Flight:
 
                 self._goal_stack = TimedStack(policy.goal_stack, self._interval)
         self._last_decision_t = -math.inf
+        self._last_decision_frame_t = -math.inf  # the frame the last decision used
         # the policy decides once per its training step unless told otherwise: deciding at every frame, ten
         # times per trained step, flew 33/40 unmapped-box flights and stalled once in ten mapped ones, against
         # 34/40 and none (with the stack restarted either way; docs/lab-notes/decision-rate-round.md)
@@ -554,8 +555,10 @@ class Flight:
         if self._decision_rate_hz >= VIDEO_RATE_HZ:  # at the video rate: on every new frame
             due = s.frame is not None
         else:  # at the policy's step (or a configured rate), over the newest frame (its arrival starts the
-            # latency clock)
-            due = bool(self._stack_stamps) and now - self._last_decision_t >= 1.0 / self._decision_rate_hz - 1e-4
+            # latency clock), and only on a frame no decision has used: a frozen video gets no decisions on its
+            # last picture, as at the video rate (the supervisor holds the command, then hovers on the video's age)
+            due = bool(self._stack_stamps) and self._stack_stamps[-1][0] > self._last_decision_frame_t and \
+                now - self._last_decision_t >= 1.0 / self._decision_rate_hz - 1e-4
             if due:
                 t_frame = self._stack_stamps[-1][0]
         airborne = self.supervisor.state in (State.FLYING, State.HOLDING)
@@ -563,7 +566,7 @@ class Flight:
             if self._last_decision_t == -math.inf:  # the policy's episode starts: its first frame fills the stack
                 self._restart_stacks()
                 t_frame = self._stack_stamps[-1][0]
-            self._last_decision_t = now
+            self._last_decision_t, self._last_decision_frame_t = now, t_frame
             velocity, record = self._decide(t_frame, s.position, s.yaw, s.goal, goal_vector)
             return velocity, record, t_frame, chw
         return None, None, t_frame, chw
