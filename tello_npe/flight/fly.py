@@ -407,9 +407,8 @@ class Flight:
                 self._goal_stack = TimedStack(policy.goal_stack, self._interval)
         self._last_decision_t = -math.inf
         self._last_decision_frame_t = -math.inf  # the frame the last decision used
-        # the policy decides once per its training step unless told otherwise: deciding at every frame, ten
-        # times per trained step, flew 33/40 unmapped-box flights and stalled once in ten mapped ones, against
-        # 34/40 and none (with the stack restarted either way; docs/lab-notes/decision-rate-round.md)
+        # the policy decides once per its training step unless told otherwise, as it was trained
+        # (docs/lab-notes/decision-rate-round.md measured it against deciding at every frame)
         self._decision_rate_hz = settings.rate_hz or (1.0 / policy.step_seconds if policy is not None
                                                       else VIDEO_RATE_HZ)
         self._heading = settings.heading
@@ -564,8 +563,7 @@ class Flight:
         airborne = self.supervisor.state in (State.FLYING, State.HOLDING)
         if due and airborne and self.policy is not None and s.position is not None and s.goal is not None:
             if self._last_decision_t == -math.inf:  # the policy's episode starts: its first frame fills the stack
-                self._restart_stacks()
-                t_frame = self._stack_stamps[-1][0]
+                self._restart_stacks()  # t_frame is the newest frame already, the one the stack keeps
             self._last_decision_t, self._last_decision_frame_t = now, t_frame
             velocity, record = self._decide(t_frame, s.position, s.yaw, s.goal, goal_vector)
             return velocity, record, t_frame, chw
@@ -574,8 +572,7 @@ class Flight:
     def _restart_stacks(self) -> None:
         """The first decision in the air starts the policy's episode, as a training episode starts in the air
         with its first frame filling the stack: the frames (and goal vectors) of the ground and the climb are
-        dropped, the newest kept (TimedStack.restart). Before, the first 2.7 s of a flight stacked frames taken
-        0-1 m above the floor (docs/lab-notes/decision-rate-round.md)."""
+        dropped, the newest kept (TimedStack.restart; docs/lab-notes/decision-rate-round.md)."""
         self._stack.restart()
         del self._stack_stamps[:-1]
         if self._goal_stack is not None:
