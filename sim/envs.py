@@ -79,8 +79,8 @@ class TelloNPEEnv(gym.Env):
                  randomization: Randomization | None = None,
                  surprise: int = 0, canonical: CameraParams | None = None, reproject: bool = True,
                  render_frames: bool = True, supervised: bool = False,
-                 supervisor: SupervisorConfig | None = None, render_mode: str | None = None,
-                 seed: int | None = None):
+                 supervisor: SupervisorConfig | None = None, collision: str = "clearance",
+                 render_mode: str | None = None, seed: int | None = None):
         self.arena = arena if isinstance(arena, Arena) else load_arena(arena)
         self.image_size, self.frame_stack = image_size, frame_stack
         self.max_steps, self.step_seconds, self.max_speed = max_steps, step_seconds, max_speed
@@ -120,6 +120,12 @@ class TelloNPEEnv(gym.Env):
         self.supervised = bool(supervised)
         self.supervisor_config = supervisor or SupervisorConfig()
         self._supervisor: Supervisor | None = None
+        # collision "clearance": an episode ends as a collision once the body is within the arena's collision
+        # clearance of an obstacle (training's and eval's judgement); "contact": only once it touches, as the
+        # twin's crash judges a flight (`tello-npe bench flight success`)
+        if collision not in ("clearance", "contact"):
+            raise ValueError(f"TelloNPEEnv: collision {collision!r} is neither 'clearance' nor 'contact'")
+        self.collision = collision
         self.kept_out_steps = 0  # this episode's steps whose command the keep-out or the geofence changed
         # The policy sees through the canonical camera: frames of any other are re-projected into it.
         self.canonical = canonical or CameraParams()
@@ -218,7 +224,7 @@ class TelloNPEEnv(gym.Env):
         if c.tau_horizontal != self.twin.motion.tau_horizontal:
             self.twin.motion = dataclasses.replace(self._motion, tau_horizontal=c.tau_horizontal)
         light = light_direction(c) if self.randomization.light else None
-        if c.palette in ("muted", "vivid"):
+        if c.palette in ("arena", "muted", "vivid"):  # jitter is the twin's own (randomize_appearance)
             a = self.arena
             floor, wall, colors = palette_colors(c, a.floor_color, a.wall_color,
                                                  [o.color or a.obstacle_color for o in self.twin.layout.obstacles])
@@ -321,7 +327,7 @@ class TelloNPEEnv(gym.Env):
         state = self.twin.state
         if self._distance < self.twin.layout.goal.radius:
             outcome, reward = "success", reward + 10.0
-        elif self._clearance < self.arena.collision_clearance - self.twin.motion.body_radius or \
+        elif self._clearance < self._collision_clearance() or \
                 (state.crashed and state.crash_reason == "hit an obstacle"):
             outcome, reward = "collision", reward - 1.0
         elif self.twin.distance_to_bounds() < 0.0 or state.crashed:
@@ -338,6 +344,10 @@ class TelloNPEEnv(gym.Env):
         if outcome in ("collision", "out_of_bounds"):
             info["hit"] = self.hit_report(wall=outcome == "out_of_bounds")
         return self._observation(), reward, terminated, truncated, info
+
+    def _collision_clearance(self) -> float:
+        """m of clearance (surface to the body) below which a step ends as a collision."""
+        return 0.0 if self.collision == "contact" else self.arena.collision_clearance - self.twin.motion.body_radius
 
     def hit_report(self, wall: bool = False) -> dict[str, Any]:
         """What the drone hit, as it hit it: the bearing from the nose (deg, CCW positive) of the nearest

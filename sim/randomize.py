@@ -45,7 +45,7 @@ class Conditions:
     blur_px: float = 0.0  # Gaussian sigma at the network's resolution
     noise_std: float = 0.0  # per pixel and frame, in 0..255 units
     jpeg_quality: int = 0  # 0: no compression; else the JPEG quality of every frame
-    palette: str = "arena"  # arena | jitter | muted | vivid (see Randomization.palette)
+    palette: str = "jitter"  # arena | jitter | muted | vivid (see Randomization.palette)
     palette_seed: int = 0
     light_elevation_deg: float = 60.0  # the scene's light, above the horizon
     light_azimuth_deg: float = 37.0
@@ -83,9 +83,10 @@ class Randomization:
     """JPEG quality of every frame (0: none)"""
     jpeg_probability: float = 0.0
     """probability that an episode's frames are compressed at all"""
-    palette: tuple[str, ...] = ("arena",)
-    """colour schemes to draw from: arena (the file's colours), jitter (them, jittered), muted (random colours
-    of saturation up to 0.55), vivid (saturation 0.75-1: never trained on)"""
+    palette: tuple[str, ...] = ("jitter",)
+    """colour schemes to draw from: arena (the file's colours exactly, as the flight rig's twin renders them),
+    jitter (them, jittered per layout by the twin: x0.75-1.25 and +-0.15 a channel), muted (random colours of
+    saturation up to 0.55), vivid (saturation 0.75-1: never trained on)"""
     light: bool = False
     """draw the light's direction (elevation 25-85, any azimuth) instead of the fixed one"""
     latency_s: Span = (0.0, 0.0)
@@ -147,8 +148,8 @@ class Randomization:
 
 
 NOMINAL = Randomization()
-"""The twin's one camera (82.6 deg diagonal, level) and the arena's colours, which TelloNPEEnv's twin jitters per
-layout (Twin(randomize_appearance=True): x0.75-1.25 and +-0.15 a channel); the flight rig's twin renders them exact."""
+"""The twin's one camera (82.6 deg diagonal, level) and the arena's colours jittered per layout (palette jitter);
+`NOMINAL.fixed(palette="arena")` is the flight rig's world: the arena file's colours exactly."""
 
 TRAINING = Randomization(
     diagonal_fov_deg=(58.0, 88.0), pitch_deg=(-16.0, 6.0),

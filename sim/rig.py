@@ -70,7 +70,7 @@ class Rig:
         """Loads the arena, fault profile and camera, draws the layout and starts the devices.
         Raises RigError for what the user gave (arena, profile, camera, surprise), OSError for a taken port."""
         from sim.faults import FaultProfileError, load_profile
-        from sim.surprise import surprise_layout
+        from sim.surprise import flight_layout
         from sim.twin import MotionParams, Twin
         from tello_npe.arena import ArenaError, load_arena
         from tello_npe.camera import CameraError, load_camera
@@ -92,15 +92,11 @@ class Rig:
             raise RigError(f"arena {self.arena.name!r} has no goal {spec.goal!r} (it has: "
                            f"{', '.join(self.arena.goals)})")
         try:
-            self.layout = self.twin.reset(seed=spec.seed, goal=spec.goal)
-            self.surprise: tuple = ()
-            if spec.surprise:
-                try:
-                    layout, self.surprise = surprise_layout(self.arena, self.layout, spec.surprise, spec.seed,
-                                                            spec.target)
-                except (ArenaError, ValueError) as e:
-                    raise RigError(str(e)) from None
-                self.layout = self.twin.reset(layout=layout)
+            try:  # one definition with the twin's stand-in for these flights (`tello-npe bench flight twin`)
+                layout, self.surprise = flight_layout(self.arena, spec.seed, spec.goal, spec.surprise, spec.target)
+            except (ArenaError, ValueError) as e:
+                raise RigError(str(e)) from None
+            self.layout = self.twin.reset(seed=spec.seed, layout=layout)
             self._start_devices()
         except BaseException:
             self.close()

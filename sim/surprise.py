@@ -89,3 +89,17 @@ def surprise_layout(arena, layout, count: int, seed: int, target=None, altitude:
     return dataclasses.replace(layout, obstacles=(*layout.obstacles, *placed)), tuple(placed)
 
 
+
+
+def flight_layout(arena, seed: int, goal: str | None = None, surprise: int = 0, target=None):
+    """The layout `fly --sim --seed SEED --goal GOAL --surprise N` flies (sim/rig.py), and its surprise boxes;
+    pure (seeded). Drawn from the seed at the default altitude, then N boxes near the line from the start to
+    `target` (default the goal). ValueError when N do not fit."""
+    import numpy as np
+
+    from tello_npe.arena import DEFAULT_ALTITUDE
+
+    layout = arena.sample_layout(np.random.default_rng(int(seed)), goal, DEFAULT_ALTITUDE)
+    if not surprise:
+        return layout, ()
+    return surprise_layout(arena, layout, surprise, seed, target)

@@ -340,3 +340,25 @@ def test_eval_counts_the_hits_out_of_view():
                dict(base, outcome="out_of_bounds", hit={"bearing_deg": 180.0, "in_view": False, "what": "wall"})]
     s = summarise(results)
     assert (s["hits"], s["hits_out_of_view"], s["hits_wall"], s["hits_surprise"]) == (3, 2, 1, 1)
+
+
+def test_a_contact_collision_lets_the_drone_nearer_than_the_clearance():
+    # "contact" is a flight's judgement (the twin's crash); "clearance" training's and eval's, which ends sooner
+    arena = parse_arena({"name": "wall-ahead", "bounds": {"min": [0, 0, 0], "max": [8, 4, 3]},
+                         "start": {"position": [1, 2], "yaw_deg": 0}, "safety": {"collision_clearance": 0.3},
+                         "goals": {"g": {"position": [7, 2, 1], "radius": 0.3}},
+                         "obstacles": [{"shape": "box", "position": [4, 2], "size": [0.5, 1.0, 2.0]}]})
+    ends = {}
+    for collision in ("clearance", "contact"):
+        env = TelloNPEEnv(arena, image_size=16, frame_stack=1, collision=collision)
+        env.reset(seed=0)
+        while True:
+            _, _, terminated, truncated, info = env.step(np.array([4, 2]))  # full speed ahead, at the box
+            if terminated or truncated:
+                break
+        ends[collision] = (info["outcome"], info["clearance"])
+        env.close()
+    assert ends["clearance"][0] == ends["contact"][0] == "collision"
+    assert ends["clearance"][1] > 0.0 >= ends["contact"][1]
+    with pytest.raises(ValueError, match="collision 'touch'"):
+        TelloNPEEnv(arena, image_size=16, frame_stack=1, collision="touch")

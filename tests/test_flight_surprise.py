@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from sim.stack import SimStack
-from sim.surprise import SURPRISE_CORRIDOR, SURPRISE_KEEP_CLEAR, SURPRISE_SPACING, surprise_layout
+from sim.surprise import SURPRISE_CORRIDOR, SURPRISE_KEEP_CLEAR, SURPRISE_SPACING, flight_layout, surprise_layout
 from tello_npe.arena import load_arena, parse_arena
 from tello_npe.geometry import horizontal_nearest_point
 
@@ -68,6 +68,15 @@ def test_a_room_too_small_for_them_says_so():
     assert surprise_layout(tiny, layout, 0, 0) == (layout, ())
 
 
+def test_a_flights_layout_is_its_seeds_draw_with_the_surprises_appended():
+    layout, boxes = flight_layout(LAB, 7, "box", 2)
+    drawn = LAB.sample_layout(np.random.default_rng(7), "box")
+    assert layout == surprise_layout(LAB, drawn, 2, 7)[0] and len(boxes) == 2
+    assert flight_layout(LAB, 7, "box") == (drawn, ())
+    with pytest.raises(ValueError, match="--surprise 40"):
+        flight_layout(LAB, 7, "box", 40)
+
+
 def test_the_rig_holds_more_obstacles_than_it_hands_the_supervisor():
     """The simulated devices themselves (their own process; no djitellopy here)."""
     pytest.importorskip("pybullet")
@@ -82,6 +91,10 @@ def test_the_rig_holds_more_obstacles_than_it_hands_the_supervisor():
         assert rig.mapped_obstacles == mapped_alone  # the same seeded layout, the surprises appended
         assert rig.obstacles[-2:] == rig.surprise_obstacles and len(rig.surprise_obstacles) == 2
         assert all(o.kind == "surprise" for o in rig.surprise_obstacles)
+        # the layout is sim.surprise.flight_layout's, which the twin's stand-in for these flights flies
+        drawn, boxes = flight_layout(LAB, 5, None, 2)
+        assert [(round(o.x, 6), round(o.y, 6)) for o in rig.obstacles] == \
+            [(round(o.x, 6), round(o.y, 6)) for o in drawn.obstacles]
         truth = rig.report()
         assert truth["crashed"] is False and truth["collided_with"] is None
     finally:
@@ -142,3 +155,28 @@ def test_the_success_bench_says_where_the_surprise_it_hit_lay(tmp_path):
     (row,) = result["rows"]
     assert not row["success"] and row["surprise_collision"] and result["surprise_collisions"] == 1
     assert abs(row["hit_bearing_deg"]) < 20 and row["hit_in_view"] is True and result["hits_out_of_view"] == 0
+
+
+def test_the_twins_stand_in_flies_the_flights_layout_and_judges_as_a_flight(tmp_path):
+    """`tello-npe bench flight twin`: the goal seeker flies into the surprise box on its line (it grazes its
+    near corner, ahead of the drone's side) and the episode ends at contact; a surprise count that does not fit
+    is a refused layout, as the rig refuses the flight."""
+    pytest.importorskip("pybullet")
+    from test_fly import OPEN_ARENA
+
+    from tello_npe.flight.benchmark import twin
+    from tello_npe.flight.reference_policy import build
+
+    model = build(tmp_path / "seeker.onnx")
+    arena = tmp_path / "open.toml"
+    arena.write_text(OPEN_ARENA)
+    result = twin(str(model), 2, str(arena), "box", first_seed=3, surprise=1)
+    assert result["flights"] == 2 and [r["seed"] for r in result["rows"]] == [3, 4]
+    assert result["outcomes"] == "cc" and result["surprise_collisions"] == 2
+    assert all(r["hit"]["what"] == "surprise" and abs(r["hit"]["bearing_deg"]) < 90 for r in result["rows"])
+    assert result["hits_out_of_view"] == sum(not r["hit"]["in_view"] for r in result["rows"])
+    assert result["min_clearance_m"] <= 0.0 and result["video_latency_s"] == pytest.approx(0.17)
+    refused = twin(str(model), 2, str(arena), "box", surprise=40)
+    assert refused["flights"] == 0 and refused["refused_seeds"] == [0, 1] and refused["success_rate"] is None
+    with pytest.raises(ValueError, match="goal '3.0,0.0'"):
+        twin(str(model), 1, str(arena), "3.0,0.0")

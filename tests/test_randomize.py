@@ -158,3 +158,23 @@ def test_random_light_and_palette_reach_the_render():
     b, _ = env.reset(seed=1)
     assert not np.array_equal(a["image"], b["image"])
     env.close()
+
+
+def test_the_arena_palette_renders_the_flight_rigs_colours():
+    # The env's twin jitters colours per layout; palette "arena" paints the file's own back, so that the frame is
+    # the one a twin without that jitter (the flight rig's, sim/rig.py) renders at the same pose.
+    from sim.twin import Twin
+
+    exact = TelloNPEEnv("lab", image_size=32, frame_stack=1, reproject=False,
+                        randomization=NOMINAL.fixed(palette="arena"))
+    jittered = TelloNPEEnv("lab", image_size=32, frame_stack=1, reproject=False)
+    seen, _ = exact.reset(seed=3)
+    other, _ = jittered.reset(seed=3)
+    rig = Twin(exact.arena)
+    rig.reset(layout=exact.twin.layout, flying=True, altitude=exact.altitude)
+    frame = rig.render(32, 32)
+    rig.close()
+    exact.close()
+    jittered.close()
+    assert np.array_equal(seen["image"][:3].transpose(1, 2, 0), frame)
+    assert not np.array_equal(other["image"], seen["image"])

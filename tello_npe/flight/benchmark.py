@@ -1,8 +1,9 @@
-"""Flight benchmarks, measured on real `tello-npe fly --sim` flights (each its own process):
+"""Flight benchmarks, measured on real `tello-npe fly --sim` flights (each its own process), and their stand-in:
 
     tello-npe bench flight latency --model models/NAME.onnx [--flights 3]
     tello-npe bench flight success --model models/NAME.onnx --seeds 20 [--arena lab --goal box]
         [--surprise N] [--video-latency S]
+    tello-npe bench flight twin --model models/NAME.onnx --seeds 200 [the same options, --camera FILE]
     (--reference instead of --model: the hand-written goal seeker of tello_npe.flight.reference_policy)
 
 latency: decision latency from a camera frame's arrival (djitellopy's decoder
@@ -19,6 +20,11 @@ approach to a wall below the fence's breach tolerance). `--surprise N` puts
 N boxes the supervisor does not know in each flight's twin (`fly --sim
 --surprise`); collisions are the twin's, and those with a surprise box are
 counted apart. `--video-latency` sets the mock Tello's video delay.
+
+twin: success's seeds flown as episodes of the twin's environment with the
+flight's layouts, colours, video delay, supervisor, shield and judgement
+(no mock, no threads: about a tenth of a second a flight), to rank policies
+and settings on hundreds of layouts before they are flown.
 
 Each flight runs in its own network namespace when the kernel allows it
 (`unshare -rn`), so benchmarks do not fight other djitellopy users of the
@@ -150,12 +156,72 @@ def success(model: str, seeds: int, arena: str, goal: str, out_dir: Path, first_
             "rows": rows}
 
 
+def twin(model: str, seeds: int, arena: str, goal: str, first_seed: int = 0, config: str | None = None,
+         surprise: int = 0, video_latency: float | None = None, camera: str | None = None) -> dict:
+    """The stand-in for `success`: the same seeds' flights flown as episodes of the twin's environment, in
+    seconds instead of minutes, by the parts of the flight that decide where the drone goes.
+
+    Each seed gets its flight's layout and surprise boxes (sim.surprise.flight_layout, what the rig draws), the
+    arena file's exact colours (the rig's twin does not jitter them), the flight's video delay (the rig's plus
+    the mock's path, or `video_latency` plus the path), the flight.toml's supervisor and altitude, the flight's
+    shield choosing among the policy's actions, and the flight's judgement: a collision is contact, a timeout is
+    the supervisor's flight time limit. What it leaves out: the takeoff and the climb, the real-time threads, the
+    video codec and the mock's link (docs/flight.md says how far its figures follow the flights')."""
+    import math
+
+    from sim.envs import TelloNPEEnv
+    from sim.mock_tello import MOCK_PATH_LATENCY_S, RIG_VIDEO_LATENCY_S
+    from sim.randomize import NOMINAL
+    from sim.surprise import flight_layout
+    from tello_npe.arena import load_arena
+    from tello_npe.camera import load_camera
+    from tello_npe.flight.fly import load_config
+    from tello_npe.learn.episodes import run_episodes
+    from tello_npe.learn.evaluate import policy_actor, policy_env, summarise
+    from tello_npe.policy.runtime import Policy
+
+    the_arena = load_arena(arena)
+    if goal not in the_arena.goals:  # a flight to coordinates draws its surprises towards them: not modelled here
+        raise ValueError(f"bench flight twin: goal {goal!r} is not one of arena {the_arena.name!r}'s goals "
+                         f"({', '.join(the_arena.goals)})")
+    supervisor, flight = load_config(config, the_arena)
+    layouts, refused = {}, []
+    for seed in range(first_seed, first_seed + seeds):
+        try:
+            layouts[seed] = flight_layout(the_arena, seed, goal, surprise)[0]
+        except ValueError:  # the flight would not start either (the rig refuses it)
+            refused.append(seed)
+    latency = (RIG_VIDEO_LATENCY_S if video_latency is None else video_latency) + MOCK_PATH_LATENCY_S
+    policy = Policy(model)
+    env = policy_env(policy, the_arena, max_steps=int(math.ceil(supervisor.max_flight_time / policy.step_seconds)),
+                     env_class=TelloNPEEnv, altitude=flight.altitude, supervised=True, supervisor=supervisor,
+                     collision="contact", camera=load_camera(camera) if camera else None,
+                     randomization=NOMINAL.fixed(palette="arena", latency_s=latency))
+    try:
+        results = run_episodes(policy_actor(policy, env), env, sorted(layouts), layouts=layouts)
+    finally:
+        env.close()
+    s = summarise(results) if results else {}
+    return {"flights": len(results), "successes": sum(r["outcome"] == "success" for r in results),
+            "success_rate": round(s["success_rate"], 4) if results else None,
+            "collisions": sum(r["outcome"] in ("collision", "out_of_bounds") for r in results),
+            "surprise_collisions": s.get("hits_surprise", 0), "hits_out_of_view": s.get("hits_out_of_view", 0),
+            "timeouts": sum(r["outcome"] == "timeout" for r in results), "surprise": surprise,
+            "video_latency_s": round(latency, 3), "refused_seeds": refused,
+            "min_clearance_m": round(s["min_clearance"], 3) if results else None,
+            # one letter a flight, in seed order: s success, c collision, o out of bounds, t timeout
+            "outcomes": "".join(r["outcome"][0] for r in results),
+            "rows": [{"seed": r["seed"], "outcome": r["outcome"], "steps": r["steps"],
+                      **({"hit": r["hit"]} if "hit" in r else {})} for r in results]}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="tello-npe bench flight", description=__doc__.splitlines()[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter,
-                                     epilog="\n".join(__doc__.splitlines()[7:24]))
-    parser.add_argument("what", choices=("latency", "success"),
-                        help="latency: decision latency over whole flights; success: seeded flights judged by the twin")
+                                     epilog="\n".join(__doc__.splitlines()[8:27]))
+    parser.add_argument("what", choices=("latency", "success", "twin"),
+                        help="latency: decision latency over whole flights; success: seeded flights judged by the "
+                             "twin; twin: success's flights as episodes of the twin's environment (seconds each)")
     parser.add_argument("--model", help="the policy to fly (.onnx with its card)")
     parser.add_argument("--reference", action="store_true",
                         help="fly the hand-written goal seeker instead of --model (a check of the rig, not a policy)")
@@ -169,6 +235,8 @@ def main(argv: list[str] | None = None) -> int:
                         help="success: N boxes per flight that the supervisor does not know (`fly --sim --surprise`)")
     parser.add_argument("--video-latency", type=float, default=None, metavar="S",
                         help="success: the mock Tello's video latency (`fly --sim --video-latency`; default the rig's)")
+    parser.add_argument("--camera", default=None, metavar="FILE",
+                        help="twin: the camera.toml the twin renders with (`fly --sim --camera`)")
     parser.add_argument("--out", default=None, help="directory for the flight logs (default: a temporary one)")
     parser.add_argument("--json", default=None, help="also write the result here")
     args = parser.parse_args(argv)
@@ -191,6 +259,16 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.what == "latency":
         result = latency(model, args.flights, args.arena, args.goal, out_dir, args.config)
+    elif args.what == "twin":
+        if args.surprise < 0:
+            parser.error("--surprise must be >= 0")
+        result = twin(model, args.seeds, args.arena, args.goal, args.first_seed, args.config, args.surprise,
+                      args.video_latency, args.camera)
+        rate = "-" if result["success_rate"] is None else f"{100 * result['success_rate']:.1f}%"
+        print(f"twin stand-in: {result['successes']}/{result['flights']} reach the goal ({rate}); collisions "
+              f"{result['collisions']} (surprise boxes {result['surprise_collisions']}, outside the camera's view "
+              f"{result['hits_out_of_view']}), timeouts {result['timeouts']}, refused layouts "
+              f"{len(result['refused_seeds'])}", file=sys.stderr)
     else:
         if args.surprise < 0:
             parser.error("--surprise must be >= 0")

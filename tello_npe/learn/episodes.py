@@ -35,11 +35,13 @@ def eval_seeds(seed: int, episodes: int) -> list[int]:
     return [EVAL_SEED_BASE + seed * 10_000 + i for i in range(episodes)]
 
 
-def run_episodes(act, env, seeds, use_teacher: bool = False) -> list[dict]:
-    """Greedy episodes on the given layout seeds; `act(image, goal) -> (fwd, lat)`."""
+def run_episodes(act, env, seeds, use_teacher: bool = False, layouts: dict | None = None) -> list[dict]:
+    """Greedy episodes on the given layout seeds; `act(image, goal) -> (fwd, lat)`. `layouts` (seed -> Layout)
+    gives a seed's layout instead of the env's draw (the seed still seeds the episode's world)."""
     results = []
     for seed in seeds:
-        obs, info = env.reset(seed=int(seed))
+        options = None if layouts is None else {"layout": layouts[seed]}
+        obs, info = env.reset(seed=int(seed), options=options)
         min_clear = float(info.get("clearance", math.inf))
         while True:
             action = np.asarray(info["teacher_action"]) if use_teacher else act(obs["image"], obs["goal"])
