@@ -224,6 +224,9 @@ def _figures_flight() -> list[Figure]:
     out_dir = Path(tempfile.mkdtemp(prefix="tello-npe-bench-"))
     lat = fb.latency(DEFAULT_MODEL, 1, "lab", "box", out_dir)
     ok = fb.success(DEFAULT_MODEL, 3, "lab", "box", out_dir)
+    started = time.monotonic()
+    twin = fb.twin(DEFAULT_MODEL, 100, "lab", "box", surprise=2)
+    twin_s = time.monotonic() - started
     return [
         Figure("flight decision latency, frame -> rc datagram (npe.onnx, 1 flight)", lat["latency_ms"]["p50"],
                lat["latency_ms"]["p99"], "ms", "p50 <= 2, p99 <= 5",
@@ -235,6 +238,11 @@ def _figures_flight() -> list[Figure]:
                ">= 95", f"{ok['collisions']} collisions, min clearance {_round(ok['min_clearance_m'], 2)} m, "
                f"{ok['geofence_breaches']} geofence breaches",
                "tello-npe bench flight success --model models/npe.onnx --seeds 10 --arena lab --goal box"),
+        Figure("the flights' stand-in, lab -> box, two unmapped boxes (npe.onnx, seeds 0-99)",
+               round(100 * twin["success_rate"]), None, "%", ">= 95 (19/20 flights)",
+               f"{twin['surprise_collisions']} surprise hits ({twin['hits_out_of_view']} out of view), "
+               f"{twin['timeouts']} timeouts; {twin_s:.0f} s for 100",
+               "tello-npe bench flight twin --model models/npe.onnx --seeds 400 --surprise 2"),
     ]
 
 
