@@ -53,7 +53,7 @@ from tello_npe.geometry import bearing_of_nearest, goal_vector, world_to_body
 from tello_npe.camera import CameraParams, same_view
 from tello_npe.flight.shield import speeds_under
 from tello_npe.flight.supervisor import Geofence, Supervisor, SupervisorConfig
-from tello_npe.flight.tello_link import RC_HOLD_S
+from tello_npe.flight.tello_link import rc_hold_seconds
 from tello_npe.observation import DEFAULT_DISTANCE_SCALE, CanonicalView, FrameStack, goal_features, preprocess_frame
 from tello_npe.route import TEACHERS, RouteField
 from sim.randomize import NOMINAL, Conditions, Randomization, apply_picture, light_direction, palette_colors
@@ -279,7 +279,8 @@ class TelloNPEEnv(gym.Env):
                                                                        config.geofence_margin),
                                           obstacles=[o for o in self.twin.layout.obstacles
                                                      if getattr(o, "kind", None) != "surprise"],
-                                          body_radius=self.twin.motion.body_radius, hold_horizon=RC_HOLD_S)
+                                          body_radius=self.twin.motion.body_radius,
+                                          hold_horizon=rc_hold_seconds(config.link_outage))
         self.kept_out_steps = 0
         if self.teacher == "routed":  # once per layout: 10-140 ms, a few steps' time
             self._route = RouteField.build(self.arena, self.twin.layout, self.altitude)

@@ -22,9 +22,9 @@ from hypothesis import given, settings, strategies as st
 from test_fly import open_arena
 from tello_npe.arena import Box
 from tello_npe.flight.supervisor import (FALL_SPEED, STATE_HOLD_AGE, Action, Command, Geofence, Inputs, State,
-                                         Supervisor, SupervisorConfig, held_free_distance, keep_out_velocity,
-                                         predicted_position)
-from tello_npe.flight.tello_link import AUTO_LAND_S, LINK_OUTAGE_S, RC_HOLD_S
+                                         Supervisor, SupervisorConfig, SupervisorConfigError, held_free_distance,
+                                         keep_out_velocity, predicted_position)
+from tello_npe.flight.tello_link import AUTO_LAND_S, LINK_OUTAGE_S, RC_HOLD_S, rc_hold_seconds
 
 ROOT = Path(__file__).resolve().parents[1]
 BOUNDS_MIN, BOUNDS_MAX = (-4.0, -3.5, 0.0), (4.0, 3.5, 4.0)
@@ -84,11 +84,28 @@ def test_late_tello_state_stops_the_drone_before_the_link_counts_as_lost():
 # -- how long a command may stay in force -----------------------------------------------------------------
 
 
-def test_the_flights_hold_horizon_is_the_outage_it_rides_out_plus_a_stop():
-    assert RC_HOLD_S == pytest.approx(LINK_OUTAGE_S + 1.0) and LINK_OUTAGE_S >= 5.0 and AUTO_LAND_S == 15.0
-    from tello_npe.flight import fly
+def test_the_flights_hold_horizon_is_the_outage_it_rides_out_plus_a_stop(tmp_path):
+    from tello_npe.flight.fly import load_config
 
-    assert fly.Flight.__init__.__kwdefaults__["hold_horizon"] == RC_HOLD_S
+    assert RC_HOLD_S == pytest.approx(LINK_OUTAGE_S + 1.0) and LINK_OUTAGE_S >= 5.0 and AUTO_LAND_S == 15.0
+    assert SupervisorConfig().link_outage == LINK_OUTAGE_S and rc_hold_seconds(LINK_OUTAGE_S) == RC_HOLD_S
+    path = tmp_path / "flight.toml"
+    path.write_text("[supervisor]\nlink_outage = 2.0\n")
+    assert rc_hold_seconds(load_config(str(path))[0].link_outage) == pytest.approx(3.0)
+    path.write_text("[supervisor]\nlink_outage = 20.0\n")
+    with pytest.raises(SupervisorConfigError, match="link_outage"):
+        load_config(str(path))
+
+
+def test_a_shorter_outage_lets_a_command_towards_the_wall_fly_faster():
+    """The rule's price: 1 m from the fence, heading at it, the flight's default lets 1/6 m/s through, an
+    outage of 2 s a third of a metre per second."""
+    pos = (0.0, FENCE.hi[1] - 1.0, 1.0)
+    speeds = []
+    for outage in (LINK_OUTAGE_S, 2.0):
+        s = flying(rc_hold_seconds(outage))
+        speeds.append(s.clamped_command(pos, math.pi / 2, (1.0, 0.0, 0.0, 0.0)).velocity[0])
+    assert speeds == pytest.approx([1.0 / 6.0, 1.0 / 3.0], abs=1e-6)
 
 
 def test_the_link_loss_probe_command_is_slowed_so_that_held_it_stays_inside():

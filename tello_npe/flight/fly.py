@@ -71,7 +71,7 @@ from tello_npe.flight.supervisor import (Action, Decision, Geofence, Inputs, Sta
 from tello_npe.flight.log import FlightLogWriter
 from tello_npe.flight.shield import shielded_action, speeds_under
 from tello_npe.flight.summary import FlightSummary, PathMeter, obstacles_to_json, percentile
-from tello_npe.flight.tello_link import RC_HOLD_S
+from tello_npe.flight.tello_link import rc_hold_seconds
 from tello_npe.geometry import ObstacleIndex, goal_vector, yaw_from_quaternion
 from tello_npe.observation import (DEFAULT_DISTANCE_SCALE, CanonicalView, TimedFrameStack, TimedStack, goal_features,
                                    preprocess_frame)
@@ -355,14 +355,14 @@ class Flight:
                  log_path: Path, metadata: dict, obstacles, body_radius: float, wake: threading.Event,
                  frames: FrameSlot, preflight_errors: tuple[str, ...] = (), quiet: bool = False,
                  stream=sys.stderr, clearance_obstacles=None, ground_truth=None, warnings: tuple[str, ...] = (),
-                 view: CanonicalView | None = None, guard=None, hold_horizon: float | None = RC_HOLD_S):
+                 view: CanonicalView | None = None, guard=None):
         """`obstacles`: what the supervisor's keep-out knows (the arena file's, or the twin's mapped ones);
         `clearance_obstacles`: what the clearance is judged against (default the same; with `--sim`, everything
         the twin holds, surprises included). `ground_truth`: with `--sim`, a callable returning the twin's report
         (phase, crashed, crash_reason, collided_with), asked once the flight ends, before the log closes.
         `warnings`: preflight warnings, written to the log as WARNING events. `guard`: the guard process's
-        `GuardLink` (tello_npe.flight.guard), told the state at every tick and at the end. `hold_horizon`: how
-        long a command may stay in force with nothing after it (the Tello's, `tello_link.RC_HOLD_S`)."""
+        `GuardLink` (tello_npe.flight.guard), told the state at every tick and at the end. A command may stay in
+        force with nothing after it for the config's `link_outage` and a stop (`tello_link.rc_hold_seconds`)."""
         self.arena, self.goal_spec, self.link, self.poses, self.policy = arena, goal, link, poses, policy
         self.view = view  # the measured camera's frames re-projected into the policy's canonical camera
         self.model_error, self.cfg, self.settings, self.drone = model_error, supervisor_config, settings, drone
@@ -376,7 +376,8 @@ class Flight:
         self.rc_scale = settings.rc_scale
         fence = Geofence.from_bounds(arena.bounds_min, arena.bounds_max, supervisor_config.geofence_margin)
         self.supervisor = Supervisor(supervisor_config, fence, dry_run=dry_run, obstacles=obstacles,
-                                     body_radius=body_radius, hold_horizon=hold_horizon)
+                                     body_radius=body_radius,
+                                     hold_horizon=rc_hold_seconds(supervisor_config.link_outage))
         self.guard = guard
         self.policy_fault: str | None = None  # this tick's: the policy's output cannot be flown
         self.signals: list[str] = []

@@ -32,7 +32,7 @@ supervisor leaves normal flight, or the link, state or pose is in doubt, it
 sends rc 0 0 0 0: every hold is rc 0, a `land` goes out after an rc 0 (one
 `Command`, `stop_first`), and every tick between land retries is rc 0, so
 that a link that comes back carries "stop" first. With a `hold_horizon`
-(the flight's: `tello_link.RC_HOLD_S`) every rc is clamped so that, held
+(the flight's: `tello_link.rc_hold_seconds(link_outage)`) every rc is clamped so that, held
 that long, it neither leaves the geofence nor touches a known obstacle.
 
 Landed means the Tello said so (its `ok` to a land, or its own state on the
@@ -103,6 +103,13 @@ class SupervisorConfig:
     along or back away. 0 keeps it only out of the obstacle itself."""
     obstacle_horizon: float = field(default=0.5, metadata=within(0.05, 5, "s"))
     """Look-ahead (s) of the obstacle keep-out: at 1 m/s the clamp begins this many metres before it."""
+    link_outage: float = field(default=5.0, metadata=within(0, 15, "s"))
+    """The longest Wi-Fi outage (s) the flight rides out without leaving the geofence or touching a known obstacle:
+    a Tello flies its last rc until it hears another command, so every rc is slowed until, held this long plus a
+    stop (`tello_link.rc_hold_seconds`), it stays clear. The default is the mock's `link-loss` outage
+    (`tello_link.LINK_OUTAGE_S`). It is paid for in speed: in the 8 x 7 m lab it slows nearly every command, and
+    the policy, which trained at full speed, then misses more boxes nobody mapped (docs/flight.md, "The link
+    outage a flight rides out")."""
     max_flight_time: float = field(default=90.0, metadata=within(1, 900, "s"))
     """Land after this long in the air (s), counted from the takeoff command (a Tello battery lasts ~13 min)."""
     dry_run_time: float = field(default=5.0, metadata=within(0.5, 600, "s"))
@@ -498,7 +505,7 @@ class Supervisor:
     """Decides every command of one flight. Call `step(inputs)` once per loop tick.
 
     `hold_horizon` (s): how long a command may stay in force when nothing follows it (a Tello flies its
-    last rc until it hears another command, up to its own auto-land; `tello_link.RC_HOLD_S`). The geofence
+    last rc until it hears another command, up to its own auto-land; `tello_link.rc_hold_seconds`). The geofence
     clamp then keeps `position + v * hold_horizon` inside the fence (instead of `prediction_horizon`, when
     longer) and the keep-out keeps the held command off every obstacle. None: only `prediction_horizon`
     and `obstacle_horizon`, for a drone that stops by itself when its commands stop.

@@ -59,15 +59,23 @@ TELLO_HOST, TELLO_PORT = "192.168.10.1", 8889
 AUTO_LAND_S = 15.0
 """s: the Tello lands by itself after this long without a command (SDK 2.0); until then it flies its last rc."""
 LINK_OUTAGE_S = 5.0
-"""s: the link outage a flight is built to ride out without leaving the geofence or touching a known obstacle
-(the mock's `link-loss` profile is one: 5 s). A longer one ends in the Tello's own auto-land, AUTO_LAND_S after
-the last command it heard; no speed that flies the policy is safe for all of that (1 m/s for 15 s is twice the
-lab), so the rule covers this much and says so."""
+"""s: the link outage a flight is built to ride out by default without leaving the geofence or touching a known
+obstacle (the mock's `link-loss` profile is one: 5 s; a flight.toml's `[supervisor] link_outage` sets another).
+A longer one ends in the Tello's own auto-land, AUTO_LAND_S after the last command it heard; no speed that flies
+the policy is safe for all of that (1 m/s for 15 s is twice the lab), so the rule covers this much and says so."""
 STOP_S = 1.0
 """s: what it takes the Tello to stop once it hears rc 0 0 0 0 again (its velocity lag is about 0.25 s, 0.75 s to
 reach a speed), with a tick's wait for that datagram."""
-RC_HOLD_S = LINK_OUTAGE_S + STOP_S
-"""s: how long the flight assumes a command may stay in force with nothing after it (`Supervisor.hold_horizon`)."""
+
+
+def rc_hold_seconds(link_outage: float) -> float:
+    """s: how long the flight assumes a command may stay in force with nothing after it (`Supervisor.hold_horizon`),
+    for a link outage of `link_outage` seconds: the outage, then the stop."""
+    return float(link_outage) + STOP_S
+
+
+RC_HOLD_S = rc_hold_seconds(LINK_OUTAGE_S)
+"""s: the default's hold (`[supervisor] link_outage` at its default, LINK_OUTAGE_S)."""
 TAKEOFF_RESEND_S = 4.0
 """s: a Tello that heard `takeoff` has its motors up and its height above 0 well within this (about 2 s); still
 at 0 after it, the datagram was lost and `takeoff` goes again."""
