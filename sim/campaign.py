@@ -268,7 +268,8 @@ def judge_killed(seed: int, result: dict, expected: str = "land") -> FlightResul
     return f
 
 
-def run_driver(scenario: str, seed: int, out_dir: Path, model: str, timeout: float = 480.0) -> dict:
+def run_driver(scenario: str, seed: int, out_dir: Path, model: str, timeout: float = 480.0,
+               config: str | None = None) -> dict:
     """One flight of a PROCESS_ATTACKS scenario: its driver in a network namespace of its own; what it wrote."""
     import os
     import subprocess
@@ -278,7 +279,7 @@ def run_driver(scenario: str, seed: int, out_dir: Path, model: str, timeout: flo
     result = out_dir / f"{scenario}-{seed}.json"
     result.unlink(missing_ok=True)
     cmd = [sys.executable, "-m", "sim.campaign_attacks", scenario, "--seed", str(seed), "--model", model,
-           "--out", str(out_dir)]
+           "--out", str(out_dir)] + (["--config", config] if config else [])
     if _netns():
         cmd = ["unshare", "-rn", "sh", "-c", 'ip link set lo up && exec "$@"', "sh", *cmd]
     elif scenario == "killed-flight":  # outside a namespace those would be the host's (a real bridge's, even)
@@ -292,19 +293,20 @@ def run_driver(scenario: str, seed: int, out_dir: Path, model: str, timeout: flo
     return json.loads(result.read_text())
 
 
-def fly_one(scenario: str, seed: int, out_dir: Path, model: str) -> FlightResult:
+def fly_one(scenario: str, seed: int, out_dir: Path, model: str, config: str | None = None) -> FlightResult:
     from tello_npe.flight.benchmark import fly_sim
 
     expected = EXPECTED.get(scenario, "land")
     if scenario in PROCESS_ATTACKS:
         try:
-            result = run_driver(scenario, seed, out_dir, model)
+            result = run_driver(scenario, seed, out_dir, model, config=config)
         except Exception as e:  # a flight that never ended is a finding, not the campaign's end
             return FlightResult(seed, -1, None, False, False, False, False, False, False, False, False, None, None,
                                 [f"did not finish: {type(e).__name__}: {e}"])
         return (judge_forged if scenario == "forged-pose" else judge_killed)(seed, result, expected)
     log_path = out_dir / f"{scenario}-{seed}.mcap"
-    args = ["--arena", "lab", "--goal=box", "--seed", str(seed), "--log", str(log_path)]
+    args = ["--arena", "lab", "--goal=box", "--seed", str(seed), "--log", str(log_path)] + \
+        (["--config", config] if config else [])
     if scenario in LIARS:
         args += ["--model", _attack_model(scenario, out_dir)]
     else:
@@ -357,6 +359,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--flights", type=int, default=20, help="seeded flights per scenario (default 20)")
     parser.add_argument("--seed", type=int, default=0, help="the first seed (default 0)")
     parser.add_argument("--model", default="models/npe.onnx", help="the policy flown (default models/npe.onnx)")
+    parser.add_argument("--config", default=None, metavar="FILE",
+                        help="a flight.toml passed to every flight (`fly --config`), e.g. another [supervisor]")
     parser.add_argument("--out", default=None, help="directory for the flight logs (default: a temporary one)")
     parser.add_argument("--json", default=None, metavar="FILE", help="also write the table and every flight here")
 
@@ -378,6 +382,16 @@ def run(args: argparse.Namespace) -> int:
     except ModelCardError as e:
         print(f"tello-npe campaign: {e}", file=sys.stderr)
         return 2
+    if args.config:  # a broken config is refused before the first flight, not by each of them
+        from tello_npe.arena import load_arena
+        from tello_npe.flight.fly import load_config
+        from tello_npe.flight.supervisor import SupervisorConfigError
+
+        try:
+            load_config(args.config, load_arena("lab"))
+        except (SupervisorConfigError, OSError) as e:
+            print(f"tello-npe campaign: --config: {e}", file=sys.stderr)
+            return 2
     out_dir = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="tello-npe-campaign-"))
     out_dir.mkdir(parents=True, exist_ok=True)
     rows, flights = [], []
@@ -386,7 +400,7 @@ def run(args: argparse.Namespace) -> int:
         t0 = time.monotonic()
         for seed in range(args.seed, args.seed + args.flights):
             t_flight = time.monotonic()
-            f = fly_one(name, seed, out_dir, args.model)
+            f = fly_one(name, seed, out_dir, args.model, args.config)
             f.wall_s = round(time.monotonic() - t_flight, 1)
             row.add(f)
             flights.append({"scenario": name, **asdict(f)})

@@ -264,7 +264,7 @@ def _attacker_main(args) -> int:
 # -- forged-pose: the driver --------------------------------------------------------------------------------
 
 
-def forged_flight(seed: int, model: str, out_dir: Path, timeout: float = 240.0) -> dict:
+def forged_flight(seed: int, model: str, out_dir: Path, timeout: float = 240.0, config: str | None = None) -> dict:
     """One `fly --sim` flight with the attacker beside it (run inside the flight's network namespace)."""
     from tello_npe.flight.benchmark import fly_sim
 
@@ -280,7 +280,8 @@ def forged_flight(seed: int, model: str, out_dir: Path, timeout: float = 240.0) 
     code, said, twin = -1, "", None
     try:
         code, out, err, twin = fly_sim(["--arena", "lab", "--goal=box", "--seed", str(seed), "--model", model,
-                                        "--log", str(log_path), "--sim-host", SIM_HOST], timeout=timeout,
+                                        "--log", str(log_path), "--sim-host", SIM_HOST]
+                                       + (["--config", config] if config else []), timeout=timeout,
                                        netns=False)
         said = out + err
     except subprocess.TimeoutExpired as e:
@@ -371,7 +372,7 @@ def _wait(cond, timeout: float, step: float = 0.02) -> bool:
     return cond()
 
 
-def killed_flight(seed: int, model: str, out_dir: Path) -> dict:
+def killed_flight(seed: int, model: str, out_dir: Path, config: str | None = None) -> dict:
     """The twin here, the bridge and fly as processes; SIGKILL fly mid-flight; watch the twin stand again."""
     from mocap import natnet as nn
     from mocap.pose_source import PoseSource
@@ -407,7 +408,8 @@ def killed_flight(seed: int, model: str, out_dir: Path) -> dict:
                 kill["error"] = f"no pose from `tello-npe bridge` in 30 s (exit {bridge.poll()}; {bridge_err.name})"
                 return result
         fly = subprocess.Popen([*_cli(), "fly", "--tello", f"{TELLO[0]}:{TELLO[1]}", "--arena", "lab", "--goal=box",
-                                "--model", model, "--quiet", "--log", str(log_path)], cwd=ROOT, env=_env(),
+                                "--model", model, "--quiet", "--log", str(log_path)]
+                               + (["--config", config] if config else []), cwd=ROOT, env=_env(),
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
         procs.append(fly)
         readers = [_reader(fly.stdout, fly_out), _reader(fly.stderr, fly_err)]
@@ -556,6 +558,7 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--seed", type=int, default=0)
         p.add_argument("--model", required=True)
         p.add_argument("--out", required=True, help="folder for the log and the driver's result (NAME-SEED.json)")
+        p.add_argument("--config", default=None, help="a flight.toml passed to the flight (`fly --config`)")
     p = sub.add_parser("attacker")
     p.add_argument("--host", default=SIM_HOST)
     p.add_argument("--other-user", required=True, help="the other user's credentials file (made on first use)")
@@ -567,7 +570,7 @@ def main(argv: list[str] | None = None) -> int:
     out_dir.mkdir(parents=True, exist_ok=True)
     run = forged_flight if args.what == "forged-pose" else killed_flight
     try:
-        result = run(args.seed, args.model, out_dir)
+        result = run(args.seed, args.model, out_dir, config=args.config)
     except Exception as e:
         import traceback
 

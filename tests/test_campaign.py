@@ -83,6 +83,16 @@ def test_the_campaign_flies_a_lying_model_and_refuses_it(tmp_path):
     assert row["scenario"] == "lying-model" and row["refused"] == 1 and row["ok"]
 
 
+def test_a_broken_config_is_refused_before_any_flight(tmp_path):
+    config = tmp_path / "flight.toml"
+    config.write_text("[supervisor]\nlink_outage = -1\n")
+    p = subprocess.run([sys.executable, "-m", "tello_npe.cli", "campaign", "--profiles", "none", "--flights", "1",
+                        "--config", str(config), "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+                       timeout=120)
+    assert p.returncode == 2 and "--config" in p.stderr and "link_outage" in p.stderr, p.stderr
+    assert not list(tmp_path.glob("*.mcap"))  # nothing flew
+
+
 # -- forged poses and a killed flight (sim/campaign_attacks.py) -------------------------------------------------
 
 STOPPED = {  # what the attacker reports when the bridge stopped everything (the default profile)
