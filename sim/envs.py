@@ -16,9 +16,8 @@ Observation, actions, reward and episode ends follow the method
   twin flown as `fly --sim` flies it (`tello-npe eval --supervised`, which
   also chooses actions through the flight's shield, `supervisor_speeds`). The
   surprise boxes are not mapped: as in `fly --sim --surprise`, nothing holds
-  the drone off them. `fence=False` leaves the geofence out, so that the
-  bounds end the episode (training's `supervised` setting: with the fence
-  in the loop a student learnt to ride it, docs/lab-notes/supervised-round.md).
+  the drone off them. Training does not use it (measured: docs/lab-notes/
+  supervised-round.md and control-round.md).
 - reward: 0.1 * (previous distance - distance) - 0.002 per step; +10 and
   the end on reaching the goal; -1 and the end on a collision (clearance to
   an obstacle below the arena's collision clearance) or leaving the bounds;
@@ -79,7 +78,7 @@ class TelloNPEEnv(gym.Env):
                  teacher_escape: str = "goal", teacher: str = "apf", camera: CameraParams | None = None,
                  randomization: Randomization | None = None,
                  surprise: int = 0, canonical: CameraParams | None = None, reproject: bool = True,
-                 render_frames: bool = True, supervised: bool = False, fence: bool = True,
+                 render_frames: bool = True, supervised: bool = False,
                  supervisor: SupervisorConfig | None = None, collision: str = "clearance",
                  render_mode: str | None = None, seed: int | None = None):
         self.arena = arena if isinstance(arena, Arena) else load_arena(arena)
@@ -119,7 +118,6 @@ class TelloNPEEnv(gym.Env):
         # supervised: the flight's supervisor clamps every command (built at each reset from the mapped obstacles),
         # with `supervisor` as a flight.toml's [supervisor] sets it (default: the flight's defaults)
         self.supervised = bool(supervised)
-        self.fence = bool(fence)  # False (supervised training): the geofence left out, the bounds end the episode
         self.supervisor_config = supervisor or SupervisorConfig()
         self._supervisor: Supervisor | None = None
         # collision "clearance": an episode ends as a collision once the body is within the arena's collision
@@ -381,8 +379,7 @@ class TelloNPEEnv(gym.Env):
         for _ in range(chunks):
             vx, vy, vz, yaw_rate = velocity
             if self._supervisor is not None:
-                command = self._supervisor.clamped_command(self.twin.position, self.twin.yaw, velocity, steer=True,
-                                                           fence=self.fence)
+                command = self._supervisor.clamped_command(self.twin.position, self.twin.yaw, velocity, steer=True)
                 vx, vy, vz, yaw_rate = command.velocity
                 changed = changed or command.kept_out or command.fenced
             self.twin.set_velocity_target(k * vx, k * vy, k * vz, yaw_rate)

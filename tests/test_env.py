@@ -362,30 +362,3 @@ def test_a_contact_collision_lets_the_drone_nearer_than_the_clearance():
     assert ends["clearance"][1] > 0.0 >= ends["contact"][1]
     with pytest.raises(ValueError, match="collision 'touch'"):
         TelloNPEEnv(arena, image_size=16, frame_stack=1, collision="touch")
-
-
-def test_supervised_training_leaves_the_fence_out_so_the_bounds_end_the_episode():
-    """Flown at the room's far wall: with the fence the supervisor holds the drone inside until the time runs
-    out; without it (the `supervised` training setting's env) the episode ends out of bounds, as unsupervised."""
-    from tello_npe.learn.train import Settings, make_env
-
-    fenced = TelloNPEEnv(OPEN, image_size=16, frame_stack=1, render_frames=False, supervised=True, max_steps=150)
-    assert _straight_ahead(fenced, {"layout": _no_goal(fenced)})["outcome"] == "timeout"
-    fenced.close()
-    training = make_env("simple", Settings(supervised=True, randomization="nominal", surprise=0), max_steps=150,
-                        render_frames=False)
-    assert training.supervised and not training.fence
-    training.close()
-    unfenced = TelloNPEEnv(OPEN, image_size=16, frame_stack=1, render_frames=False, supervised=True, fence=False,
-                           max_steps=150)
-    assert _straight_ahead(unfenced, {"layout": _no_goal(unfenced)})["outcome"] == "out_of_bounds"
-    unfenced.close()
-
-
-def _no_goal(env):
-    """The episode's layout with the goal moved behind the start: flying ahead leads only to the wall."""
-    import dataclasses
-
-    env.reset(seed=0)
-    layout = env.twin.layout
-    return dataclasses.replace(layout, goal=dataclasses.replace(layout.goal, position=(-9.5, 0.0, 0.5)))

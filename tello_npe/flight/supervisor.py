@@ -933,14 +933,13 @@ class Supervisor:
         return math.hypot(float(x.goal[0]) - float(x.position[0]), float(x.goal[1]) - float(x.position[1])) < radius
 
     def clamped_command(self, position: Sequence[float], yaw: float, velocity: Sequence[float],
-                        steer: bool | None = None, fence: bool = True) -> Command:
+                        steer: bool | None = None) -> Command:
         """The command FLYING sends for the body velocity (vx, vy, vz, yaw rate) at this pose: speed caps, obstacle
         keep-out, geofence, held-command check. Pure, and changes no state. `steer` True: with the obstacle checks
-        even in a dry run (what a flight would cost, for the flight's preflight timing). `fence` False: without
-        the geofence (supervised training, sim/envs.py: its bounds end the episode instead)."""
-        return self._clamp(Inputs(now=0.0, position=position, yaw=yaw), velocity, steer, fence)
+        even in a dry run (what a flight would cost, for the flight's preflight timing)."""
+        return self._clamp(Inputs(now=0.0, position=position, yaw=yaw), velocity, steer)
 
-    def _clamp(self, x: Inputs, velocity, steer: bool | None = None, fence: bool = True) -> Command:
+    def _clamp(self, x: Inputs, velocity, steer: bool | None = None) -> Command:
         c = self.config
         vx, vy, vz, wz = (float(v) for v in velocity)
         clamped = False
@@ -966,7 +965,7 @@ class Supervisor:
         # `hold_horizon` (the link lost right after this command), the command still ends inside the fence.
         horizon = c.prediction_horizon if hold is None else max(c.prediction_horizon, hold)
         (wx2, wy2, vz2), fenced = self.geofence.clamp_world_velocity(
-            x.position, (wx, wy, vz), horizon, axes=2 if self.dry_run else 3) if fence else ((wx, wy, vz), False)
+            x.position, (wx, wy, vz), horizon, axes=2 if self.dry_run else 3)
         if steer and hold is not None:  # last: the fence's per-axis clamp may have turned the path towards a box
             (wx2, wy2), held = held_velocity(x.position, (wx2, wy2), self._near_held(x.position, wx2, wy2, hold),
                                              hold, self.body_radius, c.obstacle_keep_out)

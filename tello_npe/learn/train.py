@@ -218,11 +218,6 @@ class Settings:
     """an exported policy (ONNX) whose network the online and target networks start from (member `seed` modulo
     the members of an ensemble); empty: random weights. The shipped policy fine-tunes models/npe_apf.onnx (the
     previous release's, which imitated the plain APF in the same randomised world) with the routed teacher"""
-    supervised: bool = False
-    """every training command goes through the flight's supervisor (sim/envs.py `supervised`, the geofence left
-    out: the bounds end the episode): the keep-out of the arena's obstacles (not the surprise boxes) and the
-    held-command check slow and slide the drone as `fly` does, so that the student meets the states the flight's
-    supervisor puts it in and the teacher labels them"""
     mirror_augment: float = 0.5
     """probability that a sampled transition is replaced by its left-right mirror image (image flipped, goal
     bearing, lateral levels and the teacher's lateral velocity negated: tello_npe.learn.mirror); 0: never"""
@@ -388,7 +383,6 @@ DEMO_METHODS = ("bc", "d3qn-lfd")
 """The methods that collect the teacher's demonstrations first (tello_npe/learn/demonstrations.py)."""
 
 ADDED_SETTINGS = {"randomization": "nominal", "camera": "", "surprise": 0, "init_from": "", "teacher": "apf",
-                  "supervised": False,
                   **{key: f.default for key, f in Settings.__dataclass_fields__.items()
                      if key in PPO_KEYS + BC_KEYS + LFD_KEYS + DEMO_KEYS}}
 """Settings added after some kept runs were trained, and the value that is what the code did before them."""
@@ -397,7 +391,7 @@ DELETED_SETTINGS = {
     "brake_lookahead": 0, "lr_decay_updates": 0, "lr_final": 1e-5, "shift_pixels": 0, "imitation_balance": 0.0,
     "aux_rays": 0, "aux_range": 4.0, "aux_weight": 10.0, "goal_stack": False, "weight_averages": "",
     "snapshot_minutes": 0.0, "teacher_repulsion_gain": 1.0, "teacher_extra_margin": 0.0, "teacher_swirl": 1.0,
-    "teacher_view_deg": 0.0, "teacher_memory": False, "teacher_cone_deg": 0.0,
+    "teacher_view_deg": 0.0, "teacher_memory": False, "teacher_cone_deg": 0.0, "supervised": False,
 }
 """Settings measured as no gain or worse and deleted (docs/lab-notes/training-rounds.md), with the value at which
 each did nothing: a run record or model card that holds that value trained as today's code does."""
@@ -707,7 +701,7 @@ def make_env(arena: str, s: Settings, max_steps: int | None = None, render_frame
                        camera=load_camera(s.camera) if s.camera else None, randomization=WORLDS[s.randomization],
                        max_steps=max_steps or s.max_steps, step_seconds=s.step_seconds, max_speed=s.max_speed,
                        frame_spacing=s.frame_spacing, teacher=s.teacher, teacher_escape=s.teacher_escape,
-                       surprise=s.surprise, supervised=s.supervised, fence=False, render_frames=render_frames)
+                       surprise=s.surprise, render_frames=render_frames)
 
 
 def env_description(env, s: Settings) -> dict:

@@ -32,6 +32,8 @@ if variant == "nokeepout":
     config = dataclasses.replace(config, obstacle_keep_out=0.0)
 if variant.startswith("outage"):
     config = dataclasses.replace(config, link_outage=float(variant[len("outage"):]))
+if variant == "nofence":
+    S.Geofence.clamp_world_velocity = lambda self, position, velocity, horizon, axes=3: (tuple(velocity), False)
 if variant == "uniform":
     per_axis = S.Geofence.clamp_world_velocity
 
@@ -54,7 +56,7 @@ layouts = {seed: flight_layout(arena, seed, "box", 2)[0] for seed in range(fligh
 policy = Policy(model)
 env = policy_env(policy, arena, max_steps=int(config.max_flight_time / policy.step_seconds), env_class=TelloNPEEnv,
                  altitude=flight.altitude, supervised=variant != "none", supervisor=config,
-                 fence=variant != "nofence", collision="contact",
+                 collision="contact",
                  randomization=NOMINAL.fixed(palette="arena", latency_s=RIG_VIDEO_LATENCY_S + MOCK_PATH_LATENCY_S))
 act = policy_actor(policy, env)
 if variant in ("noshield", "none"):
