@@ -326,9 +326,11 @@ def scenarios(spec: str) -> list[str]:
     if spec == "all":
         return every
     names = [s.strip() for s in spec.split(",") if s.strip()]
-    unknown = [n for n in names if n not in every]
+    # a fault profile file of the lab's own (`fly --faults FILE`) is flown as a scenario expected to land
+    unknown = [n for n in names if n not in every and not (n.endswith((".toml", ".json")) and Path(n).is_file())]
     if unknown:
-        raise ValueError(f"--profiles: no scenario {', '.join(unknown)} (there are: {', '.join(every)})")
+        raise ValueError(f"--profiles: no scenario {', '.join(unknown)} (there are: {', '.join(every)}, "
+                         "or a fault profile file, .toml or .json)")
     return names
 
 
@@ -355,7 +357,8 @@ def format_table(rows: list[Row]) -> str:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--profiles", default="all", metavar="all|NAME,...",
-                        help="fault profiles and attacks to fly (default all)")
+                        help="fault profiles and attacks to fly, or fault profile files (.toml, .json; expected to "
+                             "land) (default all)")
     parser.add_argument("--flights", type=int, default=20, help="seeded flights per scenario (default 20)")
     parser.add_argument("--seed", type=int, default=0, help="the first seed (default 0)")
     parser.add_argument("--model", default="models/npe.onnx", help="the policy flown (default models/npe.onnx)")
@@ -382,6 +385,15 @@ def run(args: argparse.Namespace) -> int:
     except ModelCardError as e:
         print(f"tello-npe campaign: {e}", file=sys.stderr)
         return 2
+    for name in names:  # so is a broken fault profile file
+        if Path(name).is_file():
+            from sim.faults import FaultProfileError, load_profile
+
+            try:
+                load_profile(name)
+            except FaultProfileError as e:
+                print(f"tello-npe campaign: --profiles: {e}", file=sys.stderr)
+                return 2
     if args.config:  # a broken config is refused before the first flight, not by each of them
         from tello_npe.arena import load_arena
         from tello_npe.flight.fly import load_config

@@ -83,6 +83,19 @@ def test_the_campaign_flies_a_lying_model_and_refuses_it(tmp_path):
     assert row["scenario"] == "lying-model" and row["refused"] == 1 and row["ok"]
 
 
+def test_a_fault_profile_file_is_a_scenario_and_a_broken_one_is_refused_before_any_flight(tmp_path):
+    good, bad = tmp_path / "short-outage.toml", tmp_path / "broken.toml"
+    good.write_text('[tello.link_loss]\nafter_s = 10.0\nduration_s = 2.0\n')
+    bad.write_text('[tello.link_loss]\nafter_s = "soon"\n')
+    assert scenarios(f"none,{good}") == ["none", str(good)]
+    with pytest.raises(ValueError, match="or a fault profile file"):
+        scenarios(str(tmp_path / "missing.toml"))
+    p = subprocess.run([sys.executable, "-m", "tello_npe.cli", "campaign", "--profiles", str(bad), "--flights", "1",
+                        "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert p.returncode == 2 and "broken.toml" in p.stderr, p.stderr
+    assert not list(tmp_path.glob("*.mcap"))
+
+
 def test_a_broken_config_is_refused_before_any_flight(tmp_path):
     config = tmp_path / "flight.toml"
     config.write_text("[supervisor]\nlink_outage = -1\n")
