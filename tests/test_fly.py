@@ -300,6 +300,20 @@ def test_video_freeze_hovers_and_the_flight_goes_on(work):
 
 
 @pytest.mark.slow
+def test_a_decision_the_supervisor_holds_carries_no_latency(work):
+    # The campaign's video-freeze: the picture stalls during the climb, so the first decision in the air is made
+    # on a frame more than a second old, and the supervisor hovers instead of flying it. Its latency was logged
+    # (1.26 s, the campaign's "worst latency") although no rc carried that decision.
+    code, err, twin, log_path = _faulted_flight(
+        work, "climbfreeze", "[tello]\nvideo_freeze = { after_s = 2.0, duration_s = 3.0 }\n")
+    data = read_flight_log(log_path)
+    assert any(r.startswith("video") for r in reasons(data, "HOLDING") + reasons(data, "LANDING")), err[-3000:]
+    stamped = [m.data for m in data.topic(flog.RC) if m.data["latency_ms"] is not None]
+    assert all(d["kind"] == "rc" for d in stamped), [d for d in stamped if d["kind"] != "rc"][:3]
+    assert twin["phase"] == "landed" and not twin["crashed"]
+
+
+@pytest.mark.slow
 def test_a_lost_takeoff_is_sent_again_and_the_flight_goes_on(work):
     # The Wi-Fi eats the first `takeoff`: the drone never heard it and stays at height 0, so the link sends it
     # again (before, the flight waited out its 15 s and aborted: 4 of 20 lossy campaign flights).

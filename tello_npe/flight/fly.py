@@ -504,8 +504,8 @@ class Flight:
             # guard's pipe wakes the guard process, which on a busy machine can take this core before `sendto`
             if self.guard is not None:
                 self.guard.beat(self.guard_mode(), decision.state.value)
-        latency = None
-        if velocity is not None and rc is not None and t_frame is not None:
+        latency = None  # of a decision that flies: a hover the supervisor put in its place carries none
+        if velocity is not None and rc is not None and t_frame is not None and decision.command.action is Action.RC:
             latency = (t_sent - t_frame) * 1e3
             self.latencies_ms.append(latency)
         self._record(now, sensed, chw, decision, record, rc, t_sent, latency)

@@ -6,7 +6,8 @@ flight's supervision changed, to see which part costs the policy its boxes. docs
 VARIANT: as-shipped | noshield (the policy's own action, no shield) | nofence (the geofence out: the walls end
 the episode) | none (no supervisor, no shield) | uniform (the geofence's clamp scales the horizontal command,
 keeping its direction, instead of cutting each axis) | nokeepout (the mapped boxes' keep-out at 0) |
-outageS (`[supervisor] link_outage = S`, e.g. outage2). Lab, goal box, two unmapped boxes, seeds 0..FLIGHTS-1.
+outageS (`[supervisor] link_outage = S`, e.g. outage2) | rcS (the drone flies S times what it is told, as the
+world's rc scale does). Parts join with "+": nofence+rc0.5. Lab, goal box, two unmapped boxes, seeds 0..FLIGHTS-1.
 Prints one line: the summary with the collision report.
 """
 import dataclasses
@@ -24,17 +25,20 @@ from tello_npe.learn.evaluate import policy_actor, policy_env, summarise
 from tello_npe.policy.runtime import Policy
 
 variant = sys.argv[1]
+parts = set(variant.split("+"))
+rc_scale = next((float(p[2:]) for p in parts if p.startswith("rc")), 1.0)
 flights = int(sys.argv[2]) if len(sys.argv) > 2 else 400
 model = sys.argv[3] if len(sys.argv) > 3 else "models/npe.onnx"
 arena = load_arena("lab")
 config, flight = load_config(None, arena)
-if variant == "nokeepout":
+if "nokeepout" in parts:
     config = dataclasses.replace(config, obstacle_keep_out=0.0)
-if variant.startswith("outage"):
-    config = dataclasses.replace(config, link_outage=float(variant[len("outage"):]))
-if variant == "nofence":
+for part in parts:
+    if part.startswith("outage"):
+        config = dataclasses.replace(config, link_outage=float(part[len("outage"):]))
+if "nofence" in parts:
     S.Geofence.clamp_world_velocity = lambda self, position, velocity, horizon, axes=3: (tuple(velocity), False)
-if variant == "uniform":
+if "uniform" in parts:
     per_axis = S.Geofence.clamp_world_velocity
 
     def scaled(self, position, velocity, horizon, axes=3):
@@ -55,11 +59,12 @@ if variant == "uniform":
 layouts = {seed: flight_layout(arena, seed, "box", 2)[0] for seed in range(flights)}
 policy = Policy(model)
 env = policy_env(policy, arena, max_steps=int(config.max_flight_time / policy.step_seconds), env_class=TelloNPEEnv,
-                 altitude=flight.altitude, supervised=variant != "none", supervisor=config,
+                 altitude=flight.altitude, supervised="none" not in parts, supervisor=config,
                  collision="contact",
-                 randomization=NOMINAL.fixed(palette="arena", latency_s=RIG_VIDEO_LATENCY_S + MOCK_PATH_LATENCY_S))
+                 randomization=NOMINAL.fixed(palette="arena", latency_s=RIG_VIDEO_LATENCY_S + MOCK_PATH_LATENCY_S,
+                                             rc_scale=rc_scale))
 act = policy_actor(policy, env)
-if variant in ("noshield", "none"):
+if parts & {"noshield", "none"}:
     def act(image, goal):
         a = policy.act(image, goal)
         return a.forward, a.lateral
