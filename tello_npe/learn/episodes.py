@@ -40,8 +40,8 @@ def run_episodes(act, env, seeds, use_teacher: bool = False, layouts: dict | Non
     gives a seed's layout instead of the env's draw (the seed still seeds the episode's world)."""
     results = []
     for seed in seeds:
-        options = None if layouts is None else {"layout": layouts[seed]}
-        obs, info = env.reset(seed=int(seed), options=options)
+        obs, info = env.reset(seed=int(seed)) if layouts is None else \
+            env.reset(seed=int(seed), options={"layout": layouts[seed]})
         min_clear = float(info.get("clearance", math.inf))
         while True:
             action = np.asarray(info["teacher_action"]) if use_teacher else act(obs["image"], obs["goal"])
