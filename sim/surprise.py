@@ -89,8 +89,6 @@ def surprise_layout(arena, layout, count: int, seed: int, target=None, altitude:
     return dataclasses.replace(layout, obstacles=(*layout.obstacles, *placed)), tuple(placed)
 
 
-
-
 def flight_layout(arena, seed: int, goal: str | None = None, surprise: int = 0, target=None):
     """The layout `fly --sim --seed SEED --goal GOAL --surprise N` flies (sim/rig.py), and its surprise boxes;
     pure (seeded). Drawn from the seed at the default altitude, then N boxes near the line from the start to

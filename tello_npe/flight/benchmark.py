@@ -169,7 +169,6 @@ def twin(model: str, seeds: int, arena: str, goal: str, first_seed: int = 0, con
     video codec and the mock's link (docs/flight.md says how far its figures follow the flights')."""
     import math
 
-    from sim.envs import TelloNPEEnv
     from sim.mock_tello import MOCK_PATH_LATENCY_S, RIG_VIDEO_LATENCY_S
     from sim.randomize import NOMINAL
     from sim.surprise import flight_layout
@@ -182,7 +181,7 @@ def twin(model: str, seeds: int, arena: str, goal: str, first_seed: int = 0, con
 
     the_arena = load_arena(arena)
     if goal not in the_arena.goals:  # a flight to coordinates draws its surprises towards them: not modelled here
-        raise ValueError(f"bench flight twin: goal {goal!r} is not one of arena {the_arena.name!r}'s goals "
+        raise ValueError(f"goal {goal!r} is not one of arena {the_arena.name!r}'s goals "
                          f"({', '.join(the_arena.goals)})")
     supervisor, flight = load_config(config, the_arena)
     layouts, refused = {}, []
@@ -194,7 +193,7 @@ def twin(model: str, seeds: int, arena: str, goal: str, first_seed: int = 0, con
     latency = (RIG_VIDEO_LATENCY_S if video_latency is None else video_latency) + MOCK_PATH_LATENCY_S
     policy = Policy(model)
     env = policy_env(policy, the_arena, max_steps=int(math.ceil(supervisor.max_flight_time / policy.step_seconds)),
-                     env_class=TelloNPEEnv, altitude=flight.altitude, supervised=True, supervisor=supervisor,
+                     altitude=flight.altitude, supervised=True, supervisor=supervisor,
                      collision="contact", camera=load_camera(camera) if camera else None,
                      randomization=NOMINAL.fixed(palette="arena", latency_s=latency))
     try:
@@ -257,21 +256,23 @@ def main(argv: list[str] | None = None) -> int:
     except ModelCardError as e:
         print(f"tello-npe bench flight: {e}", file=sys.stderr)
         return 2
+    if args.surprise < 0:
+        parser.error("--surprise must be >= 0")
     if args.what == "latency":
         result = latency(model, args.flights, args.arena, args.goal, out_dir, args.config)
     elif args.what == "twin":
-        if args.surprise < 0:
-            parser.error("--surprise must be >= 0")
-        result = twin(model, args.seeds, args.arena, args.goal, args.first_seed, args.config, args.surprise,
-                      args.video_latency, args.camera)
+        try:
+            result = twin(model, args.seeds, args.arena, args.goal, args.first_seed, args.config, args.surprise,
+                          args.video_latency, args.camera)
+        except (ValueError, OSError) as e:  # the arena's, the camera's and the config's errors are ValueErrors
+            print(f"tello-npe bench flight twin: {e}", file=sys.stderr)
+            return 2
         rate = "-" if result["success_rate"] is None else f"{100 * result['success_rate']:.1f}%"
         print(f"twin stand-in: {result['successes']}/{result['flights']} reach the goal ({rate}); collisions "
               f"{result['collisions']} (surprise boxes {result['surprise_collisions']}, outside the camera's view "
               f"{result['hits_out_of_view']}), timeouts {result['timeouts']}, refused layouts "
               f"{len(result['refused_seeds'])}", file=sys.stderr)
     else:
-        if args.surprise < 0:
-            parser.error("--surprise must be >= 0")
         extra = [] if args.video_latency is None else ["--video-latency", repr(args.video_latency)]
         result = success(model, args.seeds, args.arena, args.goal, out_dir, args.first_seed, args.config,
                          surprise=args.surprise, extra=extra)
