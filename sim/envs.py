@@ -16,7 +16,12 @@ Observation, actions, reward and episode ends follow the method
   twin flown as `fly --sim` flies it (`tello-npe eval --supervised`, which
   also chooses actions through the flight's shield, `supervisor_speeds`). The
   surprise boxes are not mapped: as in `fly --sim --surprise`, nothing holds
-  the drone off them. Training does not use it (measured: docs/lab-notes/
+  the drone off them. With `map_obstacles=False` the supervisor is handed no
+  obstacles at all: only its speed caps and the geofence act, with the
+  held-command horizon, so every command near a wall is slowed as the flight
+  slows it and every obstacle is the policy's to see (the training setting
+  `fenced`; the keep-out in the training loop was measured to make the
+  student leave its boxes to the supervisor: docs/lab-notes/
   supervised-round.md and control-round.md).
 - reward: 0.1 * (previous distance - distance) - 0.002 per step; +10 and
   the end on reaching the goal; -1 and the end on a collision (clearance to
@@ -78,7 +83,7 @@ class TelloNPEEnv(gym.Env):
                  teacher_escape: str = "goal", teacher: str = "apf", camera: CameraParams | None = None,
                  randomization: Randomization | None = None,
                  surprise: int = 0, canonical: CameraParams | None = None, reproject: bool = True,
-                 render_frames: bool = True, supervised: bool = False,
+                 render_frames: bool = True, supervised: bool = False, map_obstacles: bool = True,
                  supervisor: SupervisorConfig | None = None, collision: str = "clearance",
                  render_mode: str | None = None, seed: int | None = None):
         self.arena = arena if isinstance(arena, Arena) else load_arena(arena)
@@ -116,9 +121,10 @@ class TelloNPEEnv(gym.Env):
         # picture, colours, light, video latency, the drone's response and the altitude it holds.
         self.surprise = int(surprise)  # at most this many unmapped boxes per episode (0 to this, drawn)
         # supervised: the flight's supervisor clamps every command (built at each reset from the mapped obstacles),
-        # with `supervisor` as a flight.toml's [supervisor] sets it (default: the flight's defaults)
-        self.supervised = bool(supervised)
-        self.supervisor_config = supervisor or SupervisorConfig()
+        # with `supervisor` as a flight.toml's [supervisor] sets it (default: the flight's defaults, the arena's
+        # geofence margin, as `fly` loads them); map_obstacles False: an empty map, the speed caps and fence only
+        self.supervised, self.map_obstacles = bool(supervised), bool(map_obstacles)
+        self.supervisor_config = supervisor or SupervisorConfig(geofence_margin=self.arena.geofence_margin)
         self._supervisor: Supervisor | None = None
         # collision "clearance": an episode ends as a collision once the body is within the arena's collision
         # clearance of an obstacle (training's and eval's judgement); "contact": only once it touches, as the
@@ -276,7 +282,8 @@ class TelloNPEEnv(gym.Env):
             self._supervisor = Supervisor(config, Geofence.from_bounds(a.bounds_min, a.bounds_max,
                                                                        config.geofence_margin),
                                           obstacles=[o for o in self.twin.layout.obstacles
-                                                     if getattr(o, "kind", None) != "surprise"],
+                                                     if self.map_obstacles
+                                                     and getattr(o, "kind", None) != "surprise"],
                                           body_radius=self.twin.motion.body_radius,
                                           hold_horizon=rc_hold_seconds(config.link_outage))
         self.kept_out_steps = 0

@@ -216,6 +216,26 @@ def test_supervised_steps_keep_inside_the_geofence():
 
 
 
+def test_an_empty_map_keeps_the_fence_and_leaves_every_box_to_the_policy():
+    """`map_obstacles=False` (the training setting `fenced`): flown blind at the lab's boxes the drone is slowed
+    by the fence's held-command horizon yet still hits a box, where the mapped supervisor holds it off every
+    one; flown into a wall it is held inside the fence as the mapped one is."""
+    fenced = TelloNPEEnv("lab", image_size=16, frame_stack=1, render_frames=False, supervised=True,
+                         map_obstacles=False)
+    for seed in range(3):
+        blind = _straight_ahead(fenced, seed)
+        assert blind["outcome"] == "collision" and fenced.kept_out_steps > 0, (seed, blind["outcome"])
+    fenced.close()
+    env = TelloNPEEnv(OPEN, image_size=16, max_steps=60, render_frames=False, supervised=True, map_obstacles=False)
+    env.reset(seed=0)
+    for _ in range(60):
+        obs, reward, terminated, truncated, info = env.step([HOVER_INDEX, 4])  # left, into the wall
+        if terminated or truncated:
+            break
+    assert info["outcome"] == "timeout" and env.kept_out_steps > 0
+    env.close()
+
+
 def test_supervised_steps_take_the_flights_supervisor_config():
     """`supervisor=` is a flight.toml's [supervisor]: a horizontal speed cap of 0.3 m/s holds a full-speed step to
     it, where the default config lets the drone reach its full speed."""

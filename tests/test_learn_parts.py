@@ -485,3 +485,21 @@ def test_table_values_checks_any_dataclass():
         dataclass_from_table(Thing, {"size": math.inf}, "t.toml")
     with pytest.raises(ValueError, match="t.toml: key 'count' must be a whole number, got True"):
         dataclass_from_table(Thing, {"count": True}, "t.toml")
+
+
+def test_fenced_training_flies_through_the_flights_fence_with_an_empty_map():
+    """`fenced`: the training env's commands go through the flight's supervisor, handed no obstacles and the
+    arena's geofence with the held-command horizon; off, nothing supervises."""
+    from tello_npe.flight.tello_link import rc_hold_seconds
+    from tello_npe.learn.train import make_env
+
+    plain, fenced = make_env("lab", small()), make_env("lab", small(fenced=True))
+    plain.reset(seed=0)
+    fenced.reset(seed=0)
+    assert not plain.supervised and plain._supervisor is None
+    supervisor = fenced._supervisor
+    assert fenced.supervised and supervisor.obstacles == () and len(fenced.twin.layout.obstacles) > 0
+    assert supervisor.hold_horizon == rc_hold_seconds(supervisor.config.link_outage)
+    assert supervisor.config.geofence_margin == fenced.arena.geofence_margin
+    plain.close()
+    fenced.close()

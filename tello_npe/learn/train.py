@@ -218,6 +218,12 @@ class Settings:
     """an exported policy (ONNX) whose network the online and target networks start from (member `seed` modulo
     the members of an ensemble); empty: random weights. The shipped policy fine-tunes models/npe_apf.onnx (the
     previous release's, which imitated the plain APF in the same randomised world) with the routed teacher"""
+    fenced: bool = False
+    """every training command goes through the flight's geofence as `fly` applies it (sim/envs.py `supervised`
+    with `map_obstacles=False`): the speed caps and the per-axis fence clamp over the held-command horizon
+    (`[supervisor] link_outage` + 1 s, the flight's defaults), which in a lab-sized room slows nearly every
+    command; no obstacle keep-out, so every box stays the policy's to see. The student meets the slowed states
+    the flight puts it in, and the teacher labels them"""
     mirror_augment: float = 0.5
     """probability that a sampled transition is replaced by its left-right mirror image (image flipped, goal
     bearing, lateral levels and the teacher's lateral velocity negated: tello_npe.learn.mirror); 0: never"""
@@ -383,6 +389,7 @@ DEMO_METHODS = ("bc", "d3qn-lfd")
 """The methods that collect the teacher's demonstrations first (tello_npe/learn/demonstrations.py)."""
 
 ADDED_SETTINGS = {"randomization": "nominal", "camera": "", "surprise": 0, "init_from": "", "teacher": "apf",
+                  "fenced": False,
                   **{key: f.default for key, f in Settings.__dataclass_fields__.items()
                      if key in PPO_KEYS + BC_KEYS + LFD_KEYS + DEMO_KEYS}}
 """Settings added after some kept runs were trained, and the value that is what the code did before them."""
@@ -701,7 +708,7 @@ def make_env(arena: str, s: Settings, max_steps: int | None = None, render_frame
                        camera=load_camera(s.camera) if s.camera else None, randomization=WORLDS[s.randomization],
                        max_steps=max_steps or s.max_steps, step_seconds=s.step_seconds, max_speed=s.max_speed,
                        frame_spacing=s.frame_spacing, teacher=s.teacher, teacher_escape=s.teacher_escape,
-                       surprise=s.surprise, render_frames=render_frames)
+                       surprise=s.surprise, supervised=s.fenced, map_obstacles=False, render_frames=render_frames)
 
 
 def env_description(env, s: Settings) -> dict:

@@ -7,7 +7,8 @@ VARIANT: as-shipped | noshield (the policy's own action, no shield) | nofence (t
 the episode) | none (no supervisor, no shield) | uniform (the geofence's clamp scales the horizontal command,
 keeping its direction, instead of cutting each axis) | nokeepout (the mapped boxes' keep-out at 0) |
 outageS (`[supervisor] link_outage = S`, e.g. outage2) | rcS (the drone flies S times what it is told, as the
-world's rc scale does). Parts join with "+": nofence+rc0.5. Lab, goal box, two unmapped boxes, seeds 0..FLIGHTS-1.
+world's rc scale does) | teacher (the training's routed APF teacher flies instead of the policy, knowing
+every box, the unmapped ones too). Parts join with "+": nofence+rc0.5. Lab, goal box, two unmapped boxes, seeds 0..FLIGHTS-1.
 Prints one line: the summary with the collision report.
 """
 import dataclasses
@@ -60,7 +61,7 @@ layouts = {seed: flight_layout(arena, seed, "box", 2)[0] for seed in range(fligh
 policy = Policy(model)
 env = policy_env(policy, arena, max_steps=int(config.max_flight_time / policy.step_seconds), env_class=TelloNPEEnv,
                  altitude=flight.altitude, supervised="none" not in parts, supervisor=config,
-                 collision="contact",
+                 collision="contact", teacher="routed" if "teacher" in parts else "apf",
                  randomization=NOMINAL.fixed(palette="arena", latency_s=RIG_VIDEO_LATENCY_S + MOCK_PATH_LATENCY_S,
                                              rc_scale=rc_scale))
 act = policy_actor(policy, env)
@@ -68,7 +69,7 @@ if parts & {"noshield", "none"}:
     def act(image, goal):
         a = policy.act(image, goal)
         return a.forward, a.lateral
-results = run_episodes(act, env, sorted(layouts), layouts=layouts)
+results = run_episodes(act, env, sorted(layouts), use_teacher="teacher" in parts, layouts=layouts)
 env.close()
 s = summarise(results)
 print(variant, {k: round(s[k], 4) for k in ("success_rate", "timeout_rate", "hits", "hits_surprise", "hits_wall",
