@@ -84,6 +84,7 @@ class TelloNPEEnv(gym.Env):
                  randomization: Randomization | None = None,
                  surprise: int = 0, canonical: CameraParams | None = None, reproject: bool = True,
                  render_frames: bool = True, supervised: bool = False, map_obstacles: bool = True,
+                 supervised_share: float = 1.0,
                  supervisor: SupervisorConfig | None = None, collision: str = "clearance",
                  render_mode: str | None = None, seed: int | None = None):
         self.arena = arena if isinstance(arena, Arena) else load_arena(arena)
@@ -123,7 +124,13 @@ class TelloNPEEnv(gym.Env):
         # supervised: the flight's supervisor clamps every command (built at each reset from the mapped obstacles),
         # with `supervisor` as a flight.toml's [supervisor] sets it (default: the flight's defaults, the arena's
         # geofence margin, as `fly` loads them); map_obstacles False: an empty map, the speed caps and fence only
+        # supervised_share: the share of episodes supervised, drawn per episode from its seed (the rest fly
+        # unsupervised, so that a policy trained so meets both the fence's slowed states and its own walls)
         self.supervised, self.map_obstacles = bool(supervised), bool(map_obstacles)
+        if not 0.0 <= supervised_share <= 1.0:
+            raise ValueError(f"TelloNPEEnv: supervised_share {supervised_share!r} is not between 0 and 1")
+        self.supervised_share = float(supervised_share)
+        self._share_rng = np.random.default_rng(seed)
         self.supervisor_config = supervisor or SupervisorConfig(geofence_margin=self.arena.geofence_margin)
         self._supervisor: Supervisor | None = None
         # collision "clearance": an episode ends as a collision once the body is within the arena's collision
@@ -277,7 +284,11 @@ class TelloNPEEnv(gym.Env):
                 except ValueError:
                     continue
         self.twin.reset(layout=layout, flying=True, altitude=self.altitude)
-        if self.supervised:  # what `fly` hands its supervisor: the arena file's obstacles, the surprises left out
+        if seed is not None:
+            self._share_rng = np.random.default_rng((seed, 0xFE7CE))
+        self._supervisor = None
+        if self.supervised and (self.supervised_share >= 1.0 or self._share_rng.random() < self.supervised_share):
+            # what `fly` hands its supervisor: the arena file's obstacles, the surprises left out
             a, config = self.arena, self.supervisor_config
             self._supervisor = Supervisor(config, Geofence.from_bounds(a.bounds_min, a.bounds_max,
                                                                        config.geofence_margin),

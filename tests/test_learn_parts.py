@@ -488,12 +488,12 @@ def test_table_values_checks_any_dataclass():
 
 
 def test_fenced_training_flies_through_the_flights_fence_with_an_empty_map():
-    """`fenced`: the training env's commands go through the flight's supervisor, handed no obstacles and the
-    arena's geofence with the held-command horizon; off, nothing supervises."""
+    """`fenced` 1: the training env's commands go through the flight's supervisor, handed no obstacles and the
+    arena's geofence with the held-command horizon; 0, nothing supervises."""
     from tello_npe.flight.tello_link import rc_hold_seconds
     from tello_npe.learn.train import make_env
 
-    plain, fenced = make_env("lab", small()), make_env("lab", small(fenced=True))
+    plain, fenced = make_env("lab", small()), make_env("lab", small(fenced=1.0))
     plain.reset(seed=0)
     fenced.reset(seed=0)
     assert not plain.supervised and plain._supervisor is None
@@ -503,3 +503,23 @@ def test_fenced_training_flies_through_the_flights_fence_with_an_empty_map():
     assert supervisor.config.geofence_margin == fenced.arena.geofence_margin
     plain.close()
     fenced.close()
+
+
+def test_fenced_share_fences_that_share_of_the_episodes_drawn_by_their_seeds():
+    """`fenced` 0.5: about half the episodes are fenced, the same ones for the same seeds; a share outside 0..1
+    is refused by name."""
+    from tello_npe.learn.train import make_env
+
+    draws = []
+    for _ in range(2):
+        env = make_env("lab", small(fenced=0.5), render_frames=False)
+        fenced = []
+        for seed in range(40):
+            env.reset(seed=seed)
+            fenced.append(env._supervisor is not None)
+        env.close()
+        draws.append(fenced)
+    assert draws[0] == draws[1] and 10 <= sum(draws[0]) <= 30, sum(draws[0])
+    with pytest.raises(ValueError, match="fenced"):
+        from tello_npe.learn.train import check_settings
+        check_settings(small(fenced=1.5), lambda *keys: keys[0])

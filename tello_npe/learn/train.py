@@ -218,12 +218,13 @@ class Settings:
     """an exported policy (ONNX) whose network the online and target networks start from (member `seed` modulo
     the members of an ensemble); empty: random weights. The shipped policy fine-tunes models/npe_apf.onnx (the
     previous release's, which imitated the plain APF in the same randomised world) with the routed teacher"""
-    fenced: bool = False
-    """every training command goes through the flight's geofence as `fly` applies it (sim/envs.py `supervised`
-    with `map_obstacles=False`): the speed caps and the per-axis fence clamp over the held-command horizon
-    (`[supervisor] link_outage` + 1 s, the flight's defaults), which in a lab-sized room slows nearly every
-    command; no obstacle keep-out, so every box stays the policy's to see. The student meets the slowed states
-    the flight puts it in, and the teacher labels them"""
+    fenced: float = 0.0
+    """the share of training episodes (drawn per episode from its seed) whose every command goes through the
+    flight's geofence as `fly` applies it (sim/envs.py `supervised` with `map_obstacles=False`): the speed caps
+    and the per-axis fence clamp over the held-command horizon (`[supervisor] link_outage` + 1 s, the flight's
+    defaults), which in a lab-sized room slows nearly every command; no obstacle keep-out, so every box stays
+    the policy's to see. The student meets the slowed states the flight puts it in, and the teacher labels them;
+    the other episodes keep it flying without the fence (all fenced, it learnt to lean on the walls)"""
     mirror_augment: float = 0.5
     """probability that a sampled transition is replaced by its left-right mirror image (image flipped, goal
     bearing, lateral levels and the teacher's lateral velocity negated: tello_npe.learn.mirror); 0: never"""
@@ -358,7 +359,7 @@ LIMITS = {
     "alpha_start": "0..1", "alpha_interval": ">=1", "alpha_cap": "0..1", "imitation_temperature": ">0",
     "eps_start": "0..1", "eps_end": "0..1", "eps_steps": ">=0", "teacher_act_start": "0..1",
     "teacher_act_end": "0..1", "teacher_act_steps": ">=0", "brightness_low": ">0", "brightness_high": ">0",
-    "noise_std": ">=0", "mirror_augment": "0..1", "threads": ">=1", "checkpoint_every": ">=1", "eval_every": ">=0",
+    "noise_std": ">=0", "mirror_augment": "0..1", "fenced": "0..1", "threads": ">=1", "checkpoint_every": ">=1", "eval_every": ">=0",
     "eval_episodes": ">=1", "success_window": ">=1", "log_every": ">=0",
     "laser_rays": ">=1", "laser_fov_deg": ">0", "laser_range": ">0", "laser_noise_std": ">=0",
     "ppo_rollout_steps": ">=2", "ppo_epochs": ">=1", "ppo_clip_range": ">0", "ppo_gae_lambda": "0..1",
@@ -389,7 +390,7 @@ DEMO_METHODS = ("bc", "d3qn-lfd")
 """The methods that collect the teacher's demonstrations first (tello_npe/learn/demonstrations.py)."""
 
 ADDED_SETTINGS = {"randomization": "nominal", "camera": "", "surprise": 0, "init_from": "", "teacher": "apf",
-                  "fenced": False,
+                  "fenced": 0.0,
                   **{key: f.default for key, f in Settings.__dataclass_fields__.items()
                      if key in PPO_KEYS + BC_KEYS + LFD_KEYS + DEMO_KEYS}}
 """Settings added after some kept runs were trained, and the value that is what the code did before them."""
@@ -708,7 +709,8 @@ def make_env(arena: str, s: Settings, max_steps: int | None = None, render_frame
                        camera=load_camera(s.camera) if s.camera else None, randomization=WORLDS[s.randomization],
                        max_steps=max_steps or s.max_steps, step_seconds=s.step_seconds, max_speed=s.max_speed,
                        frame_spacing=s.frame_spacing, teacher=s.teacher, teacher_escape=s.teacher_escape,
-                       surprise=s.surprise, supervised=s.fenced, map_obstacles=False, render_frames=render_frames)
+                       surprise=s.surprise, supervised=s.fenced > 0, map_obstacles=False,
+                       supervised_share=s.fenced, render_frames=render_frames)
 
 
 def env_description(env, s: Settings) -> dict:
