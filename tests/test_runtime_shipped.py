@@ -84,9 +84,9 @@ def _unread(s) -> set[str]:
 
 @pytest.mark.parametrize("model, recipe", _recipes())
 def test_each_kept_model_is_reproduced_by_its_recipe(model, recipe):
-    """`tello-npe train --config RECIPE --seed S` trains what the card says trained it: every member's recorded
-    settings are the recipe's resolved settings (what a card of an older version lacks, what the code did then;
-    the old name npe for method imitation)."""
+    """`tello-npe train --config RECIPE --seed S [FLAGS]` trains what the card says trained it: every member's
+    recorded settings are the recipe's resolved settings with the flags the card records as its overrides (what
+    a card of an older version lacks, what the code did then; the old name npe for method imitation)."""
     import dataclasses
 
     from tello_npe.learn.train import from_record, resolve_settings
@@ -96,11 +96,12 @@ def test_each_kept_model_is_reproduced_by_its_recipe(model, recipe):
         pytest.skip(f"{path}: not in models/ (yet)")
     card = json.loads(card_path_for(path).read_text())
     assert card["sha256"] == sha256_file(path)
-    wanted = dataclasses.asdict(resolve_settings(recipe)[0])
     members = card["training"].get("members", [card["training"]])  # an ensemble: every member's training
     assert len(members) == card.get("ensemble", {}).get("members", 1)
     for member in members:
         assert member["command"].startswith("tello-npe train")
+        flags = (member.get("config") or card["training"].get("config") or {}).get("overrides") or {}
+        wanted = dataclasses.asdict(resolve_settings(recipe, given=flags)[0])
         trained = from_record({**BEFORE_THEY_EXISTED, **member["settings"]}, f"{card_path_for(path)}")
         ignore = _unread(trained)
         differ = {k: (getattr(trained, k), v) for k, v in wanted.items()
