@@ -287,7 +287,7 @@ class TelloNPEEnv(gym.Env):
         if seed is not None:
             self._share_rng = np.random.default_rng((seed, 0xFE7CE))
         self._supervisor = None
-        if self.supervised and (self.supervised_share >= 1.0 or self._share_rng.random() < self.supervised_share):
+        if self.supervised and self._share_rng.random() < self.supervised_share:  # a share of 1: every episode
             # what `fly` hands its supervisor: the arena file's obstacles, the surprises left out
             a, config = self.arena, self.supervisor_config
             self._supervisor = Supervisor(config, Geofence.from_bounds(a.bounds_min, a.bounds_max,
