@@ -48,7 +48,7 @@ def test_train_help_lists_no_deleted_setting_and_names_the_recipes():
     assert not [f for f in DELETED_TRAIN_FLAGS if f in flags or f"[{f}" in text or f"{f} " in text]
     text = " ".join(text.split())
     assert "--config NAME_OR_PATH" in text
-    assert "(bc, d3qn, d3qn_lfd, guided, nominal, npe_apf, npe_paper, paper, ppo, shipped)" in text
+    assert "(bc, d3qn, d3qn_lfd, guided, nominal, npe_apf, npe_paper, paper, ppo, routed, shipped)" in text
     assert "--method {imitation,npe,d3qn,ppo,bc,d3qn-lfd,apf}" in text
 
 

@@ -14,8 +14,10 @@ from tello_npe.learn.train import Learner, Settings, _field_docs
 
 
 def small(**kw) -> Settings:
-    """A small network with the paper's hard level targets and no mirror: what the by-hand checks compute."""
-    return Settings(**{"image_size": 32, "frame_stack": 2, "imitation_targets": "level", "mirror_augment": 0.0, **kw})
+    """A small network with the paper's hard level targets, no mirror and no fence: what the by-hand checks
+    compute."""
+    return Settings(**{"image_size": 32, "frame_stack": 2, "imitation_targets": "level", "mirror_augment": 0.0,
+                       "fenced": 0.0, **kw})
 
 
 def test_alpha_schedule_paper_defaults():
@@ -421,7 +423,7 @@ def test_a_bad_recipe_is_refused_in_one_line_naming_file_and_key(tmp_path, capsy
 
 @pytest.mark.parametrize("argv, message", [
     (["--config", "nope"], "--config nope: no such recipe (named: bc, d3qn, d3qn_lfd, guided, nominal, npe_apf, "
-                           "npe_paper, paper, ppo, shipped"),
+                           "npe_paper, paper, ppo, routed, shipped"),
     (["--method", "npe"], "--method: method npe, but alpha never rises above 0 (alpha_start 0, alpha_increment 0, "
                           "alpha_cap 0): that is method imitation"),
     (["--alpha-cap", "0.3"], "--alpha-cap: alpha_cap 0.3, but the alpha schedule is method npe's: imitation holds "

@@ -42,9 +42,10 @@ BEFORE_THEY_EXISTED = {"frame_spacing": 1, "imitation_temperature": 1.0, "teache
 """What the code did before these settings were added (a card written then does not list them). Settings deleted
 since (train.DELETED_SETTINGS) must hold the value at which they did nothing: `train.from_record` checks it."""
 
-BASELINES = {"npe_nominal": "nominal", "npe_guided": "guided", "d3qn": "d3qn", "npe_apf": "npe_apf"}
+BASELINES = {"npe_nominal": "nominal", "npe_guided": "guided", "d3qn": "d3qn", "npe_apf": "npe_apf",
+             "npe_routed": "routed"}
 """Models kept as baselines -> the recipe (tello_npe/configs/train/NAME.toml) that trained them. It wins over the
-recipe a card names: npe_apf's card says "shipped", the name its recipe had when it shipped."""
+recipe a card names: npe_apf's and npe_routed's cards say "shipped", the name their recipes had when they shipped."""
 
 LEGACY_PRESETS = {"robust": "shipped"}
 """A card written before recipes were files names its preset in its command: the recipe that preset became."""

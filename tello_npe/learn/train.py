@@ -106,7 +106,7 @@ class Settings:
     """training episodes (an upper bound when max_minutes ends the run first)"""
     seed: int = 0
     """seeds torch, numpy, Python and the layouts of the training episodes"""
-    max_minutes: float = 50.0
+    max_minutes: float = 45.0
     """minutes of wall clock after which the run stops (and saves); 0 = no limit"""
 
     image_size: int = 48
@@ -214,17 +214,18 @@ class Settings:
     surprise: int = 2
     """at most this many boxes the arena file does not have, mostly on the way to the goal, added to each episode
     (0 to this many, drawn; sim/surprise.py): obstacles the policy must see, not remember"""
-    init_from: str = "models/npe_apf.onnx"
+    init_from: str = "models/npe_routed.onnx"
     """an exported policy (ONNX) whose network the online and target networks start from (member `seed` modulo
-    the members of an ensemble); empty: random weights. The shipped policy fine-tunes models/npe_apf.onnx (the
-    previous release's, which imitated the plain APF in the same randomised world) with the routed teacher"""
-    fenced: float = 0.0
+    the members of an ensemble); empty: random weights. The shipped policy fine-tunes models/npe_routed.onnx
+    (the previous release's, which imitated the same routed teacher in the same world, never fenced)"""
+    fenced: float = 0.35
     """the share of training episodes (drawn per episode from its seed) whose every command goes through the
     flight's geofence as `fly` applies it (sim/envs.py `supervised` with `map_obstacles=False`): the speed caps
     and the per-axis fence clamp over the held-command horizon (`[supervisor] link_outage` + 1 s, the flight's
     defaults), which in a lab-sized room slows nearly every command; no obstacle keep-out, so every box stays
     the policy's to see. The student meets the slowed states the flight puts it in, and the teacher labels them;
-    the other episodes keep it flying without the fence (all fenced, it learnt to lean on the walls)"""
+    the other episodes keep it off the walls without the fence: a fenced episode never visits the states next
+    to a wall, so the more are fenced the fewer wall states the teacher labels (docs/lab-notes/fenced-round.md)"""
     mirror_augment: float = 0.5
     """probability that a sampled transition is replaced by its left-right mirror image (image flipped, goal
     bearing, lateral levels and the teacher's lateral velocity negated: tello_npe.learn.mirror); 0: never"""
