@@ -348,8 +348,8 @@ def test_the_comparison_recipes_share_the_shipped_world_network_and_a_20_minute_
         assert s.max_minutes == 20.0 and s.init_from == ""
         assert s.teacher == "apf"  # the comparison learns from the paper's non-expert teacher; shipped: routed
         assert s.fenced == 0.0  # the shipped fine-tune's share through the flight's fence; the comparison flies free
-        differ = {f.name for f in dataclasses.fields(Settings)
-                  if getattr(s, f.name) != getattr(shipped, f.name)} - {"max_minutes", "init_from", "teacher", "fenced"}
+        differ = {f.name for f in dataclasses.fields(Settings) if getattr(s, f.name) != getattr(shipped, f.name)}
+        differ -= {"max_minutes", "init_from", "teacher", "fenced"}
         assert differ <= keys, (name, differ - keys)
     paper = train_mod.resolve_settings("npe_paper")[0]
     assert paper.method == "npe"
