@@ -111,6 +111,30 @@ def test_eval_supervised_flies_through_the_flights_supervisor():
     assert fractions[False] == 0.0 and fractions[True] > 0.05, fractions
 
 
+def test_eval_fenced_flies_through_the_geofence_with_no_obstacles_mapped():
+    """`--fenced`: the flight's speed caps and held-command fence clamp slow nearly every command in the small lab
+    (no keep-out, so a mapped box cannot be what slows it); with --supervised too it is refused in one line."""
+    out = subprocess.run([sys.executable, "-m", "tello_npe", "eval", "--method", "apf", "--teacher", "routed",
+                          "--teacher-escape", "drone", "--arena", "lab", "--episodes", "2", "--fenced", "--json"],
+                         capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    lab = json.loads(out.stdout[out.stdout.index("{"):])["lab"]
+    assert lab["fenced"] is True and lab["supervised"] is False
+    assert lab["kept_out_fraction"] > 0.5, lab
+    out = subprocess.run([sys.executable, "-m", "tello_npe", "eval", "--method", "apf", "--arena", "lab",
+                          "--supervised", "--fenced"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 2 and "Traceback" not in out.stderr
+    assert "--supervised and --fenced" in out.stderr.strip().splitlines()[-1]
+
+
+def test_a_fenced_suite_fences_the_policy_and_not_its_teacher():
+    cells = [c for c in suite.robustness_cells() if c.name == "lab"]
+    rows = suite.run_suite(str(MODEL.with_name("npe_nominal.onnx")), cells, episodes=2, seed=3, jobs=1,
+                           progress=lambda line: None, policy_fenced=True)
+    assert rows[0]["policy_fenced"] is True
+    assert rows[0]["policy"]["kept_out_fraction"] > 0.5 and rows[0]["teacher"]["kept_out_fraction"] == 0.0
+
+
 def test_eval_finds_a_project_model_from_any_directory(tmp_path):
     out = subprocess.run([sys.executable, "-m", "tello_npe", "eval", "--model", "models/npe_nominal.onnx",
                           "--arena", "lab", "--episodes", "1"], capture_output=True, text=True, timeout=120,

@@ -91,7 +91,7 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
              teacher_view_deg: float | None = None, teacher_memory: bool = False,
              teacher_escape: str = "goal", forward_quantile: float | None = None,
              max_speed: float = 1.0, world=None, camera=None, teacher: str = "apf",
-             surprise: int = 0, supervised: bool = False) -> tuple[dict, list[dict]]:
+             surprise: int = 0, supervised: bool = False, fenced: bool = False) -> tuple[dict, list[dict]]:
     """Run the episodes; returns (summary, per-episode results).
 
     With method "apf" the teacher flies (`teacher`: apf, the plain field, or routed, tello_npe.route);
@@ -102,16 +102,22 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
     camera of a nominal world. `surprise` adds 0 to that many boxes to each layout, mostly on the line to the goal
     (sim/surprise.py, drawn from the layout seed as training draws them). `supervised`: every command goes through
     the flight's supervisor (the keep-out of the arena's obstacles, not the surprises; sim/envs.py), and a policy's
-    actions through the flight's shield (tello_npe.flight.shield), as in `fly`.
+    actions through the flight's shield (tello_npe.flight.shield), as in `fly`. `fenced`: the same supervisor
+    handed no obstacles (its speed caps, the geofence and the held-command fence clamp only), as `fly` flies a
+    room whose boxes nobody mapped: every obstacle stays the policy's to see.
     """
     from sim.envs import TelloNPEEnv
+
+    if supervised and fenced:
+        raise ValueError("evaluate: supervised and fenced are two modes of the flight's supervisor; pick one")
+    supervision = {"supervised": supervised or fenced, "map_obstacles": not fenced}
 
     if method == "apf":
         env = TelloNPEEnv(arena=arena, image_size=image_size, frame_stack=frame_stack, max_steps=max_steps,
                           frame_spacing=frame_spacing, teacher_view_deg=teacher_view_deg,
                           teacher_memory=teacher_memory, teacher_escape=teacher_escape, teacher=teacher,
                           max_speed=max_speed, randomization=world, camera=camera, surprise=surprise,
-                          supervised=supervised)
+                          **supervision)
         act = None
     else:
         from tello_npe.policy.runtime import Policy
@@ -126,7 +132,7 @@ def evaluate(model: str | None, arena: str, episodes: int, seed: int, method: st
             raise ValueError(f"{model}: its card stacks {policy.goal_stack} goal vectors (goal_features.stack); the "
                              "twin's environment gives the newest only (goal stacking was deleted from training)")
         env = policy_env(policy, arena, max_steps, randomization=world, camera=camera, surprise=surprise,
-                         supervised=supervised)
+                         **supervision)
         act = policy_actor(policy, env)
 
     try:
@@ -188,10 +194,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--supervised", action="store_true",
                         help="fly every command through the flight's supervisor, as `fly` does: the keep-out of the "
                              "arena's obstacles (not the surprise boxes), the geofence, the held-command check")
+    parser.add_argument("--fenced", action="store_true",
+                        help="fly every command through the flight's supervisor with no obstacles mapped: its speed "
+                             "caps, the geofence and the held-command fence clamp only, as `fly` flies a room nobody "
+                             "mapped; with --suite, the policy's cells (the teacher flies free)")
     parser.add_argument("--suite", choices=["robustness"], default=None,
                         help="robustness: the policy and its teacher on the home arenas, the held-out room families, "
                              "each perturbation alone and everything at once (tello_npe/learn/suite.py); --arena, "
-                             "--supervised, --world and --method are then ignored")
+                             "--supervised, --world and --method are then ignored (--fenced is not)")
     parser.add_argument("--jobs", type=int, default=2, help="--suite: processes running cells side by side")
     parser.add_argument("--plot", help="--suite: write a PNG heat map of the table here")
     parser.add_argument("--teacher-from", metavar="SUITE.json",
@@ -227,15 +237,16 @@ def run_suite_command(args: argparse.Namespace, camera) -> int:
         data = json.loads(Path(args.teacher_from).read_text())
         lent = data.get("cells", []) if isinstance(data, dict) else []
     rows = suite.run_suite(args.model, cells, args.episodes, args.seed, args.jobs, escape, camera, progress, lent,
-                           teacher)
+                           teacher, policy_fenced=args.fenced)
     if args.plot:
         suite.heat_map(rows, Path(args.plot), f"{args.model}: {args.episodes} layouts a cell, seed {args.seed}")
     if args.json:
         print(json.dumps(_json_safe({"model": args.model, "episodes": args.episodes, "seed": args.seed,
-                                     "teacher": teacher, "teacher_escape": escape, "cells": rows}), indent=2))
+                                     "teacher": teacher, "teacher_escape": escape, "policy_fenced": args.fenced,
+                                     "cells": rows}), indent=2))
     else:
-        print(f"{args.model} and its teacher ({teacher} APF, escape {escape}): {args.episodes} layouts a cell, "
-              f"seed {args.seed}")
+        print(f"{args.model}{' through the flight geofence' if args.fenced else ''} and its teacher ({teacher} APF, "
+              f"escape {escape}): {args.episodes} layouts a cell, seed {args.seed}")
         print(suite.format_suite(rows))
     return 0
 
@@ -258,6 +269,14 @@ def run(args: argparse.Namespace) -> int:
 def _run(args: argparse.Namespace) -> int:
     if (args.method == "policy" or args.suite) and not args.model:
         print("tello-npe eval: error: --model is required (or --method apf)", file=sys.stderr)
+        return 2
+    if args.supervised and args.fenced:
+        print("tello-npe eval: error: --supervised and --fenced are two modes of the flight's supervisor (with and "
+              "without the arena's obstacles); pick one", file=sys.stderr)
+        return 2
+    if args.fenced and args.method == "apf" and args.suite:
+        print("tello-npe eval: error: --suite --fenced fences the policy's cells; --method apf has none",
+              file=sys.stderr)
         return 2
     if not 0 <= args.surprise <= 5:
         print(f"tello-npe eval: error: --surprise {args.surprise}: 0 to 5 boxes", file=sys.stderr)
@@ -284,9 +303,10 @@ def _run(args: argparse.Namespace) -> int:
                               teacher_view_deg=args.teacher_view_deg, teacher_memory=args.teacher_memory,
                               teacher_escape=args.teacher_escape, forward_quantile=args.forward_quantile,
                               max_speed=args.max_speed, world=world, camera=camera, teacher=args.teacher,
-                              surprise=args.surprise, supervised=args.supervised)
+                              surprise=args.surprise, supervised=args.supervised, fenced=args.fenced)
         summary.update({"arena": arena, "seed": args.seed, "max_steps": args.max_steps, "method": args.method,
-                        "world": args.world, "surprise": args.surprise, "supervised": args.supervised})
+                        "world": args.world, "surprise": args.surprise, "supervised": args.supervised,
+                        "fenced": args.fenced})
         rows.append((Path(arena).stem if arena.endswith(".toml") else arena, summary))
     if args.update_card and args.method == "policy":
         from tello_npe.policy.runtime import card_path_for, load_card
@@ -308,6 +328,7 @@ def _run(args: argparse.Namespace) -> int:
                 f", memory {args.frame_stack} frames {args.frame_spacing} steps apart)" if args.teacher_memory else ")")
         extra = f", up to {args.surprise} boxes in the way" if args.surprise else ""
         extra += ", through the flight's supervisor" if args.supervised else ""
+        extra += ", through the flight's geofence (no obstacles mapped)" if args.fenced else ""
         print(f"{title}: {args.episodes} episodes per arena, seed {args.seed}, limit {args.max_steps} steps{extra}")
         print(format_table(rows))
         for name, s in rows:

@@ -78,7 +78,7 @@ def robustness_cells(home=HOME_ARENAS, heldout=HELDOUT_ARENAS, perturbation_aren
 
 
 def _run_cell(job) -> tuple[int, str, dict]:
-    i, method, model, cell, episodes, seed, teacher_escape, camera, teacher = job
+    i, method, model, cell, episodes, seed, teacher_escape, camera, teacher, fenced = job
     import cv2
 
     from tello_npe.learn.evaluate import evaluate
@@ -86,17 +86,21 @@ def _run_cell(job) -> tuple[int, str, dict]:
     cv2.setNumThreads(1)  # one cell a process, the processes side by side
 
     summary, _ = evaluate(model if method == "policy" else None, cell.arena, episodes, seed, method,
-                          teacher_escape=teacher_escape, world=cell.world, camera=camera, teacher=teacher)
+                          teacher_escape=teacher_escape, world=cell.world, camera=camera, teacher=teacher,
+                          fenced=fenced)
     return i, method, summary
 
 
 def run_suite(model: str, cells: list[Cell], episodes: int, seed: int, jobs: int = 2, teacher_escape: str = "drone",
-              camera=None, progress=print, teacher_rows: list[dict] | None = None, teacher: str = "apf") -> list[dict]:
+              camera=None, progress=print, teacher_rows: list[dict] | None = None, teacher: str = "apf",
+              policy_fenced: bool = False) -> list[dict]:
     """Every cell with the policy and the teacher; rows in cell order with both summaries and the verdict.
 
     `teacher_rows` (another run's rows, e.g. of another policy) lend their teacher figures to cells run on the
     same layouts, worlds and teacher: the teacher never sees the policy, so it need not fly them again.
-    `teacher` is the one the policy learnt from (apf or routed, sim.envs.TelloNPEEnv).
+    `teacher` is the one the policy learnt from (apf or routed, sim.envs.TelloNPEEnv). `policy_fenced` flies the
+    policy's cells through the flight's geofence with no obstacles mapped (evaluate's `fenced`), as a flight of a
+    room nobody mapped; the teacher, the task's reference, flies free either way.
     """
     lent = {}
     for r in teacher_rows or ():
@@ -108,7 +112,8 @@ def run_suite(model: str, cells: list[Cell], episodes: int, seed: int, jobs: int
         key = (c.group, c.name, json.dumps(c.world.to_dict(), sort_keys=True))
         if key in lent:
             results[(i, "apf")] = lent[key]
-    work = [(i, m, model, c, episodes, seed, teacher_escape, camera, teacher) for i, c in enumerate(cells)
+    work = [(i, m, model, c, episodes, seed, teacher_escape, camera, teacher, policy_fenced and m == "policy")
+            for i, c in enumerate(cells)
             for m in ("policy", "apf") if (i, m) not in results]
     with ProcessPoolExecutor(max_workers=max(1, jobs)) as pool:
         futures = [pool.submit(_run_cell, job) for job in work]
@@ -122,6 +127,7 @@ def run_suite(model: str, cells: list[Cell], episodes: int, seed: int, jobs: int
         p, t = results[(i, "policy")], results[(i, "apf")]
         rows.append({"group": c.group, "cell": c.name, "arena": c.arena, "world": c.world.to_dict(),
                      "episodes": episodes, "seed": seed, "teacher_escape": teacher_escape, "teacher_kind": teacher,
+                     "policy_fenced": policy_fenced,
                      "policy": p, "teacher": t, **verdict(c.group, p["success_rate"], t["success_rate"])})
     return rows
 
