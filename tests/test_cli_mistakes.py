@@ -36,6 +36,7 @@ COMMANDS = [
     "calibrate {bad}",
     "camera calibrate --images {bad}",
     "bench flight latency --model {bad} --flights 1",
+    "bench flight success --model models/npe.onnx --camera {bad} --seeds 1",
     "campaign --model {bad} --profiles none --flights 1",
     "bridge --server 127.0.0.1 --zenoh {bad} --duration 1",
 ]

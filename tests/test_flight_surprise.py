@@ -157,6 +157,36 @@ def test_the_success_bench_says_where_the_surprise_it_hit_lay(tmp_path):
     assert abs(row["hit_bearing_deg"]) < 20 and row["hit_in_view"] is True and result["hits_out_of_view"] == 0
 
 
+@pytest.mark.tello
+@pytest.mark.slow
+def test_the_success_bench_flies_with_the_camera_it_is_given(tmp_path):
+    """`bench flight success --camera FILE`: the flight flies with that camera (its log says so), not the twin's
+    default."""
+    import subprocess
+    import sys
+
+    from test_fly import OPEN_ARENA
+
+    from tello_npe.camera import CameraParams, camera_toml
+    from tello_npe.flight.log import read_flight_log
+
+    arena = tmp_path / "open.toml"
+    arena.write_text(OPEN_ARENA)
+    camera = tmp_path / "camera.toml"
+    camera.write_text(camera_toml(CameraParams(diagonal_fov_deg=66.0, pitch_deg=-11.0)))
+    out = tmp_path / "result.json"
+    p = subprocess.run([sys.executable, "-m", "tello_npe.cli", "bench", "flight", "success", "--reference", "--arena",
+                        str(arena), "--goal", "3.0,0.0", "--seeds", "1", "--camera", str(camera), "--out",
+                        str(tmp_path / "logs"), "--json", str(out)], capture_output=True, text=True, timeout=240)
+    assert p.returncode == 0, p.stderr[-1500:]
+    import json
+
+    (row,) = json.loads(out.read_text())["rows"]
+    flown = read_flight_log(row["log"]).meta("flight", "camera")
+    assert flown["file"] == str(camera)  # (the goal seeker has no canonical camera, so nothing is re-projected)
+    assert abs(flown["diagonal_fov_deg"] - 66.0) < 1e-6 and abs(flown["pitch_deg"] + 11.0) < 1e-6
+
+
 def test_the_twins_stand_in_flies_the_flights_layout_and_judges_as_a_flight(tmp_path):
     """`tello-npe bench flight twin`: the goal seeker flies into the surprise box on its line (it grazes its
     near corner, ahead of the drone's side) and the episode ends at contact; a surprise count that does not fit

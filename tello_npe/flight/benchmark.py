@@ -2,8 +2,8 @@
 
     tello-npe bench flight latency --model models/NAME.onnx [--flights 3]
     tello-npe bench flight success --model models/NAME.onnx --seeds 20 [--arena lab --goal box]
-        [--surprise N] [--video-latency S]
-    tello-npe bench flight twin --model models/NAME.onnx --seeds 200 [the same options, --camera FILE]
+        [--surprise N] [--video-latency S] [--camera FILE]
+    tello-npe bench flight twin --model models/NAME.onnx --seeds 200 [the same options]
     (--reference instead of --model: the hand-written goal seeker of tello_npe.flight.reference_policy)
 
 latency: decision latency from a camera frame's arrival (djitellopy's decoder
@@ -19,7 +19,9 @@ both from the logs (supervisor breach events) and from the twin (closest
 approach to a wall below the fence's breach tolerance). `--surprise N` puts
 N boxes the supervisor does not know in each flight's twin (`fly --sim
 --surprise`); collisions are the twin's, and those with a surprise box are
-counted apart. `--video-latency` sets the mock Tello's video delay.
+counted apart. `--video-latency` sets the mock Tello's video delay. `--camera FILE` (latency and success)
+flies every flight as `fly --sim --camera FILE`: the twin renders with that camera and the flight re-projects
+its frames with it, as a flight with the drone's measured camera.toml does.
 
 twin: success's seeds flown as episodes of the twin's environment with the
 flight's layouts, colours, video delay, supervisor, shield and judgement
@@ -72,7 +74,8 @@ def _pct(values, q):
     return None if not values else round(percentile(values, q), 3)
 
 
-def latency(model: str, flights: int, arena: str, goal: str, out_dir: Path, config: str | None = None) -> dict:
+def latency(model: str, flights: int, arena: str, goal: str, out_dir: Path, config: str | None = None,
+            extra: list[str] | None = None) -> dict:
     from tello_npe.flight import log as flog
     from tello_npe.flight.log import read_flight_log
 
@@ -80,7 +83,8 @@ def latency(model: str, flights: int, arena: str, goal: str, out_dir: Path, conf
     for k in range(flights):
         path = out_dir / f"latency-{k}.mcap"
         code, out, err, twin = fly_sim(["--arena", arena, f"--goal={goal}", "--model", model, "--seed", str(k),
-                                        "--log", str(path), "--force"] + (["--config", config] if config else []))
+                                        "--log", str(path), "--force"] + (["--config", config] if config else [])
+                                       + list(extra or []))
         data = read_flight_log(path)
         lat += [m.data["latency_ms"] for m in data.topic(flog.RC) if isinstance(m.data.get("latency_ms"), float)]
         pol = [m for m in data.topic(flog.POLICY)]
@@ -235,7 +239,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--video-latency", type=float, default=None, metavar="S",
                         help="success: the mock Tello's video latency (`fly --sim --video-latency`; default the rig's)")
     parser.add_argument("--camera", default=None, metavar="FILE",
-                        help="twin: the camera.toml the twin renders with (`fly --sim --camera`)")
+                        help="the camera.toml the twin renders with and the flight re-projects with "
+                             "(`fly --sim --camera`)")
     parser.add_argument("--out", default=None, help="directory for the flight logs (default: a temporary one)")
     parser.add_argument("--json", default=None, help="also write the result here")
     args = parser.parse_args(argv)
@@ -258,8 +263,18 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     if args.surprise < 0:
         parser.error("--surprise must be >= 0")
+    camera = []
+    if args.camera:
+        from tello_npe.camera import CameraError, load_camera
+
+        try:
+            load_camera(args.camera)  # a bad file is refused here, in one line, before any flight
+        except (CameraError, OSError) as e:
+            print(f"tello-npe bench flight: {e}", file=sys.stderr)
+            return 2
+        camera = ["--camera", str(Path(args.camera).resolve())]  # the flights run in the project's root
     if args.what == "latency":
-        result = latency(model, args.flights, args.arena, args.goal, out_dir, args.config)
+        result = latency(model, args.flights, args.arena, args.goal, out_dir, args.config, extra=camera)
     elif args.what == "twin":
         try:
             result = twin(model, args.seeds, args.arena, args.goal, args.first_seed, args.config, args.surprise,
@@ -273,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
               f"{result['hits_out_of_view']}), timeouts {result['timeouts']}, refused layouts "
               f"{len(result['refused_seeds'])}", file=sys.stderr)
     else:
-        extra = [] if args.video_latency is None else ["--video-latency", repr(args.video_latency)]
+        extra = ([] if args.video_latency is None else ["--video-latency", repr(args.video_latency)]) + camera
         result = success(model, args.seeds, args.arena, args.goal, out_dir, args.first_seed, args.config,
                          surprise=args.surprise, extra=extra)
     result.update({"model": model, "arena": args.arena, "goal": args.goal, "logs": str(out_dir)})
