@@ -8,7 +8,10 @@ because the twin says it crashed, although the supervisor never knew the box was
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -162,9 +165,6 @@ def test_the_success_bench_says_where_the_surprise_it_hit_lay(tmp_path):
 def test_the_success_bench_flies_with_the_camera_it_is_given(tmp_path):
     """`bench flight success --camera FILE`: the flight flies with that camera (its log says so), not the twin's
     default."""
-    import subprocess
-    import sys
-
     from test_fly import OPEN_ARENA
 
     from tello_npe.camera import CameraParams, camera_toml
@@ -179,8 +179,6 @@ def test_the_success_bench_flies_with_the_camera_it_is_given(tmp_path):
                         str(arena), "--goal", "3.0,0.0", "--seeds", "1", "--camera", str(camera), "--out",
                         str(tmp_path / "logs"), "--json", str(out)], capture_output=True, text=True, timeout=240)
     assert p.returncode == 0, p.stderr[-1500:]
-    import json
-
     (row,) = json.loads(out.read_text())["rows"]
     flown = read_flight_log(row["log"]).meta("flight", "camera")
     assert flown["file"] == str(camera)  # (the goal seeker has no canonical camera, so nothing is re-projected)

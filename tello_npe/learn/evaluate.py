@@ -274,10 +274,6 @@ def _run(args: argparse.Namespace) -> int:
         print("tello-npe eval: error: --supervised and --fenced are two modes of the flight's supervisor (with and "
               "without the arena's obstacles); pick one", file=sys.stderr)
         return 2
-    if args.fenced and args.method == "apf" and args.suite:
-        print("tello-npe eval: error: --suite --fenced fences the policy's cells; --method apf has none",
-              file=sys.stderr)
-        return 2
     if not 0 <= args.surprise <= 5:
         print(f"tello-npe eval: error: --surprise {args.surprise}: 0 to 5 boxes", file=sys.stderr)
         return 2
