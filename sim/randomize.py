@@ -101,12 +101,16 @@ class Randomization:
     """the camera the frames are re-projected with (its camera.toml) is off by up to this in field of view and
     in pitch, as a calibration is (tello_npe.observation.CanonicalView)"""
     nominal_probability: float = 0.0
-    """probability that an episode is flown in the nominal world instead (the twin's camera, the arena's
+    """probability that an episode is flown in the nominal world instead (the nominal camera below, the arena's
     colours): the skill in the home arenas is kept while the rest is learnt"""
+    nominal_camera: tuple[float, float] = (82.6, 0.0)
+    """the nominal world's camera: diagonal field of view and pitch, degrees (the twin's, or a lab's own:
+    `around_camera`)"""
 
     def draw(self, rng: np.random.Generator) -> Conditions:
         if self.nominal_probability and rng.random() < self.nominal_probability:
-            return Conditions(palette="jitter")
+            fov, pitch = self.nominal_camera
+            return Conditions(palette="jitter", diagonal_fov_deg=float(fov), pitch_deg=float(pitch))
         gains = tuple(float(g) for g in 1.0 + rng.uniform(-self.color_gain, self.color_gain, 3)) \
             if self.color_gain else (1.0, 1.0, 1.0)
         jpeg = int(round(_draw(rng, self.jpeg_quality))) if rng.random() < self.jpeg_probability else 0
@@ -133,6 +137,13 @@ class Randomization:
         if unknown:
             raise ValueError(f"randomization: unknown key {unknown[0]!r} (known: {', '.join(sorted(known))})")
         return cls(**{k: (tuple(v) if isinstance(v, list) else v) for k, v in d.items()})
+
+    def around_camera(self, diagonal_fov_deg: float, pitch_deg: float, margin_deg: float) -> "Randomization":
+        """These ranges with the camera drawn within `margin_deg` of one camera (a lab's measured camera.toml) in
+        field of view and in pitch, and the nominal episodes flown with that camera: a fine-tune for one drone."""
+        m = float(margin_deg)
+        return replace(self, diagonal_fov_deg=(diagonal_fov_deg - m, diagonal_fov_deg + m),
+                       pitch_deg=(pitch_deg - m, pitch_deg + m), nominal_camera=(diagonal_fov_deg, pitch_deg))
 
     def fixed(self, **values) -> "Randomization":
         """These ranges with some fields fixed at one value (a suite cell)."""

@@ -210,7 +210,11 @@ class Settings:
     colours, light, video latency, the drone's rc scale and lag, altitude: the ranges go in the card)"""
     camera: str = ""
     """camera.toml the twin renders with (tello-npe camera calibrate); empty: the twin's default camera. With
-    randomization training, the field of view and pitch are drawn around nothing: the ranges replace them"""
+    randomization training, the world's ranges replace its field of view and pitch, unless camera_margin_deg"""
+    camera_margin_deg: float = 0.0
+    """with camera: draw each episode's field of view and pitch within this many degrees of the camera file's,
+    and fly the nominal episodes with that camera, instead of the world's ranges (a fine-tune for one drone's
+    measured camera); 0: the world's ranges"""
     surprise: int = 2
     """at most this many boxes the arena file does not have, mostly on the way to the goal, added to each episode
     (0 to this many, drawn; sim/surprise.py): obstacles the policy must see, not remember"""
@@ -391,7 +395,7 @@ DEMO_METHODS = ("bc", "d3qn-lfd")
 """The methods that collect the teacher's demonstrations first (tello_npe/learn/demonstrations.py)."""
 
 ADDED_SETTINGS = {"randomization": "nominal", "camera": "", "surprise": 0, "init_from": "", "teacher": "apf",
-                  "fenced": 0.0,
+                  "fenced": 0.0, "camera_margin_deg": 0.0,
                   **{key: f.default for key, f in Settings.__dataclass_fields__.items()
                      if key in PPO_KEYS + BC_KEYS + LFD_KEYS + DEMO_KEYS}}
 """Settings added after some kept runs were trained, and the value that is what the code did before them."""
@@ -525,6 +529,9 @@ def check_settings(s: Settings, where) -> None:
         raise ConfigError(f"{where('arena')} names no arena")
     if s.camera and not Path(s.camera).is_file():
         raise ConfigError(f"{where('camera')}: {s.camera}: file not found")
+    if s.camera_margin_deg < 0 or (s.camera_margin_deg > 0 and not s.camera):
+        raise ConfigError(f"{where('camera_margin_deg', 'camera')}: camera_margin_deg {s.camera_margin_deg:g} "
+                          "must be 0, or above 0 with a camera file to draw around")
     if s.init_from and not resolve_model(s.init_from).is_file():
         raise ConfigError(f"{where('init_from')}: {s.init_from}: file not found")
 
@@ -706,8 +713,12 @@ def make_env(arena: str, s: Settings, max_steps: int | None = None, render_frame
 
     if s.randomization not in WORLDS:
         raise ValueError(f"randomization: {s.randomization!r} is none of {', '.join(WORLDS)}")
+    camera = load_camera(s.camera) if s.camera else None
+    world = WORLDS[s.randomization]
+    if camera is not None and s.camera_margin_deg > 0:
+        world = world.around_camera(camera.diagonal_fov_deg, camera.pitch_deg, s.camera_margin_deg)
     return TelloNPEEnv(arena=arena, image_size=s.image_size, frame_stack=s.frame_stack,
-                       camera=load_camera(s.camera) if s.camera else None, randomization=WORLDS[s.randomization],
+                       camera=camera, randomization=world,
                        max_steps=max_steps or s.max_steps, step_seconds=s.step_seconds, max_speed=s.max_speed,
                        frame_spacing=s.frame_spacing, teacher=s.teacher, teacher_escape=s.teacher_escape,
                        surprise=s.surprise, supervised=s.fenced > 0, map_obstacles=False,
