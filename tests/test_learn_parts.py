@@ -431,6 +431,8 @@ def test_a_bad_recipe_is_refused_in_one_line_naming_file_and_key(tmp_path, capsy
     (["--config", "guided", "--alpha-increment", "0"], "--alpha-increment: method npe, but alpha never rises above 0"),
     (["--learning-rate", "-1"], "--learning-rate must be > 0, got -1.0"),
     (["--conv-kernels", "8,x"], "--conv-kernels must be comma-separated whole numbers > 0, got '8,x'"),
+    (["--camera-margin-deg", "4"], "--camera-margin-deg: camera_margin_deg 4 must be 0, or above 0 with a camera "
+                                   "file to draw around"),
 ])
 def test_a_bad_flag_is_refused_in_one_line_naming_it(tmp_path, capsys, argv, message):
     from tello_npe import cli

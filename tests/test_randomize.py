@@ -99,6 +99,37 @@ def test_nominal_world_keeps_the_given_camera():
     env.close()
 
 
+def test_a_one_camera_world_draws_around_that_camera_and_flies_its_nominal_episodes_with_it():
+    world = TRAINING.around_camera(66.0, -11.0, 4.0)
+    assert world.diagonal_fov_deg == (62.0, 70.0) and world.pitch_deg == (-15.0, -7.0)
+    assert world.brightness == TRAINING.brightness and world.nominal_probability == TRAINING.nominal_probability
+    draws = [world.draw(np.random.default_rng(s)) for s in range(200)]
+    nominal = [c for c in draws if c.palette == "jitter" and c.brightness == 1.0]
+    assert 30 < len(nominal) < 70  # the nominal quarter, now with this camera and not the twin's
+    assert all((c.diagonal_fov_deg, c.pitch_deg) == (66.0, -11.0) for c in nominal)
+    assert all(62.0 <= c.diagonal_fov_deg <= 70.0 and -15.0 <= c.pitch_deg <= -7.0 for c in draws)
+    assert Randomization.from_dict(world.to_dict()) == world  # what the card records reads back
+    assert TRAINING.draw(np.random.default_rng(0)).diagonal_fov_deg != 66.0
+
+
+def test_training_with_a_camera_margin_renders_around_the_file(tmp_path):
+    from tello_npe.learn.train import Settings, make_env
+
+    toml = tmp_path / "camera.toml"
+    toml.write_text("[camera]\ndiagonal_fov_deg = 64.0\npitch_deg = -9.0\n")
+    s = dataclasses.replace(Settings(), camera=str(toml), camera_margin_deg=3.0, image_size=24, surprise=0)
+    env = make_env("simple", s)
+    seen = set()
+    for seed in range(12):
+        env.reset(seed=seed)
+        cam = env.twin.camera
+        assert 61.0 <= cam.diagonal_fov_deg <= 67.0 and -12.0 <= cam.pitch_deg <= -6.0
+        seen.add(round(cam.diagonal_fov_deg, 3))
+    assert len(seen) > 3  # drawn, not fixed
+    assert env.randomization.nominal_camera == (64.0, -9.0)
+    env.close()
+
+
 def test_any_camera_is_seen_through_the_canonical_one():
     """Another lens or tilt is re-projected into the canonical camera: the box stands where the canonical camera
     shows it, and what the lens does not cover is black (a pitched-down camera misses the top, a narrow one the
