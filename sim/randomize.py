@@ -106,6 +106,10 @@ class Randomization:
     nominal_camera: tuple[float, float] = (82.6, 0.0)
     """the nominal world's camera: diagonal field of view and pitch, degrees (the twin's, or a lab's own:
     `around_camera`)"""
+    narrow_fov_deg: Span = (0.0, 0.0)
+    """a second range of the diagonal field of view, inside `diagonal_fov_deg`, drawn instead of it with
+    `narrow_fov_probability`: more of the episodes at the narrow lenses where the policy sees least"""
+    narrow_fov_probability: float = 0.0
 
     def draw(self, rng: np.random.Generator) -> Conditions:
         if self.nominal_probability and rng.random() < self.nominal_probability:
@@ -114,8 +118,12 @@ class Randomization:
         gains = tuple(float(g) for g in 1.0 + rng.uniform(-self.color_gain, self.color_gain, 3)) \
             if self.color_gain else (1.0, 1.0, 1.0)
         jpeg = int(round(_draw(rng, self.jpeg_quality))) if rng.random() < self.jpeg_probability else 0
+        fov = _draw(rng, self.diagonal_fov_deg)
+        if self.narrow_fov_probability:  # no draw without it: the worlds of every other preset stay as they were
+            narrow = _draw(rng, self.narrow_fov_deg)
+            fov = narrow if rng.random() < self.narrow_fov_probability else fov
         return Conditions(
-            diagonal_fov_deg=_draw(rng, self.diagonal_fov_deg), pitch_deg=_draw(rng, self.pitch_deg),
+            diagonal_fov_deg=fov, pitch_deg=_draw(rng, self.pitch_deg),
             brightness=_draw(rng, self.brightness), contrast=_draw(rng, self.contrast), color_gain=gains,
             gamma=_draw(rng, self.gamma), blur_px=_draw(rng, self.blur_px), noise_std=_draw(rng, self.noise_std),
             jpeg_quality=jpeg, palette=str(self.palette[int(rng.integers(len(self.palette)))]),
@@ -181,7 +189,12 @@ STRESS = replace(
 """Everything at once for the suite: the realistic ranges, some beyond training's (vivid colours, darker and
 brighter light, rc scale x0.5 to x1.5)."""
 
-PRESETS = {"nominal": NOMINAL, "training": TRAINING, "stress": STRESS}
+TRAINING_NARROW = replace(TRAINING, narrow_fov_deg=(58.0, 72.0), narrow_fov_probability=0.5)
+"""TRAINING with half of its randomised episodes' lenses drawn from 58-72 deg (the Tello's reported video
+camera, about 66 deg diagonal, with margin): two of the four members of models/npe.onnx trained in it
+(docs/lab-notes/narrow-camera-round.md, one-camera-round.md)."""
+
+PRESETS = {"nominal": NOMINAL, "training": TRAINING, "stress": STRESS, "training-narrow": TRAINING_NARROW}
 
 
 # ---------------------------------------------------------------- colours

@@ -59,6 +59,17 @@ def test_a_range_left_at_the_nominal_one_means_the_cards_own_camera():
     assert trained_camera_range(fixed)[0]["diagonal_fov_deg"] == (67.0, 73.0)
 
 
+def test_an_ensemble_of_members_from_different_worlds_trained_on_all_their_cameras():
+    one_camera = {"randomization": "training", "camera": {"diagonal_fov_deg": 66.2, "pitch_deg": -10.8},
+                  "ranges": {"diagonal_fov_deg": [62.2, 70.2], "pitch_deg": [-14.8, -6.8]}}
+    wide = {"randomization": "training", "ranges": {"diagonal_fov_deg": [75.0, 88.0], "pitch_deg": [-5.0, 6.0]}}
+    world = {**wide, "members": [wide, one_camera]}
+    ranges, source = trained_camera_range(world)
+    assert ranges == {"diagonal_fov_deg": (62.2, 88.0), "pitch_deg": (-14.8, 6.0)} and "all 2 members'" in source
+    assert camera_warnings(_cam(66.0, -11.0), world, "x") == []  # the second member's camera
+    assert camera_warnings(_cam(66.0, -11.0), wide, "x") != []  # the first member's world alone would warn
+
+
 @pytest.mark.parametrize("world", [
     {"ranges": {"diagonal_fov_deg": "wide", "pitch_deg": [5.0, -5.0]}},
     {"ranges": {"diagonal_fov_deg": [True, 90.0], "pitch_deg": [float("nan"), 1.0]}},

@@ -211,6 +211,27 @@ def test_an_ensemble_exports_as_one_graph_of_the_mean_q(trained, tmp_path):
         np.testing.assert_allclose(got, ((outs[0][h] + outs[1][h]) / 2).numpy(), rtol=1e-4, atol=1e-5)
 
 
+def test_an_ensemble_of_members_from_different_worlds_lists_each_world(trained, tmp_path):
+    """Members that trained in different worlds (a one-camera fine-tune beside a general run) fly alike, so they
+    export together; the card's world then lists each member's, and `fly` checks the camera against all of them."""
+    import shutil
+
+    from tello_npe.flight.fly import trained_camera_range
+
+    other = tmp_path / "narrow"
+    shutil.copytree(trained, other)
+    record = json.loads((other / "run.json").read_text())
+    record["env"]["world"]["ranges"]["diagonal_fov_deg"] = [62.0, 70.0]
+    (other / "run.json").write_text(json.dumps(record))
+    _, same_path = export_mod.export([trained, f"{trained}:best.pt"], tmp_path / "same.onnx")
+    assert "members" not in json.loads(same_path.read_text())["world"]  # one world: nothing to list
+    _, card_path = export_mod.export([trained, other], tmp_path / "mixed.onnx")
+    world = json.loads(card_path.read_text())["world"]
+    assert [m["ranges"]["diagonal_fov_deg"] for m in world["members"]][1] == [62.0, 70.0]
+    lo, hi = trained_camera_range(world)[0]["diagonal_fov_deg"]
+    assert lo <= 62.0 and hi >= trained_camera_range(world["members"][0])[0]["diagonal_fov_deg"][1]
+
+
 def test_an_ensemble_of_runs_that_fly_differently_is_refused(trained, tmp_path):
     import shutil
 

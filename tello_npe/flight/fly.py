@@ -259,13 +259,19 @@ def trained_camera_range(world: dict | None) -> tuple[dict[str, tuple[float, flo
 
     From the card's world (`Policy.world`): its `ranges` where they vary; a range fixed at one value, or left at
     the environment's nominal one (82.6 deg, level: the environment then renders its own `camera`), is that one
-    camera +- CAMERA_TOLERANCE_DEG. A card without world ranges (older models) trained on the twin's default
+    camera +- CAMERA_TOLERANCE_DEG. An ensemble whose members trained in different worlds (`world.members`)
+    trained on the union of theirs. A card without world ranges (older models) trained on the twin's default
     camera (tello_npe.camera.CameraParams: 82.6 deg diagonal, level). Anything malformed counts as absent.
     """
     from tello_npe.camera import CameraParams
 
     default = CameraParams()
     world = world if isinstance(world, dict) else {}
+    members = world.get("members")
+    if isinstance(members, list) and members and all(isinstance(m, dict) for m in members):
+        spans = [trained_camera_range(m)[0] for m in members]  # an ensemble of members from different worlds
+        union = {name: (min(s[name][0] for s in spans), max(s[name][1] for s in spans)) for name, _ in _CAMERA_FIELDS}
+        return union, f"the model card's world ranges, all {len(members)} members'"
     ranges = world.get("ranges") if isinstance(world.get("ranges"), dict) else {}
     camera = world.get("camera") if isinstance(world.get("camera"), dict) else {}
 

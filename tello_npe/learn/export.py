@@ -209,7 +209,8 @@ def export(run_dir: str | Path | list, out: str | Path, weights: str = "policy.p
 
     `run_dir` is one run or a list of members (`RUN` or `RUN:WEIGHTS`, see `load_members`): several make an
     ensemble (`EnsembleQ`), whose card lists every member's training under `training.members`; its other
-    fields (method, arena, settings, the curves) are the first member's.
+    fields (method, arena, settings, the curves, the world) are the first member's, and where the members
+    trained in different worlds, `world.members` lists each one's.
     `forward_quantile` writes the card's `decision`: the forward level read cautiously
     (`runtime.cautious_forward`) at the run's imitation temperature; None: greedy. `command`, the export's
     own command line, goes into the card as `export_command`. `mirror` averages the graph with itself on the
@@ -242,6 +243,10 @@ def export(run_dir: str | Path | list, out: str | Path, weights: str = "policy.p
         card["training"]["members"] = [
             dict(training_entry(rec, w, episode_of_weights(Path(d), rec, w)), run=str(d), network=n.config.to_dict())
             for d, w, rec, n in members]
+        worlds = [rec["env"].get("world") for _, _, rec, _ in members]
+        if "world" in card and any(w != worlds[0] for w in worlds[1:]):
+            # trained in different worlds: the camera range is all of theirs (a new dict: the first is one of them)
+            card["world"] = {**card["world"], "members": worlds}
     if mirror:
         card["mirror"] = {"combine": "the mean of the Q-values on the observation and on its left-right mirror "
                                      "(image flipped along its width, goal bearing negated, lateral levels "

@@ -348,7 +348,7 @@ ALPHA_KEYS = ("alpha_start", "alpha_increment", "alpha_interval", "alpha_cap")
 """Method npe's alpha schedule; the other methods hold alpha fixed and leave these at their defaults."""
 
 CHOICES = {"method": ["imitation", "npe", "d3qn", "ppo", "bc", "d3qn-lfd"],
-           "randomization": ["nominal", "training", "stress"], "td_loss": ["mse", "huber"],
+           "randomization": ["nominal", "training", "stress", "training-narrow"], "td_loss": ["mse", "huber"],
            "teacher": list(TEACHERS), "teacher_escape": list(ESCAPE_SIDES), "imitation_targets": ["level", "fuzzy"],
            "observation": ["camera", "laser"], "ppo_reward": ["simple", "risk-seeker", "heuristic"]}
 """The values a text setting may take."""
