@@ -68,6 +68,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from tello_npe.actions import HEADING_MODES
 from tello_npe.apf import ESCAPE_SIDES
 from tello_npe.fuzzy import memberships
 from tello_npe.learn.demonstrations import (collect_demonstrations, demonstration_capacity, l2_penalty,
@@ -134,6 +135,9 @@ class Settings:
     """simulated seconds per step"""
     max_speed: float = 1.0
     """m/s of the outer action level"""
+    heading: str = "hold"
+    """how the nose moves (tello_npe.actions.HEADING_MODES): "hold", the start's heading held, or "follow",
+    turned toward the sideways part of the commanded motion so that the camera looks where the drone goes"""
 
     learning_rate: float = 1e-4
     """Adam learning rate (the paper: 1e-4)"""
@@ -349,7 +353,7 @@ ALPHA_KEYS = ("alpha_start", "alpha_increment", "alpha_interval", "alpha_cap")
 
 CHOICES = {"method": ["imitation", "npe", "d3qn", "ppo", "bc", "d3qn-lfd"],
            "randomization": ["nominal", "training", "stress", "training-narrow"], "td_loss": ["mse", "huber"],
-           "teacher": list(TEACHERS), "teacher_escape": list(ESCAPE_SIDES), "imitation_targets": ["level", "fuzzy"],
+           "heading": list(HEADING_MODES), "teacher": list(TEACHERS), "teacher_escape": list(ESCAPE_SIDES), "imitation_targets": ["level", "fuzzy"],
            "observation": ["camera", "laser"], "ppo_reward": ["simple", "risk-seeker", "heuristic"]}
 """The values a text setting may take."""
 
@@ -722,7 +726,7 @@ def make_env(arena: str, s: Settings, max_steps: int | None = None, render_frame
                        max_steps=max_steps or s.max_steps, step_seconds=s.step_seconds, max_speed=s.max_speed,
                        frame_spacing=s.frame_spacing, teacher=s.teacher, teacher_escape=s.teacher_escape,
                        surprise=s.surprise, supervised=s.fenced > 0, map_obstacles=False,
-                       supervised_share=s.fenced, render_frames=render_frames)
+                       supervised_share=s.fenced, render_frames=render_frames, heading_mode=s.heading)
 
 
 def env_description(env, s: Settings) -> dict:
@@ -751,6 +755,7 @@ def env_description(env, s: Settings) -> dict:
         "action_levels": list(actions.LEVELS),
         "max_speed": s.max_speed,
         "step_seconds": s.step_seconds,
+        "heading": s.heading,
         "frame_spacing": s.frame_spacing,
         "frame_interval": round(s.frame_spacing * s.step_seconds, 6),
         "max_steps": s.max_steps,
