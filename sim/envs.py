@@ -7,9 +7,8 @@ Observation, actions, reward and episode ends follow the method
 - observation: {"image": (stack*3, S, S) uint8, oldest frame first;
                 "goal": [distance / scale, bearing / pi] float32}
 - action: MultiDiscrete([5, 5]) = (forward level, lateral level), levels
-  `actions.LEVELS` times `max_speed`; no yaw action: `actions.body_command`,
-  the flight's own, holds the altitude and either holds the heading or turns
-  the nose toward the motion (`heading_mode`).
+  `actions.LEVELS` times `max_speed`; no yaw; altitude and heading are held
+  by `actions.body_command`, the flight's own.
 - `supervised=True`: every command first goes through the flight's own
   supervisor clamp (`Supervisor.clamped_command`: speed caps, the keep-out
   of the mapped obstacles, the geofence, the held-command check), re-applied
@@ -51,7 +50,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from tello_npe.actions import HEADING_MODES, N_LEVELS, body_command
+from tello_npe.actions import N_LEVELS, body_command
 from tello_npe.apf import APFParams, apf_velocity, in_view, remembered, velocity_levels
 from tello_npe.arena import DEFAULT_ALTITUDE, Arena, load_arena
 from tello_npe.geometry import bearing_of_nearest, goal_vector, world_to_body
@@ -87,13 +86,8 @@ class TelloNPEEnv(gym.Env):
                  render_frames: bool = True, supervised: bool = False, map_obstacles: bool = True,
                  supervised_share: float = 1.0,
                  supervisor: SupervisorConfig | None = None, collision: str = "clearance",
-                 heading_mode: str = "hold", render_mode: str | None = None, seed: int | None = None):
+                 render_mode: str | None = None, seed: int | None = None):
         self.arena = arena if isinstance(arena, Arena) else load_arena(arena)
-        # heading_mode (tello_npe.actions.HEADING_MODES): the nose held at the start's yaw, or turned toward the
-        # commanded motion; the policy's card records which, and `fly` flies the same
-        if heading_mode not in HEADING_MODES:
-            raise ValueError(f"TelloNPEEnv: heading_mode {heading_mode!r} is none of {', '.join(HEADING_MODES)}")
-        self.heading_mode = heading_mode
         self.image_size, self.frame_stack = image_size, frame_stack
         self.max_steps, self.step_seconds, self.max_speed = max_steps, step_seconds, max_speed
         self.altitude, self.distance_scale = altitude, distance_scale
@@ -320,10 +314,9 @@ class TelloNPEEnv(gym.Env):
 
     def _command(self, forward: int, lateral: int) -> tuple[float, float, float, float]:
         """The body velocity (vx, vy, vz, yaw rate) an action asks for at the current pose: the levels, and the
-        altitude and heading held (or the nose turned) as the flight does it (the twin's lag does the rest)."""
+        altitude and heading held as the flight holds them (the twin's lag does the rest)."""
         return body_command(int(forward), int(lateral), float(self.twin.position[2]), self.twin.yaw,
-                            altitude=self.altitude, heading=self.twin.layout.start_yaw,
-                            heading_mode=self.heading_mode, max_speed=self.max_speed)
+                            altitude=self.altitude, heading=self.twin.layout.start_yaw, max_speed=self.max_speed)
 
     def step(self, action):
         before = self.twin.position.copy()

@@ -94,38 +94,14 @@ def limit(value: float, bound: float) -> float:
     return value
 
 
-# How the nose moves while the policy flies. "hold": the heading held (the yaw at takeoff), so a sideways level
-# slides the drone where the camera does not look: most of the routed teacher's motion then lies outside the
-# view (measured: 56-60% of its moving steps in lab and rooms, docs/lab-notes/heading-round.md). "follow": the
-# nose turns toward the sideways part of the commanded motion, at FOLLOW_GAIN times its angle off the nose, so
-# the camera looks where the drone goes (12-28%). A policy's card says which it was trained with; `fly` flies
-# that one.
-HEADING_MODES = ("hold", "follow")
-FOLLOW_GAIN = 0.9  # 1/s: yaw rate = gain * atan2(vy, |vx|); a pure slide turns at 81 deg/s, under the flight's 90
-
-
-def follow_yaw_rate(vx: float, vy: float) -> float:
-    """Yaw rate (rad/s, CCW) that turns the nose toward the sideways part of the body velocity (vx forward, vy
-    left): FOLLOW_GAIN * atan2(vy, |vx|). Straight forward or back, and hover, do not turn; backing away turns
-    toward the side it backs to, as a forward slide does (so the rule is its own mirror image)."""
-    if vx == 0.0 and vy == 0.0:
-        return 0.0
-    return FOLLOW_GAIN * math.atan2(vy, abs(vx))
-
-
 def body_command(forward: int, lateral: int, z: float, yaw: float, *, altitude: float, heading: float,
-                 heading_mode: str, max_speed: float, max_vertical_speed: float = math.inf,
+                 max_speed: float, max_vertical_speed: float = math.inf,
                  max_yaw_rate: float = math.inf) -> tuple[float, float, float, float]:
-    """The body velocity (vx, vy, vz, yaw rate; m/s, rad/s) an action asks for at the pose (z, yaw): the
-    levels, the altitude held, and the nose held at `heading` ("hold") or turned toward the motion
-    ("follow"), each hold capped by its limit. Training (sim/envs.py) and the flight (tello_npe/flight/fly.py)
-    both command through this one function."""
-    if heading_mode not in HEADING_MODES:
-        raise ValueError(f"heading mode {heading_mode!r} is none of {', '.join(HEADING_MODES)}")
+    """The body velocity (vx, vy, vz, yaw rate; m/s, rad/s) an action asks for at the pose (z, yaw): the levels,
+    and the altitude and `heading` held, each hold capped by its limit. Training (sim/envs.py) and the flight
+    (tello_npe/flight/fly.py) both command through this one function."""
     vx, vy = action_to_velocity(forward, lateral, max_speed)
     vz, yaw_rate = hold_altitude_and_heading(z, yaw, altitude, heading, max_vertical_speed, max_yaw_rate)
-    if heading_mode == "follow":
-        yaw_rate = limit(follow_yaw_rate(vx, vy), max_yaw_rate)
     return vx, vy, vz, yaw_rate
 
 

@@ -80,7 +80,7 @@ def _env_hold(states) -> list[tuple[float, float]]:
     import sim.envs
 
     return [sim.envs.body_command(actions.HOVER_INDEX, actions.HOVER_INDEX, z, yaw, altitude=altitude, heading=heading,
-                                  heading_mode="hold", max_speed=1.0)[2:] for z, yaw, altitude, heading in states]
+                                  max_speed=1.0)[2:] for z, yaw, altitude, heading in states]
 
 
 def _capped(v: tuple[float, float]) -> tuple[float, float]:
@@ -159,52 +159,3 @@ def test_a_config_that_still_sets_a_hold_gain_is_refused(tmp_path, key):
     text = str(e.value)
     assert str(p) in text and f"key '{key}'" in text and "training definition" in text
     assert not hasattr(FlightSettings(), key)
-
-
-def test_follow_turns_the_nose_toward_the_sideways_motion_and_mirrors():
-    g = actions.FOLLOW_GAIN
-    assert actions.follow_yaw_rate(0.0, 0.0) == 0.0  # hover
-    assert actions.follow_yaw_rate(1.0, 0.0) == 0.0 and actions.follow_yaw_rate(-1.0, 0.0) == 0.0  # straight
-    assert actions.follow_yaw_rate(0.0, 1.0) == pytest.approx(g * math.pi / 2)  # a slide left turns left (CCW)
-    assert actions.follow_yaw_rate(1.0, -1.0) == pytest.approx(-g * math.pi / 4)
-    for vx, vy in [(1.0, 0.5), (-0.5, 1.0), (0.5, -0.5), (-1.0, -1.0)]:
-        assert actions.follow_yaw_rate(vx, -vy) == -actions.follow_yaw_rate(vx, vy)  # the mirror's rule
-        assert actions.follow_yaw_rate(-vx, vy) == actions.follow_yaw_rate(vx, vy)  # backing turns the same way
-    # the fastest turn stays under the flight's default yaw cap, so the flight asks for what training flew
-    assert g * math.pi / 2 < SupervisorConfig().max_yaw_rate
-
-
-def test_body_command_follow_ignores_the_held_heading_and_keeps_its_cap():
-    hold = actions.body_command(2, 4, 1.0, 0.3, altitude=1.0, heading=0.0, heading_mode="hold", max_speed=1.0)
-    follow = actions.body_command(2, 4, 1.0, 0.3, altitude=1.0, heading=0.0, heading_mode="follow", max_speed=1.0)
-    assert hold[:3] == follow[:3] == (0.0, 1.0, 0.0)
-    assert hold[3] == pytest.approx(-2.0 * 0.3) and follow[3] == pytest.approx(actions.FOLLOW_GAIN * math.pi / 2)
-    capped = actions.body_command(2, 0, 1.0, 0.0, altitude=1.0, heading=0.0, heading_mode="follow", max_speed=1.0,
-                                  max_yaw_rate=0.5)
-    assert capped[3] == -0.5
-    assert command_velocity(2, 0, 1.0, 0.0, 0.0, altitude=1.0, max_speed=1.0, max_vertical_speed=0.5,
-                            max_yaw_rate=0.5, heading_mode="follow") == capped
-    with pytest.raises(ValueError, match="heading mode 'spin' is none of hold, follow"):
-        actions.body_command(2, 2, 1.0, 0.0, altitude=1.0, heading=0.0, heading_mode="spin", max_speed=1.0)
-
-
-def test_a_follow_episode_turns_the_nose_where_a_hold_episode_keeps_it():
-    pytest.importorskip("pybullet")
-    import sim.envs
-
-    yaws = {}
-    for mode in ("hold", "follow"):
-        env = sim.envs.TelloNPEEnv("simple", image_size=16, frame_stack=1, seed=3, heading_mode=mode,
-                                   render_frames=False)
-        try:
-            env.reset(seed=3)
-            start = env.twin.yaw
-            for _ in range(3):
-                env.step(np.array([actions.HOVER_INDEX, actions.N_LEVELS - 1]))  # slide left
-            yaws[mode] = math.remainder(env.twin.yaw - start, 2 * math.pi)
-        finally:
-            env.close()
-    assert abs(yaws["hold"]) < 0.05
-    assert yaws["follow"] > 0.5  # about 0.9 s at up to 81 deg/s, less the twin's lag
-    with pytest.raises(ValueError, match="heading_mode 'spin'"):
-        sim.envs.TelloNPEEnv("simple", heading_mode="spin")

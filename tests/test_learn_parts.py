@@ -456,6 +456,9 @@ def test_an_older_record_reads_as_todays_settings():
     with pytest.raises(train_mod.ConfigError, match=r"x: teacher_cone_deg = 60.0: that setting was deleted"):
         train_mod.from_record({**record, "teacher_cone_deg": 60.0}, "x")
     assert train_mod.from_record({**record, "teacher_cone_deg": 0.0}, "x") == Settings()
+    # and the heading round's (heading-round.md), which turned the nose toward the motion
+    with pytest.raises(train_mod.ConfigError, match=r"x: heading = 'follow': that setting was deleted"):
+        train_mod.from_record({**record, "heading": "follow"}, "x")
     # inert alone: lr_final without a decay, the aux range without rays
     assert train_mod.from_record({**record, "lr_final": 3e-5, "aux_range": 2.0}, "x") == Settings()
     d3qn = train_mod.from_record({**record, "method": "d3qn", "alpha_start": 0.1, "alpha_cap": 0.5}, "x")

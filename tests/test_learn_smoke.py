@@ -244,18 +244,6 @@ def test_an_ensemble_of_runs_that_fly_differently_is_refused(trained, tmp_path):
         export_mod.export([trained, other], tmp_path / "bad.onnx")
 
 
-def test_a_follow_run_s_card_says_follow_and_will_not_join_a_hold_run(trained, tmp_path):
-    out = tmp_path / "follow"
-    args = parse(["--arena", "simple", "--episodes", "3", "--seed", "5", "--out", str(out), "--quiet",
-                  "--heading", "follow"] + TINY)
-    assert train_mod.run(args) == 0
-    assert json.loads((out / "run.json").read_text())["env"]["heading"] == "follow"
-    onnx_path, card_path = export_mod.export(out, tmp_path / "f.onnx")
-    assert json.loads(card_path.read_text())["heading"] == "follow" and Policy(onnx_path).heading_mode == "follow"
-    with pytest.raises(ValueError, match=r"follow/run.json: env.heading is 'follow', .* has 'hold'"):
-        export_mod.export([trained, out], tmp_path / "bad.onnx")
-
-
 def test_mirror_augmented_training_and_a_mirrored_export(tmp_path):
     """--mirror-augment trains (imitation alone, so no s' is sampled), and --mirror exports one graph that the
     runtime reads as the mean of the network on the observation and on its mirror."""

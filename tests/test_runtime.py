@@ -139,23 +139,12 @@ def test_refuses_wrong_levels_dtype_and_missing(exported, tmp_path):
     ("step_seconds", None, "field 'step_seconds' is None"),
     ("goal_features", {"distance_scale": -1.0}, "field 'goal_features.distance_scale' is -1.0"),
     ("frame_interval", 0, "field 'frame_interval' is 0, must be a positive finite number"),
-    ("heading", "spin", "field 'heading' is 'spin', the flight flies one of hold, follow"),
 ])
 def test_refuses_numbers_the_flight_cannot_fly_by(exported, tmp_path, field, value, message):
     def edit(card):
         card[field] = value
     with pytest.raises(ModelCardError, match=message):
         Policy(_copy(exported, tmp_path, edit_card=edit))
-
-
-def test_the_heading_mode_is_the_card_s_and_hold_for_cards_without_it(exported, tmp_path):
-    def follow(card):
-        card["heading"] = "follow"
-
-    def older(card):
-        card.pop("heading", None)
-    assert Policy(_copy(exported, tmp_path, edit_card=follow)).heading_mode == "follow"
-    assert Policy(_copy(exported, tmp_path, edit_card=older)).heading_mode == "hold"
 
 
 def test_refuses_card_without_step_seconds(exported, tmp_path):

@@ -17,16 +17,12 @@ heading from mocap, and then the safety supervisor, which decides every
 command that is sent (`tello_npe.flight.supervisor`). Everything goes to an
 MCAP log in `flights/` (`tello_npe.flight.log`).
 
-Altitude and heading: the training environment's own controllers
-(`tello_npe.actions.body_command`, one definition for both), capped by the
-supervisor's limits:
+Altitude and heading hold: the training environment's own controllers
+(`tello_npe.actions.body_command`, one definition for both), capped
+by the supervisor's limits:
 
     vz       = clip(1.5 /s * (altitude - z), ±max_vertical_speed)
-    yaw_rate = clip(2.0 /s * wrap(heading - yaw), ±max_yaw_rate)   card heading "hold"
-    yaw_rate = clip(0.9 /s * atan2(vy, |vx|), ±max_yaw_rate)       card heading "follow"
-
-("follow" turns the nose toward the sideways part of the commanded motion, so
-the camera looks where the drone goes.)
+    yaw_rate = clip(2.0 /s * wrap(heading - yaw), ±max_yaw_rate)
 
 The gains are not settings: a `[flight]` table that still sets `kp_altitude`
 or `kp_heading` is refused, since the policy would fly a loop it was not
@@ -347,14 +343,13 @@ class FrameSlot:
 
 
 def command_velocity(forward: int, lateral: int, z: float, yaw: float, heading: float, *, altitude: float,
-                     max_speed: float, max_vertical_speed: float, max_yaw_rate: float,
-                     heading_mode: str = "hold") -> tuple[float, float, float, float]:
+                     max_speed: float, max_vertical_speed: float,
+                     max_yaw_rate: float) -> tuple[float, float, float, float]:
     """The velocity (vx, vy, vz, yaw rate; body frame, m/s and rad/s) a decision asks for: the policy's action
-    levels, altitude and heading through training's own `tello_npe.actions.body_command` (the nose held at
-    `heading`, or turned toward the motion: the card's `heading_mode`), the holds capped by the supervisor's
-    limits. Pure: `Flight._decide` calls it."""
-    return body_command(forward, lateral, z, yaw, altitude=altitude, heading=heading, heading_mode=heading_mode,
-                        max_speed=max_speed, max_vertical_speed=max_vertical_speed, max_yaw_rate=max_yaw_rate)
+    levels, altitude and heading through training's own `tello_npe.actions.body_command`, the holds capped by the
+    supervisor's limits. Pure: `Flight._decide` calls it."""
+    return body_command(forward, lateral, z, yaw, altitude=altitude, heading=heading, max_speed=max_speed,
+                        max_vertical_speed=max_vertical_speed, max_yaw_rate=max_yaw_rate)
 
 
 class Flight:
@@ -703,7 +698,7 @@ class Flight:
         def velocity_of(forward: int, lateral: int) -> tuple[float, float, float, float]:
             return command_velocity(forward, lateral, position[2], yaw, heading, altitude=self.settings.altitude,
                                     max_speed=self.policy.max_speed, max_vertical_speed=self.cfg.max_vertical_speed,
-                                    max_yaw_rate=self.cfg.max_yaw_rate, heading_mode=self.policy.heading_mode)
+                                    max_yaw_rate=self.cfg.max_yaw_rate)
 
         def speeds(forward: int, lateral: int) -> tuple[float, float, bool]:  # asked, let through, by an obstacle
             return speeds_under(self.supervisor, position, yaw, velocity_of(forward, lateral))

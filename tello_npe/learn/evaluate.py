@@ -72,8 +72,7 @@ def policy_env(policy, arena: str, max_steps: int = EVAL_MAX_STEPS, env_class=No
     return (env_class or TelloNPEEnv)(
         arena=arena, image_size=policy.image_size, frame_stack=policy.frame_stack, max_steps=max_steps,
         step_seconds=policy.step_seconds, frame_spacing=policy.frame_spacing, max_speed=policy.max_speed,
-        canonical=policy.canonical_camera, reproject=policy.canonical_camera is not None,
-        heading_mode=policy.heading_mode, **kwargs)
+        canonical=policy.canonical_camera, reproject=policy.canonical_camera is not None, **kwargs)
 
 
 def policy_actor(policy, env):

@@ -71,10 +71,8 @@ class EnsembleQ(torch.nn.Module):
         return tuple(torch.stack([o[h] for o in outs]).mean(dim=0) for h in range(len(outs[0])))
 
 
-MEMBERS_MUST_AGREE = {"action_levels": None, "max_speed": None, "step_seconds": None, "frame_spacing": None,
-                      "goal_features": None, "heading": "hold"}
-"""What the runs of an ensemble must share besides the network's inputs and outputs: what it sees and flies (with
-the value a record from before the key had)."""
+MEMBERS_MUST_AGREE = ("action_levels", "max_speed", "step_seconds", "frame_spacing", "goal_features")
+"""What the runs of an ensemble must share besides the network's inputs and outputs: what it sees and flies."""
 
 
 def parse_member(spec: str, default_weights: str) -> tuple[str, str]:
@@ -99,11 +97,10 @@ def load_members(specs: list[str], default_weights: str) -> list[tuple[str, str,
             if a != b:
                 raise ValueError(f"{run_dir}/run.json: network.{key} is {b}, {first_dir} has {a}: "
                                  "the members of an ensemble must take the same inputs")
-        for key, before in MEMBERS_MUST_AGREE.items():
-            theirs, ours = first["env"].get(key, before), record["env"].get(key, before)
-            if theirs != ours:
-                raise ValueError(f"{run_dir}/run.json: env.{key} is {ours!r}, {first_dir} has {theirs!r}: the "
-                                 "members of an ensemble must see and fly alike")
+        for key in MEMBERS_MUST_AGREE:
+            if first["env"].get(key) != record["env"].get(key):
+                raise ValueError(f"{run_dir}/run.json: env.{key} is {record['env'].get(key)!r}, {first_dir} has "
+                                 f"{first['env'].get(key)!r}: the members of an ensemble must see and fly alike")
     return members
 
 
@@ -168,7 +165,6 @@ def make_card(record: dict, net: QNetwork, onnx_path: Path, sha256: str, weights
         "heads": list(HEAD_NAMES),
         "max_speed": env["max_speed"],
         "step_seconds": env["step_seconds"],
-        "heading": env.get("heading", "hold"),  # how the nose moved in training: `fly` moves it the same way
         "frame_interval": round(float(env.get("frame_interval", env["step_seconds"])), 6),
         "goal_features": env["goal_features"],
         **({"world": env["world"]} if "world" in env else {}),  # the camera and world ranges it trained in

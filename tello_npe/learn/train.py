@@ -68,7 +68,6 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from tello_npe.actions import HEADING_MODES
 from tello_npe.apf import ESCAPE_SIDES
 from tello_npe.fuzzy import memberships
 from tello_npe.learn.demonstrations import (collect_demonstrations, demonstration_capacity, l2_penalty,
@@ -135,9 +134,6 @@ class Settings:
     """simulated seconds per step"""
     max_speed: float = 1.0
     """m/s of the outer action level"""
-    heading: str = "hold"
-    """how the nose moves (tello_npe.actions.HEADING_MODES): "hold", the start's heading held, or "follow",
-    turned toward the sideways part of the commanded motion so that the camera looks where the drone goes"""
 
     learning_rate: float = 1e-4
     """Adam learning rate (the paper: 1e-4)"""
@@ -353,7 +349,7 @@ ALPHA_KEYS = ("alpha_start", "alpha_increment", "alpha_interval", "alpha_cap")
 
 CHOICES = {"method": ["imitation", "npe", "d3qn", "ppo", "bc", "d3qn-lfd"],
            "randomization": ["nominal", "training", "stress", "training-narrow"], "td_loss": ["mse", "huber"],
-           "heading": list(HEADING_MODES), "teacher": list(TEACHERS), "teacher_escape": list(ESCAPE_SIDES), "imitation_targets": ["level", "fuzzy"],
+           "teacher": list(TEACHERS), "teacher_escape": list(ESCAPE_SIDES), "imitation_targets": ["level", "fuzzy"],
            "observation": ["camera", "laser"], "ppo_reward": ["simple", "risk-seeker", "heuristic"]}
 """The values a text setting may take."""
 
@@ -409,6 +405,7 @@ DELETED_SETTINGS = {
     "aux_rays": 0, "aux_range": 4.0, "aux_weight": 10.0, "goal_stack": False, "weight_averages": "",
     "snapshot_minutes": 0.0, "teacher_repulsion_gain": 1.0, "teacher_extra_margin": 0.0, "teacher_swirl": 1.0,
     "teacher_view_deg": 0.0, "teacher_memory": False, "teacher_cone_deg": 0.0, "supervised": False,
+    "heading": "hold",  # "follow" turned the nose toward the motion: docs/lab-notes/heading-round.md
 }
 """Settings measured as no gain or worse and deleted (docs/lab-notes/training-rounds.md), with the value at which
 each did nothing: a run record or model card that holds that value trained as today's code does."""
@@ -726,7 +723,7 @@ def make_env(arena: str, s: Settings, max_steps: int | None = None, render_frame
                        max_steps=max_steps or s.max_steps, step_seconds=s.step_seconds, max_speed=s.max_speed,
                        frame_spacing=s.frame_spacing, teacher=s.teacher, teacher_escape=s.teacher_escape,
                        surprise=s.surprise, supervised=s.fenced > 0, map_obstacles=False,
-                       supervised_share=s.fenced, render_frames=render_frames, heading_mode=s.heading)
+                       supervised_share=s.fenced, render_frames=render_frames)
 
 
 def env_description(env, s: Settings) -> dict:
@@ -755,7 +752,6 @@ def env_description(env, s: Settings) -> dict:
         "action_levels": list(actions.LEVELS),
         "max_speed": s.max_speed,
         "step_seconds": s.step_seconds,
-        "heading": s.heading,
         "frame_spacing": s.frame_spacing,
         "frame_interval": round(s.frame_spacing * s.step_seconds, 6),
         "max_steps": s.max_steps,

@@ -46,7 +46,7 @@ import math
 import numpy as np
 import onnxruntime as ort
 
-from tello_npe.actions import HEADING_MODES, LEVELS
+from tello_npe.actions import LEVELS
 
 CARD_FORMAT = "tello-npe/model-card/1"
 """Value of the card's `format` field that this runtime reads."""
@@ -271,8 +271,6 @@ class Policy:
         for field, value in numbers.items():
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
                 self._fail(field, f"is {value!r}, must be a positive finite number")
-        if card.get("heading", "hold") not in HEADING_MODES:
-            self._fail("heading", f"is {card['heading']!r}, the flight flies one of {', '.join(HEADING_MODES)}")
 
     def _read_output_specs(self) -> list[tuple[str, str, list, str]]:
         """(head, output name, card shape, card dtype) per head; a card without them: [batch, levels], float32."""
@@ -404,12 +402,6 @@ class Policy:
     def step_seconds(self) -> float:
         """Seconds between decisions in training."""
         return float(self.card["step_seconds"])
-
-    @property
-    def heading_mode(self) -> str:
-        """How the nose moved in training (tello_npe.actions.HEADING_MODES): "hold", the heading held (cards without
-        the field), or "follow", turned toward the commanded motion. The flight commands the same."""
-        return str(self.card.get("heading", "hold"))
 
     @property
     def frame_interval(self) -> float:
