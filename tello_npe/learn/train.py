@@ -1014,10 +1014,33 @@ def _start_from(learner: Learner, s: Settings, quiet: bool) -> None:
     """init_from: the exported policy's network into the online and target networks."""
     from tello_npe.learn.warm_start import load_onnx_member
 
-    member = load_onnx_member(resolve_model(s.init_from), learner.online, s.seed)
+    path = resolve_model(s.init_from)
+    deeper = _deeper_stack_than(path, s)
+    member = load_onnx_member(path, learner.online, s.seed, widen_frames=deeper)
     learner.target.load_state_dict(learner.online.state_dict())
     if not quiet:
-        print(f"starting from {s.init_from} (member {member})", flush=True)
+        widened = f", its {deeper} frames the newest of {s.frame_stack}" if deeper else ""
+        print(f"starting from {s.init_from} (member {member}{widened})", flush=True)
+
+
+def _deeper_stack_than(path: Path, s: Settings) -> int:
+    """The exported network's frame stack where this run stacks more frames at the same interval, else 0.
+
+    Only then can its first convolution be widened (warm_start.widen_first_conv): the old frames' times
+    must be the newest frames' times of the deeper stack. The card next to the graph says them.
+    """
+    card_path = path.with_suffix(".json")
+    if not card_path.is_file():
+        return 0
+    card = json.loads(card_path.read_text())
+    stack, interval = card.get("frame_stack"), card.get("frame_interval")
+    if not isinstance(stack, int) or stack >= s.frame_stack:
+        return 0
+    if interval is None or abs(float(interval) - s.frame_spacing * s.step_seconds) > 1e-6:
+        raise ConfigError(f"init_from {s.init_from}: its {stack} frames are {interval} s apart "
+                          f"({card_path}: frame_interval), this run's {s.frame_stack} frames "
+                          f"{s.frame_spacing * s.step_seconds:g} s: a deeper stack can only start from the same interval")
+    return stack
 
 
 def _note_unseen_edge(cfg: NetworkConfig, quiet: bool) -> None:
