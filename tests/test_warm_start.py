@@ -79,11 +79,11 @@ def test_widening_refuses_what_is_not_a_deeper_stack_of_colour_frames():
 
 
 def test_a_deeper_stack_at_another_interval_is_refused_before_training(tmp_path):
-    import json
+    import shutil
 
     from tello_npe.learn.train import ConfigError, _deeper_stack_than
 
-    (tmp_path / "m.json").write_text(json.dumps({"frame_stack": 4, "frame_interval": 0.9}))
+    shutil.copy(MODELS / "npe.json", tmp_path / "m.json")  # 4 frames 0.9 s apart
     assert _deeper_stack_than(tmp_path / "m.onnx", Settings(frame_stack=6, frame_spacing=3)) == 4
     assert _deeper_stack_than(tmp_path / "m.onnx", Settings(frame_stack=4, frame_spacing=3)) == 0
     with pytest.raises(ConfigError, match="frame_interval"):

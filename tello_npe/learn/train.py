@@ -77,7 +77,7 @@ from tello_npe.learn.mirror import mirror_batch
 from tello_npe.learn.network import NetworkConfig, QNetwork
 from tello_npe.learn.memory import DemoReplay, FrameReplay, augment_torch
 from tello_npe.learn.schedule import AlphaSchedule, linear
-from tello_npe.policy.runtime import resolve_model
+from tello_npe.policy.runtime import card_path_for, load_card, resolve_model
 from tello_npe.route import TEACHERS
 from tello_npe.tomlfile import read_toml, table_values
 
@@ -1016,7 +1016,7 @@ def _start_from(learner: Learner, s: Settings, quiet: bool) -> None:
 
     path = resolve_model(s.init_from)
     deeper = _deeper_stack_than(path, s)
-    member = load_onnx_member(path, learner.online, s.seed, widen_frames=deeper)
+    member = load_onnx_member(path, learner.online, s.seed, widen_frames=bool(deeper))
     learner.target.load_state_dict(learner.online.state_dict())
     if not quiet:
         widened = f", its {deeper} frames the newest of {s.frame_stack}" if deeper else ""
@@ -1029,10 +1029,10 @@ def _deeper_stack_than(path: Path, s: Settings) -> int:
     Only then can its first convolution be widened (warm_start.widen_first_conv): the old frames' times
     must be the newest frames' times of the deeper stack. The card next to the graph says them.
     """
-    card_path = path.with_suffix(".json")
+    card_path = card_path_for(path)
     if not card_path.is_file():
         return 0
-    card = json.loads(card_path.read_text())
+    card = load_card(card_path)
     stack, interval = card.get("frame_stack"), card.get("frame_interval")
     if not isinstance(stack, int) or stack >= s.frame_stack:
         return 0
