@@ -4,6 +4,7 @@ layouts, two Ray workers) that trains, exports, evaluates and writes the page wi
 from __future__ import annotations
 
 import json
+import math
 import subprocess
 import sys
 from pathlib import Path
@@ -11,7 +12,8 @@ from pathlib import Path
 import pytest
 
 from tello_npe import cli
-from tello_npe.learn.compare import ALIASES, METHODS, CompareError, mean_spread, parse_methods
+from tello_npe.learn.compare import (ALIASES, METHODS, CompareError, mean_error, mean_spread, parse_methods,
+                                     success_margin)
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -55,6 +57,54 @@ def test_mean_and_spread_over_seeds():
     assert mean_spread([0.5, 0.7, 0.9], "pct") == "70% ± 20"
     assert mean_spread([12.0], "f1") == "12.0"
     assert mean_spread([None, float("nan")], "f2") == "-"
+
+
+def test_the_error_of_a_mean_is_the_seeds_spread_or_the_binomial_error_whichever_is_larger():
+    mean, se = mean_error([0.5, 0.7, 0.9], 100)
+    assert mean == pytest.approx(0.7) and se == pytest.approx(0.2 / 3 ** 0.5)  # the seeds' spread dominates
+    mean, se = mean_error([0.5, 0.5, 0.5], 100)  # no spread: the binomial error of 300 layouts, p = 151 / 302
+    assert mean == 0.5 and se == pytest.approx((0.5 * 0.5 / 300) ** 0.5)
+    mean, se = mean_error([0.0], 100)  # one run at 0%: p = 1 / 102, not a zero error
+    assert mean == 0.0 and se == pytest.approx(((1 / 102) * (101 / 102) / 100) ** 0.5)
+    assert all(map(math.isnan, mean_error([None, float("nan")], 100)))
+
+
+def test_a_margin_is_ahead_or_behind_only_beyond_twice_the_error_of_the_difference():
+    d, bound, verdict = success_margin([0.56, 0.60, 0.52], [0.30, 0.32, 0.28], 100)
+    assert d == pytest.approx(0.26) and verdict == "ahead"
+    # both errors binomial (p = 169 / 302 and 91 / 302): the seeds' spreads, 0.023 and 0.012, are smaller
+    se_a, se_b = ((169 / 302) * (133 / 302) / 300) ** 0.5, ((91 / 302) * (211 / 302) / 300) ** 0.5
+    assert bound == pytest.approx(2 * (se_a ** 2 + se_b ** 2) ** 0.5)
+    assert success_margin([0.30, 0.32, 0.28], [0.56, 0.60, 0.52], 100)[2] == "behind"
+    assert success_margin([0.50, 0.90, 0.10], [0.40, 0.40, 0.40], 100)[2] == "within the error"  # seeds disagree
+    assert success_margin([0.5], [], 100)[2] == "not evaluated"
+
+
+def test_the_page_sets_npe_best_against_every_other_learned_arm_with_its_verdict(tmp_path):
+    from tello_npe.learn.compare import make_plan, write_page
+
+    args = cli.build_parser("compare").parse_args([
+        "compare", "--methods", "apf,bc,npe-paper,npe-best", "--seeds", "0,1,2", "--episodes", "100",
+        "--arenas", "complex,trap", "--runs", str(tmp_path / "runs"), "--out", str(tmp_path / "results.md"),
+        "--trajectories", ""])
+    plan = make_plan(args)
+    rates = {"bc": {"complex": [0.30, 0.32, 0.28], "trap": [0.10, 0.14, 0.12]},
+             "npe-paper": {"complex": [0.60, 0.50, 0.55], "trap": [0.12, 0.10, 0.14]},
+             "npe-best": {"complex": [0.56, 0.60, 0.52], "trap": [0.30, 0.0, 0.0]}}
+    results = {}
+    for (method, run, arena), job in plan.eval_jobs.items():
+        if method == "apf":
+            continue
+        seed = int(run.split("_s")[1].split("_")[0])
+        results[job] = {"name": job, "status": "done",
+                        "output": {arena: {"episodes": 100, "success_rate": rates[method][arena][seed]}}}
+    text = write_page(plan, results)[0].read_text()
+    section = text.split("## `npe-best` against the other learned methods\n", 1)[1].split("\n## ", 1)[0]
+    rows = [line for line in section.splitlines() if line.startswith("| `")]
+    assert rows[0].startswith("| `bc` | 3 | +26 ± ") and rows[0].split(" | ")[2].endswith(": ahead")
+    assert rows[0].endswith(": within the error |")  # trap: npe-best's seeds disagree (30, 0, 0%)
+    assert rows[1].startswith("| `npe-paper` | 3 | +1 ± ") and rows[1].endswith(": within the error |")
+    assert len(rows) == 2  # the teacher is not a learned arm
 
 
 @pytest.mark.parametrize("argv, message", [

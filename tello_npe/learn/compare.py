@@ -636,6 +636,37 @@ def mean_spread(values: list, kind: str) -> str:
     return f"{_fmt(m, kind)} ± {_fmt(sd, kind)}"
 
 
+def mean_error(rates: list[float], episodes: int) -> tuple[float, float]:
+    """A method's mean success over its seeds' runs and the standard error of that mean.
+
+    The error is the larger of the seeds' spread (sd / sqrt(n), n - 1 in the sd; none with one run) and the binomial
+    error of the pooled episodes, with p = (successes + 1) / (n E + 2) so that 0% and 100% still carry one.
+    """
+    xs = [float(r) for r in rates if r is not None and math.isfinite(float(r))]
+    if not xs or episodes < 1:
+        return math.nan, math.nan
+    n, mean = len(xs), float(np.mean(xs))
+    spread = float(np.std(xs, ddof=1)) / math.sqrt(n) if n > 1 else 0.0
+    p = (mean * n * episodes + 1) / (n * episodes + 2)
+    return mean, max(spread, math.sqrt(p * (1 - p) / (n * episodes)))
+
+
+def success_margin(a: list[float], b: list[float], episodes: int) -> tuple[float, float, str]:
+    """(d, bound, verdict) for method A against B on one arena: d the difference of mean success, bound twice the
+    standard error of d; 'ahead' when d > bound, 'behind' when d < -bound, else 'within the error'
+    (docs/lab-notes/three-seeds-round.md)."""
+    mean_a, se_a = mean_error(a, episodes)
+    mean_b, se_b = mean_error(b, episodes)
+    if not (math.isfinite(mean_a) and math.isfinite(mean_b)):
+        return math.nan, math.nan, "not evaluated"
+    d, bound = mean_a - mean_b, 2 * math.sqrt(se_a ** 2 + se_b ** 2)
+    return d, bound, "ahead" if d > bound else "behind" if d < -bound else "within the error"
+
+
+MARGIN_REFERENCES = ("npe-best", "npe-paper")
+"""The arm the page sets against every other learned one: NPE-DRL with the best schedule, else the paper's."""
+
+
 def _table(header: list[str], rows: list[list[str]]) -> str:
     lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
     return "\n".join(lines + ["| " + " | ".join(r) + " |" for r in rows])
@@ -794,6 +825,26 @@ def write_page(plan: Plan, results: dict[str, dict], runner: Runner | None = Non
     if never:
         L += [f"Never reached the goal on any layout of any arena: {', '.join(f'`{n}`' for n in never)}.", ""]
     L += ["Methods: " + "; ".join(f"`{m.name}`: {m.label}" for m in plan.methods) + ".", ""]
+
+    reference = next((m for name in MARGIN_REFERENCES for m in learned
+                      if m.name == name and any(data[m.name]["cells"].values())), None)
+    others = [m for m in learned if reference is not None and m is not reference]
+    if reference is not None and others:
+        ref_rates = {a: [c.get("success_rate") for c in data[reference.name]["cells"][a]] for a in plan.arenas}
+        L += [f"## `{reference.name}` against the other learned methods", "",
+              f"Success of `{reference.name}` less the other method's (means over their runs, percentage points), "
+              "± twice the standard error of that difference; *ahead* or *behind* where the difference is beyond "
+              "it. A method's error is the larger of its seeds' spread (sd / sqrt(runs)) and the binomial error of "
+              "its pooled layouts (docs/lab-notes/three-seeds-round.md); with one run there is no spread to read.", ""]
+        rows = []
+        for m in others:
+            row = [f"`{m.name}`", str(len(data[m.name]["cells"][plan.arenas[0]]))]
+            for arena in plan.arenas:
+                d, bound, verdict = success_margin(ref_rates[arena], [c.get("success_rate") for c in
+                                                                      data[m.name]["cells"][arena]], plan.episodes)
+                row.append(verdict if not math.isfinite(d) else f"{100 * d:+.0f} ± {100 * bound:.0f}: {verdict}")
+            rows.append(row)
+        L += [_table(["against", "its runs", *plan.arenas], rows), ""]
 
     if learned:
         L += ["## Learning curves", ""]
