@@ -294,7 +294,13 @@ def kill_scenario(work: str, guard: bool = True) -> dict:
                     break
             time.sleep(0.01)
         time.sleep(1.0)  # the guard's last words
-        rates = [(z0 - z1) / (t1 - t0) for (t0, z0), (t1, z1) in zip(heights, heights[5:]) if t1 > t0]
+        # descent over at least 0.3 s of the reader's clock: a pose delivered late and the next on time would make
+        # a 50 ms window read a 0.5 m/s landing as 1 m/s; a fall from 1 m (2.2 m/s on average) still reads as one
+        rates = []
+        for i, (t0, z0) in enumerate(heights):
+            later = next(((t1, z1) for t1, z1 in heights[i + 1:] if t1 - t0 >= 0.3), None)
+            if later is not None:
+                rates.append((z0 - later[1]) / (later[0] - t0))
         out = {"flying_at": [round(float(v), 3) for v in before.position], "landed_after_s": landed_at,
                "last_position": [round(float(v), 3) for v in source.latest("tello1").position],
                "max_descent_m_s": max(rates) if rates else None, "final_z": heights[-1][1] if heights else None,
