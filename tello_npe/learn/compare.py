@@ -828,8 +828,8 @@ def write_page(plan: Plan, results: dict[str, dict], runner: Runner | None = Non
 
     reference = next((m for name in MARGIN_REFERENCES for m in learned
                       if m.name == name and any(data[m.name]["cells"].values())), None)
-    others = [m for m in learned if reference is not None and m is not reference]
-    if reference is not None and others:
+    others = [m for m in learned if m is not reference] if reference is not None else []
+    if others:
         ref_rates = {a: [c.get("success_rate") for c in data[reference.name]["cells"][a]] for a in plan.arenas}
         L += [f"## `{reference.name}` against the other learned methods", "",
               f"Success of `{reference.name}` less the other method's (means over their runs, percentage points), "
