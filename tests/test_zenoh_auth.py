@@ -226,14 +226,18 @@ def test_a_squatter_on_the_port_is_neither_joined_nor_believed(creds_file):
                        zenoh_listen=[endpoint]).start()
         with PoseSource("loopback", connect=[endpoint]) as source:
             assert wait_until(lambda: bool(hub.info.peers_zid()), 3.0), "the flight connects to the squatter"
+            key = wire.pose_key("tello1")
+            publisher = hub.declare_publisher(key)
+            # Connected is not yet subscribed: a put before the flight's subscription reaches the squatter is
+            # routed nowhere (seen under CI load), so wait for the match before counting refusals.
+            assert wait_until(lambda: publisher.matching_status.matching, 3.0), "the flight subscribes"
             # unsigned, and signed with a key of the squatter's own
             for i in range(30):
                 payload = forged(1000 + i, (1.0, 0.5 + 0.01 * i, 1.0))
-                key = wire.pose_key("tello1")
                 att = wire.attachment(b"squatter", key, payload, b"k" * 32 if i % 2 else None)
-                hub.put(key, payload, attachment=att)
+                publisher.put(payload, attachment=att)
                 time.sleep(0.005)
-            assert wait_until(lambda: source.unauthenticated >= 30, 2.0)
+            assert wait_until(lambda: source.unauthenticated >= 30, 3.0)
             assert source.latest("tello1") is None and source.is_stale("tello1")
             assert source.suspect("tello1")
             events = source.take_events()
