@@ -107,8 +107,31 @@ def test_the_page_sets_npe_best_against_every_other_learned_arm_with_its_verdict
     assert len(rows) == 2  # the teacher is not a learned arm
 
 
+def test_method_seeds_trains_those_methods_with_their_own_seeds_and_the_page_says_so(tmp_path):
+    from tello_npe.learn.compare import make_plan, write_page
+
+    args = cli.build_parser("compare").parse_args([
+        "compare", "--methods", "apf,bc,ppo-laser", "--seeds", "0,1,2", "--method-seeds", "ppo-laser=0",
+        "--method-seeds", "bc=1,2", "--episodes", "100", "--arenas", "complex", "--runs", str(tmp_path / "runs"),
+        "--out", str(tmp_path / "results.md"), "--trajectories", ""])
+    plan = make_plan(args)
+    trainings = sorted(j.name for j in plan.jobs if j.name.startswith("train/"))
+    assert trainings == ["train/bc_s1_20min", "train/bc_s2_20min", "train/ppo-laser-heuristic_s0_20min",
+                         "train/ppo-laser-risk-seeker_s0_20min", "train/ppo-laser-simple_s0_20min"]
+    assert "--method-seeds ppo-laser=0 --method-seeds bc=1,2" in plan.command
+    results = {job: {"name": job, "status": "done", "output": {"complex": {"episodes": 100, "success_rate": 0.3}}}
+               for (method, run, arena), job in plan.eval_jobs.items() if method != "apf"}
+    text = write_page(plan, results)[0].read_text()
+    assert ("seeds 0, 1, 2; `ppo-laser-simple`, `ppo-laser-risk-seeker`, `ppo-laser-heuristic`: seed 0 only; "
+            "`bc`: seeds 1, 2 only)") in text
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--methods", "apf,sac"], "--methods: unknown method 'sac'"),
+    (["--methods", "apf,bc", "--method-seeds", "ppo=0"], "--method-seeds ppo=...: ppo-laser-simple is not in --methods"),
+    (["--methods", "apf,bc", "--method-seeds", "apf=0"], "--method-seeds apf=...: apf trains no run here (the teacher)"),
+    (["--methods", "bc", "--method-seeds", "bc=0,x"], "--method-seeds bc=0,x: --seeds: comma-separated whole numbers"),
+    (["--methods", "bc", "--method-seeds", "sac=0"], "--method-seeds: unknown method 'sac'"),
     (["--reuse", "imitation=/nonexistent/run"], "--reuse imitation=/nonexistent/run: no such run folder"),
     (["--methods", "apf", "--reuse", "bc=/tmp"], "--reuse bc=...: bc is not in --methods"),
     (["--arenas", "simple,atlantis"], "--arenas: atlantis: no such arena file"),

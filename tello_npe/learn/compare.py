@@ -167,6 +167,11 @@ class Plan:
     """(method, run name, arena) -> job name"""
     trajectory_jobs: dict[str, tuple[str, Path]] = field(default_factory=dict)
     """method -> (job name, JSON file)"""
+    method_seeds: dict[str, list[int]] = field(default_factory=dict)
+    """method -> its training seeds where --method-seeds gives them in place of `seeds`"""
+
+    def seeds_of(self, method: str) -> list[int]:
+        return self.method_seeds.get(method, self.seeds)
 
     @property
     def pictures(self) -> Path:
@@ -202,7 +207,8 @@ def parse_seeds(text: str) -> list[int]:
 def parse_pairs(texts: list[str], flag: str) -> list[tuple[str, str]]:
     pairs = []
     for text in texts:
-        for item in [t.strip() for t in text.split(",") if t.strip()] if flag != "--reuse" else [text]:
+        whole = flag in ("--reuse", "--method-seeds")  # their values are comma-separated lists themselves
+        for item in [text] if whole else [t.strip() for t in text.split(",") if t.strip()]:
             key, sep, value = item.partition("=")
             if not sep or not key.strip() or not value.strip():
                 raise CompareError(f"{flag}: expected NAME=VALUE, got {item!r}")
@@ -292,6 +298,23 @@ def make_plan(args: argparse.Namespace) -> Plan:
             check_reused(METHODS[name], path)
             if path not in reuse.setdefault(name, []):
                 reuse[name].append(path)
+    method_seeds: dict[str, list[int]] = {}
+    for name, value in parse_pairs(args.method_seeds, "--method-seeds"):
+        names = ALIASES.get(name, [name])
+        if any(n not in METHODS for n in names):
+            raise CompareError(f"--method-seeds: unknown method {name!r} (known: {', '.join(METHODS)}; or "
+                               f"{', '.join(ALIASES)})")
+        try:
+            chosen_seeds = parse_seeds(value)
+        except CompareError as e:
+            raise CompareError(f"--method-seeds {name}={value}: {e}") from None
+        for n in names:
+            if n not in chosen:
+                raise CompareError(f"--method-seeds {name}=...: {n} is not in --methods")
+            if METHODS[n].kind == "apf" or n in reuse:
+                raise CompareError(f"--method-seeds {name}=...: {n} trains no run here "
+                                   f"({'the teacher' if METHODS[n].kind == 'apf' else 'its runs are --reuse'})")
+            method_seeds[n] = chosen_seeds
     train_args = shlex.split(args.train_args or "")
     for flag in ("--seed", "--max-minutes", "--out", "--config", "--resume"):
         if flag in train_args:
@@ -304,7 +327,7 @@ def make_plan(args: argparse.Namespace) -> Plan:
         raise CompareError(f"--out {out}: the page is a .md file (its pictures go to {out.with_suffix('')}/)")
     plan = Plan(methods, seeds, float(args.minutes), int(args.episodes), arenas, eval_seeds, runs_dir, out,
                 [(a, eval_seeds[a]) for a in trajectory_arenas], int(args.trajectory_layouts), train_args,
-                command_line(args))
+                command_line(args), method_seeds=method_seeds)
     for m in methods:
         if m.kind == "apf":
             plan.runs[m.name] = []
@@ -321,7 +344,7 @@ def make_plan(args: argparse.Namespace) -> Plan:
         if m.name in reuse:
             runs = [Run(m, _record_seed(p), p, True) for p in reuse[m.name]]
         else:
-            for seed in seeds:
+            for seed in plan.seeds_of(m.name):
                 path = runs_dir / f"{m.name}_s{seed}_{plan.minutes:g}min"
                 run = Run(m, seed, path, False)
                 run.train_job = f"train/{run.name}"
@@ -365,6 +388,8 @@ def command_line(args: argparse.Namespace) -> str:
     words += ["--runs", args.runs, "--out", args.out]
     for pair in args.reuse:
         words += ["--reuse", pair]
+    for pair in args.method_seeds:
+        words += ["--method-seeds", pair]
     words += ["--address", args.address] if args.address else ["--jobs", str(args.jobs)]
     if args.train_args:
         words += ["--train-args", args.train_args]
@@ -738,6 +763,12 @@ def write_page(plan: Plan, results: dict[str, dict], runner: Runner | None = Non
           "docs/training.md, \"The comparison: `tello-npe compare`\").", ""]
     L += ["## What was run", ""]
     seeds_text = ", ".join(map(str, plan.seeds))
+    by_seeds: dict[tuple[int, ...], list[str]] = {}
+    for name, chosen_seeds in plan.method_seeds.items():
+        by_seeds.setdefault(tuple(chosen_seeds), []).append(f"`{name}`")
+    for chosen_seeds, names in by_seeds.items():
+        seeds_text += (f"; {', '.join(names)}: seed{'s' if len(chosen_seeds) > 1 else ''} "
+                       f"{', '.join(map(str, chosen_seeds))} only")
     L.append(f"- **Methods**: {', '.join(f'`{m.name}`' for m in plan.methods)}.")
     if trained_here:
         L.append(f"- **Training**: one run per method and seed (seeds {seeds_text}), **{plan.minutes:g} minutes** of "
@@ -1073,6 +1104,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--reuse", action="append", default=[], metavar="METHOD=RUNDIR[,RUNDIR]",
                         help="evaluate these existing run folders as METHOD's runs instead of training it (e.g. "
                              "imitation=runs/cmp_imitation); repeatable")
+    parser.add_argument("--method-seeds", action="append", default=[], metavar="METHOD=SEEDS",
+                        help="train METHOD (a name or an alias such as ppo) with these seeds in place of --seeds "
+                             "(e.g. ppo=0: the page says so, and the error of a method with one run is its "
+                             "layouts' binomial error alone); repeatable")
     parser.add_argument("--jobs", type=int, default=2,
                         help="jobs at a time: the CPUs of the local Ray cluster (default 2, one per core here)")
     parser.add_argument("--address", default=None,
