@@ -179,14 +179,18 @@ class Plan:
         return self.out.with_suffix("")
 
 
+def expand_method(word: str, flag: str) -> list[str]:
+    """The methods a name or an alias (ppo, ppo-laser, ...) stands for; an unknown one is refused under `flag`."""
+    names = ALIASES.get(word, [word])
+    if any(n not in METHODS for n in names):
+        raise CompareError(f"{flag}: unknown method {word!r} (known: {', '.join(METHODS)}; or {', '.join(ALIASES)})")
+    return names
+
+
 def parse_methods(text: str) -> list[Method]:
     names: list[str] = []
     for word in [w.strip() for w in text.split(",") if w.strip()]:
-        expanded = ALIASES.get(word, [word])
-        for name in expanded:
-            if name not in METHODS:
-                raise CompareError(f"--methods: unknown method {word!r} (known: {', '.join(METHODS)}; or "
-                                   f"{', '.join(ALIASES)})")
+        for name in expand_method(word, "--methods"):
             if name not in names:
                 names.append(name)
     if not names:
@@ -300,10 +304,7 @@ def make_plan(args: argparse.Namespace) -> Plan:
                 reuse[name].append(path)
     method_seeds: dict[str, list[int]] = {}
     for name, value in parse_pairs(args.method_seeds, "--method-seeds"):
-        names = ALIASES.get(name, [name])
-        if any(n not in METHODS for n in names):
-            raise CompareError(f"--method-seeds: unknown method {name!r} (known: {', '.join(METHODS)}; or "
-                               f"{', '.join(ALIASES)})")
+        names = expand_method(name, "--method-seeds")
         try:
             chosen_seeds = parse_seeds(value)
         except CompareError as e:
