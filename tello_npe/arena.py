@@ -539,6 +539,14 @@ def arena_path(name_or_path: str | Path) -> Path:
     return p
 
 
+HELDOUT_DIR = ARENA_DIR / "heldout"
+
+
+def is_held_out(name_or_path: str | Path) -> bool:
+    """Whether the arena is one of the held-out families (tello_npe/arenas/heldout/), which no training uses."""
+    return arena_path(name_or_path).resolve().parent == HELDOUT_DIR.resolve()
+
+
 def load_arena(name_or_path: str | Path) -> Arena:
     """Load a built-in arena by name (simple, complex, lab) or any arena TOML file."""
     path = arena_path(name_or_path)

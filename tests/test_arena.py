@@ -211,8 +211,8 @@ def test_generator_extensions_name_the_bad_key(change, where, problem):
         parse_arena(data, "w.toml")
 
 
-@pytest.mark.parametrize("name", ["rooms", "corridor", "columns", "heldout/office", "heldout/warehouse",
-                                  "heldout/storeroom"])
+@pytest.mark.parametrize("name", ["rooms", "corridor", "columns", "halls", "depots", "heldout/office",
+                                  "heldout/warehouse", "heldout/storeroom", "heldout/lounge"])
 def test_room_families_load_and_lay_out(name):
     import numpy as np
 

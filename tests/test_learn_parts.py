@@ -407,6 +407,7 @@ def test_a_recipe_file_with_flags_over_it(tmp_path):
                                              "npe's: d3qn holds alpha at 1"),
     ("image_size = 8\n", "key 'image_size': a 8 px image is too small for conv kernels 8,5"),
     ("shift_pixels = 2\n", "unknown key 'shift_pixels'"),
+    ("arena = \"lab,heldout/lounge\"\n", "key 'arena': heldout/lounge is a held-out family"),
     ("batch_size = \n", "not valid TOML"),
 ])
 def test_a_bad_recipe_is_refused_in_one_line_naming_file_and_key(tmp_path, capsys, body, message):
@@ -431,6 +432,7 @@ def test_a_bad_recipe_is_refused_in_one_line_naming_file_and_key(tmp_path, capsy
     (["--config", "guided", "--alpha-increment", "0"], "--alpha-increment: method npe, but alpha never rises above 0"),
     (["--learning-rate", "-1"], "--learning-rate must be > 0, got -1.0"),
     (["--conv-kernels", "8,x"], "--conv-kernels must be comma-separated whole numbers > 0, got '8,x'"),
+    (["--arena", "rooms,heldout/office"], "--arena: heldout/office is a held-out family (tello_npe/arenas/heldout/)"),
     (["--camera-margin-deg", "4"], "--camera-margin-deg: camera_margin_deg 4 must be 0, or above 0 with a camera "
                                    "file to draw around"),
 ])

@@ -18,7 +18,7 @@ def test_cells_cover_the_issue_and_load():
     cells = suite.robustness_cells()
     groups = {c.group for c in cells}
     assert groups == {"home", "held-out", "perturbation", "everything"}
-    assert {c.name for c in cells if c.group == "held-out"} == {"office", "storeroom", "warehouse"}
+    assert {c.name for c in cells if c.group == "held-out"} == {"lounge", "office", "storeroom", "warehouse"}
     names = " ".join(c.name for c in cells if c.group == "perturbation")
     for edge in ("pitch -15", "pitch +5", "fov 60", "fov 85", "latency 0.3", "x0.5", "x1.5", "dim", "bright",
                  "vivid"):

@@ -26,11 +26,10 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from sim.randomize import NOMINAL, STRESS, Randomization
-from tello_npe.arena import ARENA_DIR
+from tello_npe.arena import ARENA_DIR, HELDOUT_DIR
 
 HOME_ARENAS = ("simple", "complex", "lab")
-HELDOUT_ARENAS = tuple(sorted(str(p.relative_to(ARENA_DIR).with_suffix(""))
-                              for p in (ARENA_DIR / "heldout").glob("*.toml")))
+HELDOUT_ARENAS = tuple(sorted(str(p.relative_to(ARENA_DIR).with_suffix("")) for p in HELDOUT_DIR.glob("*.toml")))
 PERTURBATION_ARENAS = ("lab", "complex")
 EVERYTHING_ARENAS = ("lab", "complex") + HELDOUT_ARENAS
 

@@ -69,6 +69,7 @@ import torch
 import torch.nn.functional as F
 
 from tello_npe.apf import ESCAPE_SIDES
+from tello_npe.arena import is_held_out
 from tello_npe.fuzzy import memberships
 from tello_npe.learn.demonstrations import (collect_demonstrations, demonstration_capacity, l2_penalty,
                                             large_margin_loss)
@@ -528,6 +529,10 @@ def check_settings(s: Settings, where) -> None:
         size = (size - k) // stride + 1
     if not s.arenas():
         raise ConfigError(f"{where('arena')} names no arena")
+    held_out = [a for a in s.arenas() if is_held_out(a)]
+    if held_out:
+        raise ConfigError(f"{where('arena')}: {held_out[0]} is a held-out family (tello_npe/arenas/heldout/): no "
+                          "training run uses one, so that it keeps measuring rooms no policy trained in")
     if s.camera and not Path(s.camera).is_file():
         raise ConfigError(f"{where('camera')}: {s.camera}: file not found")
     if s.camera_margin_deg < 0 or (s.camera_margin_deg > 0 and not s.camera):
