@@ -70,14 +70,18 @@ def test_eval_json_is_strict(tmp_path):
     json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard JSON constant {c}"))
 
 
-@pytest.mark.parametrize("case", ["not a model", "missing arena", "missing camera"])
+@pytest.mark.parametrize("case", ["not a model", "missing arena", "missing camera", "memory of the routed teacher",
+                                  "memory without a view"])
 def test_eval_refuses_a_users_mistake_in_one_line(tmp_path, case):
     bad = tmp_path / "bad.onnx"
     bad.write_text("hello")
     args = {"not a model": ["--model", str(bad), "--arena", "lab"],
             "missing arena": ["--model", str(MODEL.with_name("npe_nominal.onnx")), "--arena", "nosuch"],
             "missing camera": ["--model", str(MODEL.with_name("npe_nominal.onnx")), "--camera",
-                               str(tmp_path / "camera.toml")]}[case]
+                               str(tmp_path / "camera.toml")],
+            "memory of the routed teacher": ["--method", "apf", "--teacher", "routed", "--teacher-view-deg", "35",
+                                             "--teacher-memory"],
+            "memory without a view": ["--method", "apf", "--teacher-memory"]}[case]
     out = subprocess.run([sys.executable, "-m", "tello_npe", "eval", "--episodes", "1", *args],
                          capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert out.returncode == 2 and "Traceback" not in out.stderr
@@ -145,15 +149,34 @@ def test_eval_finds_a_project_model_from_any_directory(tmp_path):
 
 def test_teacher_figures_are_lent_between_runs_of_the_same_cells():
     cells = [c for c in suite.robustness_cells() if c.name == "lab"]
-    first = suite.run_suite(str(MODEL.with_name("npe_nominal.onnx")), cells, episodes=2, seed=3, jobs=1,
-                            progress=lambda line: None)
+    model = str(MODEL.with_name("npe_nominal.onnx"))
+    first = suite.run_suite(model, cells, episodes=2, seed=3, jobs=1, progress=lambda line: None)
     seen = []
-    second = suite.run_suite(str(MODEL.with_name("npe_nominal.onnx")), cells, episodes=2, seed=3, jobs=1,
-                             progress=seen.append, teacher_rows=first)
-    assert second[0]["teacher"] == first[0]["teacher"] and len(seen) == 1  # only the policy flew again
-    third = suite.run_suite(str(MODEL.with_name("npe_nominal.onnx")), cells, episodes=2, seed=4, jobs=1,
-                            progress=seen.append, teacher_rows=first)
-    assert len(seen) == 3  # other layouts: the teacher flies them
-    fourth = suite.run_suite(str(MODEL.with_name("npe_nominal.onnx")), cells, episodes=2, seed=3, jobs=1,
-                             progress=seen.append, teacher_rows=first, teacher="routed")
-    assert len(seen) == 5 and fourth[0]["teacher_kind"] == "routed"  # another teacher: it flies them
+    flown = lambda: [line for line in seen if line.startswith("[")]  # noqa: E731  (one line per cell flown)
+    second = suite.run_suite(model, cells, episodes=2, seed=3, jobs=1, progress=seen.append, teacher_rows=first)
+    assert second[0]["teacher"] == first[0]["teacher"] and len(flown()) == 1  # only the policy flew again
+    assert "teacher figures lent for 1 of 1 cells" in seen[0]
+    suite.run_suite(model, cells, episodes=2, seed=4, jobs=1, progress=seen.append, teacher_rows=first)
+    assert len(flown()) == 3  # other layouts: the teacher flies them
+    fourth = suite.run_suite(model, cells, episodes=2, seed=3, jobs=1, progress=seen.append, teacher_rows=first,
+                             teacher="routed")
+    assert len(flown()) == 5 and fourth[0]["teacher_kind"] == "routed"  # another teacher: it flies them
+
+
+def test_a_row_written_before_a_world_field_existed_still_lends_its_teacher():
+    """The fields added to Randomization since a suite JSON was written, at their defaults, draw the same worlds:
+    the row matches today's cell. A world that differs in a value does not."""
+    cells = [c for c in suite.robustness_cells() if c.name == "lab"]
+    teacher = {"success_rate": 0.5}
+    row = {"group": "home", "cell": "lab", "episodes": 2, "seed": 3, "teacher_escape": "drone", "teacher_kind": "apf",
+           "teacher": teacher, "world": {k: v for k, v in cells[0].world.to_dict().items()
+                                         if k not in ("nominal_camera", "narrow_fov_deg", "narrow_fov_probability")}}
+    other = {**row, "world": {**row["world"], "latency_s": [0.3, 0.3]}}
+    assert suite._world_key(row["world"]) == suite._world_key(cells[0].world.to_dict())
+    assert suite._world_key(other["world"]) != suite._world_key(cells[0].world.to_dict())
+    assert suite._world_key({**row["world"], "fog": 1.0}) is None  # a field this version does not know
+    seen = []
+    rows = suite.run_suite(str(MODEL.with_name("npe_nominal.onnx")), cells, episodes=2, seed=3, jobs=1,
+                           progress=seen.append, teacher_rows=[other, row])
+    assert rows[0]["teacher"] == teacher and [line for line in seen if line.startswith("[")] == [
+        f"[1/1] home: lab (policy): success {rows[0]['policy']['success_rate']:.0%}"]

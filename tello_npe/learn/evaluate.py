@@ -277,6 +277,11 @@ def _run(args: argparse.Namespace) -> int:
     if not 0 <= args.surprise <= 5:
         print(f"tello-npe eval: error: --surprise {args.surprise}: 0 to 5 boxes", file=sys.stderr)
         return 2
+    if args.teacher_memory and (args.teacher == "routed" or not args.teacher_view_deg):
+        print("tello-npe eval: error: --teacher-memory limits the plain APF teacher (--teacher apf) to what was in "
+              "its --teacher-view-deg at the stacked frames' times; the routed teacher plans on the whole map",
+              file=sys.stderr)
+        return 2
     camera = None
     if args.camera:
         from tello_npe.camera import load_camera

@@ -105,12 +105,14 @@ def run_suite(model: str, cells: list[Cell], episodes: int, seed: int, jobs: int
     for r in teacher_rows or ():
         if r.get("episodes") == episodes and r.get("seed") == seed and r.get("teacher_escape") == teacher_escape \
                 and r.get("teacher_kind", "apf") == teacher:
-            lent[(r["group"], r["cell"], json.dumps(r["world"], sort_keys=True))] = r["teacher"]
+            lent[(r["group"], r["cell"], _world_key(r["world"]))] = r["teacher"]
     results: dict[tuple[int, str], dict] = {}
     for i, c in enumerate(cells):
-        key = (c.group, c.name, json.dumps(c.world.to_dict(), sort_keys=True))
+        key = (c.group, c.name, _world_key(c.world.to_dict()))
         if key in lent:
             results[(i, "apf")] = lent[key]
+    if teacher_rows is not None:
+        progress(f"teacher figures lent for {len(results)} of {len(cells)} cells; the teacher flies the rest")
     work = [(i, m, model, c, episodes, seed, teacher_escape, camera, teacher, policy_fenced and m == "policy")
             for i, c in enumerate(cells)
             for m in ("policy", "apf") if (i, m) not in results]
@@ -129,6 +131,16 @@ def run_suite(model: str, cells: list[Cell], episodes: int, seed: int, jobs: int
                      "policy_fenced": policy_fenced,
                      "policy": p, "teacher": t, **verdict(c.group, p["success_rate"], t["success_rate"])})
     return rows
+
+
+def _world_key(world: dict) -> str | None:
+    """A cell's world as a comparable string: read through Randomization, so that a row written before a field
+    existed (at its default, which draws the same worlds) matches today's cell; None for a world this version
+    cannot read, which matches nothing."""
+    try:
+        return json.dumps(Randomization.from_dict(world).to_dict(), sort_keys=True)
+    except (TypeError, ValueError):
+        return None
 
 
 def verdict(group: str, policy: float, teacher: float) -> dict:
