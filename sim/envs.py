@@ -59,7 +59,7 @@ from tello_npe.flight.shield import speeds_under
 from tello_npe.flight.supervisor import Geofence, Supervisor, SupervisorConfig
 from tello_npe.flight.tello_link import rc_hold_seconds
 from tello_npe.observation import DEFAULT_DISTANCE_SCALE, CanonicalView, FrameStack, goal_features, preprocess_frame
-from tello_npe.route import TEACHERS, RouteField
+from tello_npe.route import RouteField, check_teacher
 from sim.randomize import NOMINAL, Conditions, Randomization, apply_picture, light_direction, palette_colors
 from sim.surprise import surprise_layout
 from sim.twin import MotionParams, Twin
@@ -99,15 +99,13 @@ class TelloNPEEnv(gym.Env):
         # teacher_memory (with a view limit) makes the teacher repel from the obstacles that were in view
         # at the times of the stacked frames: it knows what the student's observation can know.
         view = None if not teacher_view_deg else math.radians(teacher_view_deg)
-        if teacher_memory and view is None:
-            raise ValueError("TelloNPEEnv: teacher_memory needs teacher_view_deg")
-        self.teacher_memory = bool(teacher_memory)
         # teacher "routed" pulls at a carrot on the shortest path instead of at the goal (tello_npe.route): the
         # same field without its local minima (a box on the line to the goal, a wall with a door, a cup).
-        if teacher not in TEACHERS:
-            raise ValueError(f"TelloNPEEnv: teacher {teacher!r} is none of {', '.join(TEACHERS)}")
-        if teacher == "routed" and teacher_memory:
-            raise ValueError("TelloNPEEnv: teacher_memory limits the plain APF teacher; the routed one reads the map")
+        try:
+            check_teacher(teacher, teacher_view_deg, teacher_memory)
+        except ValueError as e:
+            raise ValueError(f"TelloNPEEnv: {e}") from None
+        self.teacher_memory = bool(teacher_memory)
         self.teacher = teacher
         self._route: RouteField | None = None  # the routed teacher's, built at each reset
         self._seen: list[frozenset[int]] = []  # per step: indices of the obstacles in the teacher's view

@@ -22,6 +22,20 @@ TEACHERS = ("apf", "routed")
 """The teachers a student can learn from: apf, the paper's non-expert field pulled straight at the goal; routed,
 the same field pulled at `RouteField.carrot`."""
 
+
+
+def check_teacher(teacher: str, view_deg: float | None = None, memory: bool = False) -> None:
+    """Refuse a teacher that does not exist or a limit it cannot take (ValueError naming the setting):
+    `memory` (the obstacles in view at the stacked frames' times) needs a view limit, and limits the plain APF
+    only, since the routed teacher plans on the whole map."""
+    if memory and not view_deg:
+        raise ValueError("teacher_memory needs teacher_view_deg")
+    if teacher not in TEACHERS:
+        raise ValueError(f"teacher {teacher!r} is none of {', '.join(TEACHERS)}")
+    if teacher == "routed" and memory:
+        raise ValueError("teacher_memory limits the plain APF teacher; the routed one reads the map")
+
+
 ROUTE_RESOLUTION = 0.15
 """m: grid cell side. Finer than the narrowest gap the generators leave (a 2 m door, 0.9 m aisles)."""
 ROUTE_MARGIN = 0.1

@@ -27,7 +27,7 @@ import numpy as np
 
 from tello_npe.apf import ESCAPE_SIDES
 from tello_npe.flight.shield import shielded_action
-from tello_npe.route import TEACHERS
+from tello_npe.route import TEACHERS, check_teacher
 from tello_npe.learn.episodes import eval_seeds, run_episodes
 
 EVAL_MAX_STEPS = 400  # the paper evaluates with a 400-step limit (200 in training)
@@ -277,10 +277,10 @@ def _run(args: argparse.Namespace) -> int:
     if not 0 <= args.surprise <= 5:
         print(f"tello-npe eval: error: --surprise {args.surprise}: 0 to 5 boxes", file=sys.stderr)
         return 2
-    if args.teacher_memory and (args.teacher == "routed" or not args.teacher_view_deg):
-        print("tello-npe eval: error: --teacher-memory limits the plain APF teacher (--teacher apf) to what was in "
-              "its --teacher-view-deg at the stacked frames' times; the routed teacher plans on the whole map",
-              file=sys.stderr)
+    try:  # the environment would refuse it too, after the model and the arena have loaded
+        check_teacher(args.teacher, args.teacher_view_deg, args.teacher_memory)
+    except ValueError as e:
+        print(f"tello-npe eval: error: {e} (--teacher, --teacher-view-deg, --teacher-memory)", file=sys.stderr)
         return 2
     camera = None
     if args.camera:
