@@ -63,6 +63,7 @@ def test_commands_lost_the_first_time_only(tello_rig):
     assert tello.query_battery() > 0 and tello.query_battery() > 0  # then answered every time
 
 
+@pytest.mark.quiet  # wall-clock bounds on a reply: a loaded machine (the other test processes) stretches them
 def test_delayed_replies(tello_rig):
     tello, mock = tello_rig.tello, tello_rig.mock
     t0 = time.monotonic()
