@@ -59,7 +59,7 @@ from tello_npe.flight.shield import speeds_under
 from tello_npe.flight.supervisor import Geofence, Supervisor, SupervisorConfig
 from tello_npe.flight.tello_link import rc_hold_seconds
 from tello_npe.observation import DEFAULT_DISTANCE_SCALE, CanonicalView, FrameStack, goal_features, preprocess_frame
-from tello_npe.route import RouteField, check_teacher
+from tello_npe.route import RouteField, WallRoute, check_goal_input, check_teacher, mapped_walls
 from sim.randomize import NOMINAL, Conditions, Randomization, apply_picture, light_direction, palette_colors
 from sim.surprise import surprise_layout
 from sim.twin import MotionParams, Twin
@@ -86,7 +86,7 @@ class TelloNPEEnv(gym.Env):
                  render_frames: bool = True, supervised: bool = False, map_obstacles: bool = True,
                  supervised_share: float = 1.0,
                  supervisor: SupervisorConfig | None = None, collision: str = "clearance",
-                 render_mode: str | None = None, seed: int | None = None):
+                 goal_input: str = "goal", render_mode: str | None = None, seed: int | None = None):
         self.arena = arena if isinstance(arena, Arena) else load_arena(arena)
         self.image_size, self.frame_stack = image_size, frame_stack
         self.max_steps, self.step_seconds, self.max_speed = max_steps, step_seconds, max_speed
@@ -107,6 +107,14 @@ class TelloNPEEnv(gym.Env):
             raise ValueError(f"TelloNPEEnv: {e}") from None
         self.teacher_memory = bool(teacher_memory)
         self.teacher = teacher
+        # goal_input "route": the goal vector the policy sees points down the route through the layout's walls
+        # (tello_npe.route.WallRoute, as `fly` plans it on the arena file's walls); "goal": at the goal itself
+        try:
+            check_goal_input(goal_input)
+        except ValueError as e:
+            raise ValueError(f"TelloNPEEnv: {e}") from None
+        self.goal_input = goal_input
+        self._wall_route: WallRoute | None = None  # built at each reset for goal_input "route"
         self._route: RouteField | None = None  # the routed teacher's, built at each reset
         self._seen: list[frozenset[int]] = []  # per step: indices of the obstacles in the teacher's view
         # teacher_escape picks which way the teacher slides round an obstacle (apf.escape_sign): "drone"
@@ -174,6 +182,10 @@ class TelloNPEEnv(gym.Env):
         return {"image": self.frames.stacked(), "goal": self._goal_now.copy()}
 
     def _goal_features(self) -> np.ndarray:
+        """The policy's goal input (`goal_input`), scaled as `tello_npe.observation.goal_features`."""
+        if self._wall_route is not None:
+            return goal_features(*self._wall_route.goal_vector(self.twin.position[:2], self.twin.yaw),
+                                 self.distance_scale)
         return goal_features(*self._goal(), self.distance_scale)
 
     def teacher_velocity(self) -> np.ndarray:
@@ -298,6 +310,12 @@ class TelloNPEEnv(gym.Env):
         self.kept_out_steps = 0
         if self.teacher == "routed":  # once per layout: 10-140 ms, a few steps' time
             self._route = RouteField.build(self.arena, self.twin.layout, self.altitude)
+        self._wall_route = None
+        if self.goal_input == "route":  # the walls a lab maps, the surprises and furniture left out
+            a, layout = self.arena, self.twin.layout
+            self._wall_route = WallRoute.plan(a.bounds_min, a.bounds_max, a.collision_clearance,
+                                              mapped_walls(layout.obstacles), layout.goal.position[:2],
+                                              layout.goal.radius, self.altitude)
         self._apply_conditions()
         self._make_view()
         self._steps, self._path_length, self._energy = 0, 0.0, 0.0

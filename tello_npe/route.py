@@ -18,6 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from tello_npe.geometry import goal_vector
+
 TEACHERS = ("apf", "routed")
 """The teachers a student can learn from: apf, the paper's non-expert field pulled straight at the goal; routed,
 the same field pulled at `RouteField.carrot`."""
@@ -49,11 +51,24 @@ ROUTE_LOOKAHEAD = 1.5
 _NEIGHBOURS = ((-1, 0), (1, 0), (0, -1), (0, 1), (-1, -1), (-1, 1), (1, -1), (1, 1))
 
 
+def obstacle_distance(o, px: np.ndarray, py: np.ndarray, altitude: float) -> np.ndarray:
+    """Horizontal distance from the points (px, py) to obstacle `o` (a box or a cylinder). One lower than
+    `altitude` counts by its 3-D distance (the drone flies over low furniture, as `arena.free_space_grid`)."""
+    if o.shape == "cylinder":
+        h = np.maximum(np.hypot(px - o.x, py - o.y) - o.radius, 0.0)
+    else:
+        c, s = math.cos(o.yaw), math.sin(o.yaw)
+        lx = c * (px - o.x) + s * (py - o.y)
+        ly = -s * (px - o.x) + c * (py - o.y)
+        h = np.hypot(np.maximum(np.abs(lx) - o.size[0] / 2, 0.0), np.maximum(np.abs(ly) - o.size[1] / 2, 0.0))
+    gap = altitude - o.height
+    return np.hypot(h, gap) if gap > 0 else h
+
+
 def surface_distance_grid(bounds_min, bounds_max, obstacles, altitude: float, resolution: float):
     """Horizontal distance from each cell centre to the nearest obstacle (that reaches `altitude`) or wall.
 
-    Returns (distance, xs, ys) with distance[i, j] for the point (xs[j], ys[i]). Obstacles lower than the
-    altitude count by their 3-D distance (the drone flies over low furniture, as `arena.free_space_grid`).
+    Returns (distance, xs, ys) with distance[i, j] for the point (xs[j], ys[i]).
     """
     lo, hi = bounds_min, bounds_max
     xs = np.arange(lo[0] + resolution / 2, hi[0], resolution)
@@ -61,17 +76,7 @@ def surface_distance_grid(bounds_min, bounds_max, obstacles, altitude: float, re
     gx, gy = np.meshgrid(xs, ys)
     d = np.minimum.reduce([gx - lo[0], hi[0] - gx, gy - lo[1], hi[1] - gy])
     for o in obstacles:
-        if o.shape == "cylinder":
-            h = np.maximum(np.hypot(gx - o.x, gy - o.y) - o.radius, 0.0)
-        else:
-            c, s = math.cos(o.yaw), math.sin(o.yaw)
-            lx = c * (gx - o.x) + s * (gy - o.y)
-            ly = -s * (gx - o.x) + c * (gy - o.y)
-            h = np.hypot(np.maximum(np.abs(lx) - o.size[0] / 2, 0.0), np.maximum(np.abs(ly) - o.size[1] / 2, 0.0))
-        gap = altitude - o.height
-        if gap > 0:
-            h = np.hypot(h, gap)
-        d = np.minimum(d, h)
+        d = np.minimum(d, obstacle_distance(o, gx, gy, altitude))
     return d, xs, ys
 
 
@@ -116,13 +121,24 @@ class RouteField:
     def build(cls, arena, layout, altitude: float, resolution: float = ROUTE_RESOLUTION,
               margin: float = ROUTE_MARGIN) -> "RouteField":
         """The field of `layout` (every obstacle it holds) in `arena`'s room at `altitude`."""
-        surface, xs, ys = surface_distance_grid(arena.bounds_min, arena.bounds_max, layout.obstacles, altitude,
-                                                resolution)
-        keep = arena.collision_clearance + margin
+        return cls.plan(arena.bounds_min, arena.bounds_max, arena.collision_clearance, layout.obstacles,
+                        layout.goal.position[:2], layout.goal.radius, altitude, resolution, margin)
+
+    @classmethod
+    def plan(cls, bounds_min, bounds_max, clearance: float, obstacles, goal_xy, goal_radius: float,
+             altitude: float, resolution: float = ROUTE_RESOLUTION, margin: float = ROUTE_MARGIN,
+             unit_cost: bool = False) -> "RouteField":
+        """The field to `goal_xy` round `obstacles` in the room `bounds_min`..`bounds_max`: cells nearer a surface
+        than `clearance + margin` are blocked. `unit_cost`: every free cell costs 1 per metre, so the field holds
+        path lengths in metres (otherwise a cell near a surface costs more, to keep the route mid-gap)."""
+        surface, xs, ys = surface_distance_grid(bounds_min, bounds_max, obstacles, altitude, resolution)
+        keep = clearance + margin
         cost = 1.0 + ROUTE_PROXIMITY_COST * np.clip((keep + ROUTE_COMFORT - surface) / ROUTE_COMFORT, 0.0, 1.0)
+        if unit_cost:
+            cost = np.ones_like(surface)
         cost = np.where(surface > keep, cost, np.inf)
-        gx, gy = (float(v) for v in layout.goal.position[:2])
-        near_goal = np.hypot(*np.meshgrid(xs - gx, ys - gy)) <= max(layout.goal.radius, resolution)
+        gx, gy = (float(v) for v in goal_xy[:2])
+        near_goal = np.hypot(*np.meshgrid(xs - gx, ys - gy)) <= max(goal_radius, resolution)
         if not (near_goal & np.isfinite(cost)).any():  # the goal hugs a surface: take the free cells nearest it
             free = np.isfinite(cost)
             if free.any():
@@ -176,3 +192,81 @@ class RouteField:
         if self.distance[i, j] == 0.0:
             return gx, gy
         return float(self.xs[j]), float(self.ys[i])
+
+
+# ---------------------------------------------------------------- the policy's goal input
+
+GOAL_INPUTS = ("goal", "route")
+"""What a policy's goal input points at (its card's `goal_input`, `tello-npe train --goal-input`):
+
+- goal: the goal itself, distance and bearing (every policy before this setting);
+- route: the goal seen down the route through the room's *mapped walls* (`WallRoute`). Where the straight line
+  to the goal crosses a mapped wall, the bearing is to the carrot ROUTE_LOOKAHEAD m down the route through the
+  walls' doors and the distance is the route's length; elsewhere it is the goal itself, as `goal`. The planner
+  knows only what a lab maps (walls, partitions, shelving rows: obstacles of kind "wall"); everything else,
+  furniture, boxes, a chair moved, stays the policy's to see."""
+
+WALL_KIND = "wall"
+"""The obstacle kind a route plans on: an arena generator's walls and partitions, or an arena file's obstacle
+written with `kind = "wall"`."""
+
+
+def mapped_walls(obstacles) -> tuple:
+    """The obstacles a `route` goal input plans on: those of kind WALL_KIND."""
+    return tuple(o for o in obstacles if getattr(o, "kind", None) == WALL_KIND)
+
+
+def check_goal_input(goal_input: str) -> None:
+    """Refuse a goal input that does not exist (ValueError naming the choices)."""
+    if goal_input not in GOAL_INPUTS:
+        raise ValueError(f"goal_input {goal_input!r} is none of {', '.join(GOAL_INPUTS)}")
+
+
+@dataclass(frozen=True)
+class WallRoute:
+    """The route to one goal through the mapped walls, and the goal input it gives (`goal_vector`).
+
+    Built once per goal (`plan`: two distance fields, 5-150 ms for a 8 x 7 to 18 x 14 m room), a lookup per
+    step. With no wall mapped it holds no field and gives the goal itself."""
+
+    goal_xy: tuple[float, float]
+    walls: tuple
+    sight_clearance: float  # m: the straight line to the goal is open when it passes every wall by more
+    altitude: float
+    carrot_field: RouteField | None  # keeps mid-door (cost rises near a surface)
+    length_field: RouteField | None  # path length in metres (unit cost)
+
+    @classmethod
+    def plan(cls, bounds_min, bounds_max, clearance: float, walls, goal_xy, goal_radius: float,
+             altitude: float) -> "WallRoute":
+        """The route to `goal_xy` through `walls` (`mapped_walls` of what is known) in the room
+        `bounds_min`..`bounds_max` whose collision clearance is `clearance`."""
+        walls = tuple(walls)
+        gxy = (float(goal_xy[0]), float(goal_xy[1]))
+        if not walls:
+            return cls(gxy, walls, clearance, altitude, None, None)
+        fields = [RouteField.plan(bounds_min, bounds_max, clearance, walls, gxy, goal_radius, altitude,
+                                  unit_cost=unit) for unit in (False, True)]
+        return cls(gxy, walls, clearance, altitude, *fields)
+
+    def sight_blocked(self, xy) -> bool:
+        """Whether the straight line from `xy` to the goal passes a mapped wall nearer than the collision
+        clearance (a flying drone is farther than that from every wall, so its own end never counts)."""
+        if not self.walls:
+            return False
+        x, y = float(xy[0]), float(xy[1])
+        gx, gy = self.goal_xy
+        n = max(2, int(math.hypot(gx - x, gy - y) / (ROUTE_RESOLUTION / 2)) + 1)
+        t = np.linspace(0.0, 1.0, n)
+        px, py = x + t * (gx - x), y + t * (gy - y)
+        return any(bool((obstacle_distance(w, px, py, self.altitude) < self.sight_clearance).any())
+                   for w in self.walls)
+
+    def goal_vector(self, xy, yaw: float) -> tuple[float, float]:
+        """(distance m, bearing rad) of the `route` goal input at `xy` heading `yaw`."""
+        straight = goal_vector(xy, yaw, self.goal_xy)
+        if self.carrot_field is None or not self.sight_blocked(xy):
+            return straight
+        _, bearing = goal_vector(xy, yaw, self.carrot_field.carrot(xy))
+        length = self.length_field.path_length(float(xy[0]), float(xy[1]))
+        return (length if math.isfinite(length) else straight[0]), bearing

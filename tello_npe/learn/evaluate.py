@@ -65,14 +65,15 @@ def summarise(results: list[dict]) -> dict:
 
 def policy_env(policy, arena: str, max_steps: int = EVAL_MAX_STEPS, env_class=None, **kwargs):
     """The twin's environment (sim.envs.TelloNPEEnv, or `env_class`) as `policy`'s card sees and flies it: its
-    image size, frame stack and spacing, step, speed and canonical camera; `kwargs` set the rest (world,
+    image size, frame stack and spacing, step, speed, canonical camera and goal input; `kwargs` set the rest (world,
     surprises, supervision)."""
     from sim.envs import TelloNPEEnv
 
     return (env_class or TelloNPEEnv)(
         arena=arena, image_size=policy.image_size, frame_stack=policy.frame_stack, max_steps=max_steps,
         step_seconds=policy.step_seconds, frame_spacing=policy.frame_spacing, max_speed=policy.max_speed,
-        canonical=policy.canonical_camera, reproject=policy.canonical_camera is not None, **kwargs)
+        canonical=policy.canonical_camera, reproject=policy.canonical_camera is not None,
+        goal_input=policy.goal_input, **kwargs)
 
 
 def policy_actor(policy, env):

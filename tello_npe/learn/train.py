@@ -79,7 +79,7 @@ from tello_npe.learn.network import NetworkConfig, QNetwork
 from tello_npe.learn.memory import DemoReplay, FrameReplay, augment_torch
 from tello_npe.learn.schedule import AlphaSchedule, linear
 from tello_npe.policy.runtime import card_path_for, load_card, resolve_model
-from tello_npe.route import TEACHERS
+from tello_npe.route import GOAL_INPUTS, TEACHERS
 from tello_npe.tomlfile import read_toml, table_values
 
 
@@ -186,6 +186,11 @@ class Settings:
     """the teacher: apf (the paper's non-expert artificial potential field, pulled straight at the goal: stalls
     where a box stands on the line to the goal, at a wall with a door, in a cup) or routed (the same field pulled
     at a carrot 1.5 m down the shortest collision-free path, tello_npe.route). Both read the true layout"""
+    goal_input: str = "goal"
+    """what the policy's goal vector points at (tello_npe.route.GOAL_INPUTS, recorded in the card): goal, the goal
+    itself; route, the goal down the route planned through the layout's walls (obstacles of kind "wall"), as
+    `fly` plans it through the arena file's walls: where a wall stands between the drone and the goal, the bearing
+    to a carrot 1.5 m down the route and the route's length"""
     teacher_escape: str = "drone"
     """which way the teacher slides round the nearest obstacle: goal (the side the goal lies, seen from the
     drone; stalls in front of a flat face) or drone (the side of the obstacle the drone is on; tangent sign
@@ -350,7 +355,7 @@ ALPHA_KEYS = ("alpha_start", "alpha_increment", "alpha_interval", "alpha_cap")
 
 CHOICES = {"method": ["imitation", "npe", "d3qn", "ppo", "bc", "d3qn-lfd"],
            "randomization": ["nominal", "training", "stress", "training-narrow"], "td_loss": ["mse", "huber"],
-           "teacher": list(TEACHERS), "teacher_escape": list(ESCAPE_SIDES), "imitation_targets": ["level", "fuzzy"],
+           "teacher": list(TEACHERS), "goal_input": list(GOAL_INPUTS), "teacher_escape": list(ESCAPE_SIDES), "imitation_targets": ["level", "fuzzy"],
            "observation": ["camera", "laser"], "ppo_reward": ["simple", "risk-seeker", "heuristic"]}
 """The values a text setting may take."""
 
@@ -396,7 +401,7 @@ DEMO_METHODS = ("bc", "d3qn-lfd")
 """The methods that collect the teacher's demonstrations first (tello_npe/learn/demonstrations.py)."""
 
 ADDED_SETTINGS = {"randomization": "nominal", "camera": "", "surprise": 0, "init_from": "", "teacher": "apf",
-                  "fenced": 0.0, "camera_margin_deg": 0.0,
+                  "fenced": 0.0, "camera_margin_deg": 0.0, "goal_input": "goal",
                   **{key: f.default for key, f in Settings.__dataclass_fields__.items()
                      if key in PPO_KEYS + BC_KEYS + LFD_KEYS + DEMO_KEYS}}
 """Settings added after some kept runs were trained, and the value that is what the code did before them."""
@@ -728,7 +733,7 @@ def make_env(arena: str, s: Settings, max_steps: int | None = None, render_frame
                        max_steps=max_steps or s.max_steps, step_seconds=s.step_seconds, max_speed=s.max_speed,
                        frame_spacing=s.frame_spacing, teacher=s.teacher, teacher_escape=s.teacher_escape,
                        surprise=s.surprise, supervised=s.fenced > 0, map_obstacles=False,
-                       supervised_share=s.fenced, render_frames=render_frames)
+                       supervised_share=s.fenced, render_frames=render_frames, goal_input=s.goal_input)
 
 
 def env_description(env, s: Settings) -> dict:
@@ -748,6 +753,7 @@ def env_description(env, s: Settings) -> dict:
         "distance_scale": float(scale),
         "bearing_scale": 1.0 / math.pi,
         "bearing": "rad from the body x axis, counter-clockwise positive, wrapped to [-pi, pi]",
+        "input": getattr(env.unwrapped, "goal_input", "goal"),  # tello_npe.route.GOAL_INPUTS
     }
     u = env.unwrapped
     world = {"randomization": s.randomization, "ranges": u.randomization.to_dict(),

@@ -15,7 +15,9 @@ Before a model is used, the card must describe exactly the file beside it:
   levels `tello_npe.actions` maps to velocities (a model trained on other
   levels would fly at speeds it never learned), `max_speed`, `step_seconds`
   and `goal_features.distance_scale` (and `frame_interval`, the seconds
-  between stacked frames, where the card has it) are positive and finite.
+  between stacked frames, where the card has it) are positive and finite;
+- `goal_features.input` (absent: goal) is one of tello_npe.route.GOAL_INPUTS:
+  what the goal vector points at, which the flight must compute as training did.
 
 Then the model is run, not only read: one inference on a synthetic
 observation (a mid-grey frame stack and a goal 2 m ahead), as one sample and
@@ -47,6 +49,7 @@ import numpy as np
 import onnxruntime as ort
 
 from tello_npe.actions import LEVELS
+from tello_npe.route import GOAL_INPUTS
 
 CARD_FORMAT = "tello-npe/model-card/1"
 """Value of the card's `format` field that this runtime reads."""
@@ -271,6 +274,10 @@ class Policy:
         for field, value in numbers.items():
             if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value) or value <= 0:
                 self._fail(field, f"is {value!r}, must be a positive finite number")
+        goal_input = features.get("input", "goal") if isinstance(features, dict) else None
+        if goal_input not in GOAL_INPUTS:
+            self._fail("goal_features.input", f"is {goal_input!r}, must be one of {', '.join(GOAL_INPUTS)} "
+                                              "(tello_npe.route.GOAL_INPUTS)")
 
     def _read_output_specs(self) -> list[tuple[str, str, list, str]]:
         """(head, output name, card shape, card dtype) per head; a card without them: [batch, levels], float32."""
@@ -416,6 +423,12 @@ class Policy:
     @property
     def goal_features(self) -> dict:
         return dict(self.card["goal_features"])
+
+    @property
+    def goal_input(self) -> str:
+        """What the goal vector points at (tello_npe.route.GOAL_INPUTS): goal (cards before the setting), or route,
+        the goal down the route through the mapped walls."""
+        return str(self.card["goal_features"].get("input", "goal"))
 
     @property
     def goal_stack(self) -> int:
