@@ -206,6 +206,10 @@ GOAL_INPUTS = ("goal", "route")
   knows only what a lab maps (walls, partitions, shelving rows: obstacles of kind "wall"); everything else,
   furniture, boxes, a chair moved, stays the policy's to see."""
 
+REPLAN_DISTANCE = 0.3
+"""m a live goal may move before its route is planned again (two route cells: a box carried across the room is
+re-planned, mocap jitter is not)."""
+
 WALL_KIND = "wall"
 """The obstacle kind a route plans on: an arena generator's walls and partitions, or an arena file's obstacle
 written with `kind = "wall"`."""

@@ -104,10 +104,10 @@ SEEKER = object()
 
 
 def _flight(tmp_path, motive_kw: dict, settings: FlightSettings = FlightSettings(), stream=None, goal_stack=1,
-            policy=SEEKER, model_error=None, **flight_kw):
+            policy=SEEKER, model_error=None, obstacles=(), goal_input="goal", **flight_kw):
     """A Flight of the stand-in drone and Motive in lab to (-1.5, -2.5), fed 30 Hz frames until `stop` is set:
-    (flight, drone, stop). `policy` None with a `model_error` is a model that failed to load; `flight_kw` go to
-    Flight (e.g. guard)."""
+    (flight, drone, stop). `policy` None with a `model_error` is a model that failed to load; `obstacles` are
+    what the supervisor knows; `goal_input` the seeker card's; `flight_kw` go to Flight (e.g. guard)."""
     from tello_npe.flight.reference_policy import build
     from tello_npe.policy.runtime import Policy
 
@@ -116,11 +116,11 @@ def _flight(tmp_path, motive_kw: dict, settings: FlightSettings = FlightSettings
     wake = threading.Event()
     frames = FrameSlot(wake)
     if policy is SEEKER:
-        policy = Policy(build(tmp_path / "seeker.onnx", image_size=32, goal_stack=goal_stack))
+        policy = Policy(build(tmp_path / "seeker.onnx", image_size=32, goal_stack=goal_stack, goal_input=goal_input))
     flight = Flight(arena=arena, goal=parse_goal("-1.5,-2.5", arena), link=drone,
                     poses=StandInMotive(drone, **motive_kw), policy=policy, model_error=model_error,
                     supervisor_config=SupervisorConfig(), settings=settings, drone="tello1", dry_run=False,
-                    log_path=tmp_path / "loop.mcap", metadata={"twin": False, "drone": "tello1"}, obstacles=(),
+                    log_path=tmp_path / "loop.mcap", metadata={"twin": False, "drone": "tello1"}, obstacles=obstacles,
                     body_radius=0.1, wake=wake, frames=frames, quiet=stream is None,
                     **({} if stream is None else {"stream": stream}), **flight_kw)
     stop = threading.Event()
@@ -167,6 +167,40 @@ def test_the_loop_flies_the_stand_in_to_the_goal(tmp_path, body_yaw, offset):
     assert math.hypot(drone.position[0] + 1.5, drone.position[1] + 2.5) < 0.5
     kinds = [s[0] for s in drone.sent]
     assert kinds[0] == "takeoff" and kinds[-1] == "land" and kinds.count("rc") > 20
+
+
+def test_a_route_policy_flies_through_the_door_of_a_mapped_wall_to_the_goal(tmp_path):
+    """Card goal_features.input "route": the goal (-1.5, -2.5) lies behind a mapped wall across the room from the
+    west side to x = -0.5; the flight plans the route through the door (tello_npe.route.WallRoute), feeds the
+    seeker the carrot's bearing, and the seeker, which only steers by that bearing, reaches the goal without
+    coming near the wall. Each decision's logged goal vector is the route's at its logged pose."""
+    from tello_npe.arena import Box
+    from tello_npe.route import WallRoute, obstacle_distance
+
+    wall = Box(-2.25, -1.2, (3.5, 0.15, 2.0), kind="wall")
+    flight, drone, stop = _flight(tmp_path, {}, obstacles=(wall,), goal_input="route")
+    try:
+        code = flight.run()
+    finally:
+        stop.set()
+    assert code == 0 and str(flight.supervisor.outcome) == "success"
+    assert len(flight.route_plans) == 1  # a fixed goal: planned once, before takeoff
+    data = read_flight_log(tmp_path / "loop.mcap")
+    pol = [m.data for m in data.topic(flog.POLICY)]
+    xs = np.array([r["position"][0] for r in pol])
+    ys = np.array([r["position"][1] for r in pol])
+    assert xs.max() > -0.5  # it went round the wall's end, through the door
+    assert float(obstacle_distance(wall, xs, ys, 1.0).min()) > 0.3
+    arena = load_arena("lab")
+    route = WallRoute.plan(arena.bounds_min, arena.bounds_max, arena.collision_clearance, (wall,), (-1.5, -2.5),
+                           flight.goal_radius, 1.0)
+    blocked = 0
+    for r in pol:
+        assert (r["distance"], r["bearing"]) == pytest.approx(route.goal_vector(r["position"][:2], r["yaw"]))
+        blocked += route.sight_blocked(r["position"][:2])
+    assert 0 < blocked < len(pol)  # the carrot behind the wall, the goal itself once it was in sight
+    assert any("route planned" in m.data.message for m in data.topic(flog.EVENTS))
+    assert data.summary["route_plans_ms"] == [pytest.approx(flight.route_plans[0], abs=0.1)]
 
 
 @pytest.mark.quiet  # which frames a loaded machine decides on moves the stack's frames off the logged ones

@@ -111,3 +111,84 @@ def test_a_room_with_no_way_through_gives_the_goal_as_carrot():
     field = RouteField.build(room, layout, 1.0)
     assert not math.isfinite(field.path_length(1.0, 3.0))
     assert field.carrot((1.0, 3.0)) == (9.0, 3.0)
+
+
+# -- the `route` goal input (WallRoute) -----------------------------------------------------------
+
+
+def _walled(door_y=(4.5, 6.0)):
+    """A 10 x 6 m room cut at x = 5 by a wall (kind "wall") with a door at door_y; a crate beside it."""
+    from tello_npe.route import mapped_walls
+
+    lo, hi = door_y
+    walls = [Box(5.0, lo / 2, (0.2, lo, 2.0), kind="wall")]
+    if hi < 6.0:
+        walls.append(Box(5.0, (hi + 6.0) / 2, (0.2, 6.0 - hi, 2.0), kind="wall"))
+    crate = Box(2.0, 1.0, (0.5, 0.5, 1.0), kind="crate")
+    return (*walls, crate), mapped_walls((*walls, crate))
+
+
+def test_mapped_walls_are_the_obstacles_of_kind_wall_and_a_bad_goal_input_is_refused():
+    from tello_npe.route import check_goal_input
+
+    everything, walls = _walled()
+    assert len(walls) == 1 and walls[0].kind == "wall" and len(everything) == 2
+    for name in ("goal", "route"):
+        check_goal_input(name)
+    with pytest.raises(ValueError, match="goal_input 'carrot' is none of goal, route"):
+        check_goal_input("carrot")
+
+
+def test_with_no_wall_mapped_or_the_goal_in_sight_the_route_input_is_the_goal_vector():
+    from tello_npe.geometry import goal_vector
+    from tello_npe.route import WallRoute
+
+    room = _room()
+    open_room = WallRoute.plan(room.bounds_min, room.bounds_max, 0.4, (), (9.0, 3.0), 0.3, 1.0)
+    assert open_room.carrot_field is None
+    for xy, yaw in (((1.0, 3.0), 0.0), ((4.0, 0.7), 1.2), ((8.5, 5.5), -2.0)):
+        assert open_room.goal_vector(xy, yaw) == goal_vector(xy, yaw, (9.0, 3.0))
+    _, walls = _walled()
+    # past the wall, or looking through its door (at y 4.5-6): the goal in sight
+    for xy, goal in (((7.0, 3.0), (9.0, 1.0)), ((2.0, 5.25), (9.0, 5.25))):
+        route = WallRoute.plan(room.bounds_min, room.bounds_max, 0.4, walls, goal, 0.3, 1.0)
+        assert not route.sight_blocked(xy)
+        assert route.goal_vector(xy, 0.3) == goal_vector(xy, 0.3, goal)
+    # grazing the door's jamb nearer than the collision clearance: blocked
+    assert WallRoute.plan(room.bounds_min, room.bounds_max, 0.4, walls, (9.0, 1.0), 0.3, 1.0).sight_blocked((4.0, 5.5))
+
+
+def test_behind_a_wall_the_route_input_points_at_the_door_and_says_the_way_round():
+    from tello_npe.geometry import goal_vector
+    from tello_npe.route import WallRoute
+
+    room = _room()
+    _, walls = _walled(door_y=(4.5, 6.0))  # the door is the top 1.5 m of the wall
+    r = WallRoute.plan(room.bounds_min, room.bounds_max, 0.4, walls, (9.0, 1.0), 0.3, 1.0)
+    xy = (2.0, 2.5)
+    assert r.sight_blocked(xy)
+    distance, bearing = r.goal_vector(xy, 0.0)
+    straight, straight_bearing = goal_vector(xy, 0.0, (9.0, 1.0))
+    assert straight_bearing < 0 < bearing  # the goal lies to the right, the door to the left (north-east)
+    # the shortest way passes the jamb (5, 4.5) at the route's 0.5 m, by (5, 5): 3.9 + 5.66 = 9.56 m (a path on
+    # the 8-connected grid is up to 8% longer), against 7.16 m straight through the wall
+    assert 9.5 < distance < 9.56 * 1.08
+    # heading turns the bearing, not the distance
+    d2, b2 = r.goal_vector(xy, 0.5)
+    assert d2 == distance and b2 == pytest.approx(bearing - 0.5)
+
+
+def test_the_policy_card_names_its_goal_input_and_one_the_flight_cannot_compute_is_refused(tmp_path):
+    import json
+
+    from tello_npe.flight.reference_policy import build
+    from tello_npe.policy.runtime import ModelCardError, Policy
+
+    assert Policy(build(tmp_path / "goal.onnx", image_size=16)).goal_input == "goal"  # a card without the field
+    assert Policy(build(tmp_path / "route.onnx", image_size=16, goal_input="route")).goal_input == "route"
+    path = build(tmp_path / "bad.onnx", image_size=16)
+    card = json.loads(path.with_suffix(".json").read_text())
+    card["goal_features"]["input"] = "carrot"
+    path.with_suffix(".json").write_text(json.dumps(card))
+    with pytest.raises(ModelCardError, match=r"goal_features.input.*'carrot'.*goal, route"):
+        Policy(path)

@@ -75,6 +75,7 @@ from tello_npe.flight.tello_link import rc_hold_seconds
 from tello_npe.geometry import ObstacleIndex, goal_vector, yaw_from_quaternion
 from tello_npe.observation import (DEFAULT_DISTANCE_SCALE, CanonicalView, TimedFrameStack, TimedStack, goal_features,
                                    preprocess_frame)
+from tello_npe.route import REPLAN_DISTANCE, WallRoute, mapped_walls
 from tello_npe.tomlfile import dataclass_from_table, read_toml, within
 
 EXIT_SUCCESS, EXIT_ABORTED, EXIT_REFUSED, EXIT_USAGE = 0, 1, 3, 2
@@ -433,6 +434,14 @@ class Flight:
         self.warm_ups = 0  # inferences before the first decision, answers thrown away (_warm_up)
         self.arena_check_ms: float | None = None
         self._check_arena_cost(arena, settings, goal)
+        # a `route` policy's goal vector points down the route through the walls the supervisor knows
+        # (tello_npe.route.WallRoute, as training planned it through the layout's walls): planned once per goal
+        # position, again when a live goal moves (REPLAN_DISTANCE)
+        self._walls = mapped_walls(obstacles) if getattr(policy, "goal_input", "goal") == "route" else None
+        self._route: WallRoute | None = None
+        self.route_plans: list[float] = []  # ms each plan took
+        if self._walls is not None and goal.position is not None:
+            self._goal_vector(arena.start_xy, 0.0, goal.position[:2])
 
     def _check_arena_cost(self, arena, settings: FlightSettings, goal: GoalSpec) -> None:
         """Before takeoff: what the arena's obstacles cost one decision (`arena_check_seconds`, at the start pose
@@ -556,7 +565,7 @@ class Flight:
                 # the goal vector of every frame, as the image stack keeps every frame (both stacks hold what the
                 # drone saw and where it was, whatever rate the policy decides at; the first decision in the air
                 # restarts both, `_restart_stacks`)
-                self._push_goal(t_frame, s.position, s.yaw, s.goal, goal_vector)
+                self._push_goal(t_frame, s.position, s.yaw, s.goal, self._goal_vector)
         if self._decision_rate_hz >= VIDEO_RATE_HZ:  # at the video rate: on every new frame
             due = s.frame is not None
         else:  # at the policy's step (or a configured rate), over the newest frame (its arrival starts the
@@ -571,7 +580,7 @@ class Flight:
             if self._last_decision_t == -math.inf:  # the policy's episode starts: its first frame fills the stack
                 self._restart_stacks()  # t_frame is the newest frame already, the one the stack keeps
             self._last_decision_t, self._last_decision_frame_t = now, t_frame
-            velocity, record = self._decide(t_frame, s.position, s.yaw, s.goal, goal_vector)
+            velocity, record = self._decide(t_frame, s.position, s.yaw, s.goal, self._goal_vector)
             return velocity, record, t_frame, chw
         return None, None, t_frame, chw
 
@@ -662,11 +671,34 @@ class Flight:
                     return
                 gf = self._goal_stack.stacked(t_frame)
             else:
-                gf = goal_features(*goal_vector(s.position[:2], s.yaw, s.goal[:2]), self._scale)
+                gf = goal_features(*self._goal_vector(s.position[:2], s.yaw, s.goal[:2]), self._scale)
             self.policy.act(self._stack.stacked(t_frame), gf)
             self.warm_ups += 1
         except Exception:
             pass
+
+    @property
+    def goal_radius(self) -> float:
+        """m: within this of the goal the flight has arrived (the goal's own radius, else the supervisor's)."""
+        return self.cfg.goal_radius if self.goal_spec.radius is None else float(self.goal_spec.radius)
+
+    def _goal_vector(self, xy, yaw: float, goal_xy) -> tuple[float, float]:
+        """(distance m, bearing rad) of the policy's goal input (its card's `goal_features.input`): the goal
+        itself, or for `route` the goal down the route through the known walls (tello_npe.route.WallRoute)."""
+        if self._walls is None:
+            return goal_vector(xy, yaw, goal_xy)
+        gx, gy = float(goal_xy[0]), float(goal_xy[1])
+        r = self._route
+        if r is None or math.hypot(gx - r.goal_xy[0], gy - r.goal_xy[1]) > REPLAN_DISTANCE:
+            t0 = time.perf_counter()
+            a = self.arena
+            r = self._route = WallRoute.plan(a.bounds_min, a.bounds_max, a.collision_clearance, self._walls,
+                                             (gx, gy), self.goal_radius, self.settings.altitude)
+            self.route_plans.append((time.perf_counter() - t0) * 1e3)
+            self.log.event(self.ns(time.perf_counter()),
+                           f"route planned to ({gx:.2f}, {gy:.2f}) through {len(self._walls)} mapped walls in "
+                           f"{self.route_plans[-1]:.0f} ms", "INFO")
+        return r.goal_vector(xy, yaw)
 
     def _push_goal(self, t_frame, position, yaw, goal, goal_vector) -> None:
 
@@ -714,6 +746,7 @@ class Flight:
         velocity = (vx, vy, vz, wz)
         self._last_action = (forward, lateral)
         record = {"frame_ns": self.ns(t_frame), "stack_ns": stamps, "distance": distance, "bearing": bearing,
+                  "position": [float(v) for v in position[:3]], "yaw": float(yaw), "goal": [float(v) for v in goal[:2]],
                   "goal_features": gf, "q_forward": act.q_forward, "q_lateral": act.q_lateral,
                   "action": [act.forward, act.lateral], "flown": [forward, lateral], "shielded": shielded,
                   "velocity": list(velocity), "finite": finite,
@@ -898,7 +931,7 @@ class Flight:
                 "camera_frames": self.frames.count, "dropped_log_frames": self.log.dropped_frames,
                 "nonfinite_outputs": self.supervisor.nonfinite_count, "clamped_commands": self.supervisor.clamp_count,
                 "keep_out_commands": self.supervisor.keep_out_count, "shielded_decisions": self.shielded_count,
-                "poses": self.poses.counters(),
+                "poses": self.poses.counters(), "route_plans_ms": [round(v, 1) for v in self.route_plans],
                 "transitions": [[round(t.time - self._mono0, 3), t.state.value, t.reason]
                                 for t in self.supervisor.transitions]}
 
@@ -1233,13 +1266,16 @@ def run(args: argparse.Namespace) -> int:
         "model": args.model or "", "model_card": card or {}, "model_error": model_error or "",
         "config": {"supervisor": sup_cfg.to_dict(), "flight": asdict(settings)}, "versions": _versions(),
         "obstacles": obstacles_to_json(obstacles), "supervisor_obstacles": obstacles_to_json(known),
+        "arena_bounds": [list(map(float, arena.bounds_min)), list(map(float, arena.bounds_max))],
+        "collision_clearance": float(arena.collision_clearance), "goal_radius": float(sup_cfg.goal_radius if goal.radius is None else goal.radius),
         "surprise_obstacles": obstacles_to_json(surprise), "body_radius": body_radius, "dry_run": bool(args.dry_run),
         "camera": {"file": args.camera or "", **asdict(camera_checked), "reprojected": view is not None},
         "camera_warnings": warnings,
         "observation": {} if policy is None else {
             "image_size": policy.image_size, "frame_stack": policy.frame_stack,
             "interval": policy.frame_interval, "goal_stack": policy.goal_stack,
-            "distance_scale": float(policy.goal_features.get("distance_scale", DEFAULT_DISTANCE_SCALE))},
+            "distance_scale": float(policy.goal_features.get("distance_scale", DEFAULT_DISTANCE_SCALE)),
+            "goal_input": policy.goal_input},
         "sim": twin_meta, "seed": args.seed if args.sim else None, "faults": args.faults or "",
         "tello": f"{host}:{port}",
     }

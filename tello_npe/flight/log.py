@@ -63,10 +63,11 @@ _JSON_SCHEMAS: dict[str, tuple[str, dict]] = {
         "properties": {"age_s": _NUM, "fields": {"type": "object", "additionalProperties": True}},
     }),
     POLICY: ("tello_npe.PolicyStep", {
-        "type": "object", "title": "One policy decision: goal vector, Q-values per head, the policy's action and the one flown",
+        "type": "object", "title": "One policy decision: the pose and goal it saw, its goal input, Q-values per head, the policy's action and the one flown",
         "properties": {
             "frame_ns": {"type": "integer"}, "stack_ns": {"type": "array", "items": {"type": "integer"}},
             "distance": _NUM, "bearing": _NUM, "goal_features": _NUMS,
+            "position": _NUMS, "yaw": _NUM, "goal": _NUMS,
             "q_forward": _NUMS, "q_lateral": _NUMS,
             "action": {"type": "array", "items": {"type": "integer"}},
             "flown": {"type": "array", "items": {"type": "integer"}}, "shielded": {"type": "boolean"},

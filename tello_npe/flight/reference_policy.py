@@ -24,11 +24,12 @@ LEVELS = (-1.0, -0.5, 0.0, 0.5, 1.0)
 
 def build(out: str | Path, image_size: int = 64, frame_stack: int = 4, distance_scale: float = 10.0,
           slow_radius: float = 0.75, max_speed: float = 1.0, step_seconds: float = 0.3,
-          nan: bool = False, goal_stack: int = 1) -> Path:
+          nan: bool = False, goal_stack: int = 1, goal_input: str = "goal") -> Path:
     """Write out (ONNX) and its card beside it; returns the ONNX path. `nan=True`: every Q-value is NaN.
 
     `goal_stack` > 1 takes the goal vectors at the times of every stacked frame (card `goal_features.stack`)
-    and steers by the newest, the last two features, as trained policies order them.
+    and steers by the newest, the last two features, as trained policies order them. `goal_input` is the card's
+    `goal_features.input` (tello_npe.route.GOAL_INPUTS): what the flight feeds as the goal vector.
     """
     import numpy as np
     import onnx
@@ -95,7 +96,8 @@ def build(out: str | Path, image_size: int = 64, frame_stack: int = 4, distance_
         "step_seconds": step_seconds,
         "goal_features": {"distance_scale": distance_scale, "function":
                           "tello_npe.observation.goal_features(distance, bearing, distance_scale)",
-                          **({"stack": goal_stack} if goal_stack > 1 else {})},
+                          **({"stack": goal_stack} if goal_stack > 1 else {}),
+                          **({"input": goal_input} if goal_input != "goal" else {})},
         "method": "reference (hand-written goal seeker, ignores the camera; for testing the flight machinery)",
         "arena": "any",
         "evaluation": {},

@@ -175,6 +175,48 @@ def stacked_goal_features(times_ns: np.ndarray, rows: list[tuple[float, float]],
     return np.concatenate(parts)
 
 
+def logged_goal_vector(record: dict) -> tuple[float, float]:
+    """The (distance, bearing) the flown policy was fed at a decision."""
+    return float(record["distance"]), float(record["bearing"])
+
+
+def goal_input_of(data: FlightLogData, goal_input: str):
+    """`record -> (distance, bearing)`: a decision's goal vector as a policy with `goal_input` (its card's
+    goal_features.input) would have been fed it: the logged one where the flight fed that input, else rebuilt
+    from the decision's logged pose and goal (for `route`, through the walls the supervisor knew, planned as `fly`
+    plans them). ValueError where the log lacks what that needs (a log from before decisions logged their pose)."""
+    from tello_npe.geometry import goal_vector
+    from tello_npe.route import REPLAN_DISTANCE, WallRoute, mapped_walls
+
+    flown = (data.meta("flight", "observation", {}) or {}).get("goal_input", "goal")
+    if goal_input == flown:
+        return logged_goal_vector
+    walls = mapped_walls(obstacles_from_json(data.meta("flight", "supervisor_obstacles", []) or []))
+    bounds = data.meta("flight", "arena_bounds", None)
+    if goal_input == "route" and walls and bounds is None:
+        raise ValueError("the policy's goal input is route, and this log does not record the arena's bounds "
+                         "(metadata flight.arena_bounds) to plan it")
+    clearance = float(data.meta("flight", "collision_clearance", 0.0) or 0.0)
+    radius = float(data.meta("flight", "goal_radius", 0.0) or 0.0)
+    altitude = float((data.meta("flight", "config", {}) or {}).get("flight", {}).get("altitude", 1.0))
+    routes: dict[tuple[float, float], WallRoute] = {}
+
+    def rebuilt(record: dict) -> tuple[float, float]:
+        if "position" not in record or "goal" not in record:
+            raise ValueError(f"the policy's goal input is {goal_input} and the flight fed {flown}; this log's "
+                             "decisions do not record the pose and goal to rebuild it (logs from before this release)")
+        xy, yaw, goal = record["position"][:2], float(record["yaw"]), tuple(record["goal"][:2])
+        if goal_input == "goal":
+            return goal_vector(xy, yaw, goal)
+        route = next((r for g, r in routes.items() if math.dist(g, goal) <= REPLAN_DISTANCE), None)
+        if route is None:
+            route = routes[goal] = WallRoute.plan(bounds[0] if bounds else (0, 0), bounds[1] if bounds else (1, 1),
+                                                  clearance, walls, goal, radius, altitude)
+        return route.goal_vector(xy, yaw)
+
+    return rebuilt
+
+
 def agreement(data: FlightLogData, policy) -> dict:
     """How often `policy` (a tello_npe.policy.runtime.Policy) picks the logged action."""
     from tello_npe.observation import DEFAULT_DISTANCE_SCALE, preprocess_frame
@@ -189,13 +231,15 @@ def agreement(data: FlightLogData, policy) -> dict:
     cams = {m.log_time: m.data for m in data.topic(flog.CAMERA)} if not exact else {}
     cam_times = np.array(sorted(cams), dtype=np.int64)
     scale = float(policy.goal_features.get("distance_scale", DEFAULT_DISTANCE_SCALE))
+    policy_goal_vector = goal_input_of(data, policy.goal_input)
+    same_goal_input = policy_goal_vector is logged_goal_vector  # else rebuilt from the logged poses
     cache: dict[int, np.ndarray] = {}
     # a policy that stacks goal vectors gets the logged ones at its own frames' times
     frame_time = (lambda r: int(r.get("frame_ns", r["stack_ns"][-1])))  # noqa: E731
     goal_times = np.array([frame_time(m.data) for m in records], dtype=np.int64)
     order = np.argsort(goal_times, kind="stable")
     goal_times = goal_times[order]
-    goal_rows = [(float(records[i].data["distance"]), float(records[i].data["bearing"])) for i in order]
+    goal_rows = [policy_goal_vector(records[i].data) for i in order]
 
     # the policy's episode starts at the flight's first decision, whose newest frame fills the stack (fly's
     # `_restart_stacks`): older frames (the ground, the climb) are never stacked
@@ -229,11 +273,11 @@ def agreement(data: FlightLogData, policy) -> dict:
                 continue
             image = np.concatenate(frames, axis=0)
         logged_goal = r.get("goal_features") or []
-        if exact and len(logged_goal) == 2 * policy.goal_stack:  # the stack the flight fed, as it was
+        if exact and same_goal_input and len(logged_goal) == 2 * policy.goal_stack:  # the stack the flight fed, as it was
             goal = np.asarray(logged_goal, dtype=np.float32)
         else:  # rebuilt from the decisions' goal vectors at this policy's frame times
             goal = stacked_goal_features(goal_times, goal_rows, frame_time(r),
-                                         (float(r["distance"]), float(r["bearing"])), policy.goal_stack, interval_ns,
+                                         policy_goal_vector(r), policy.goal_stack, interval_ns,
                                          scale)
         act = policy.act(image, goal)
         logged = [int(v) for v in r["action"]]
