@@ -85,6 +85,7 @@ def test_the_routed_teacher_flies_round_the_boxes_that_hold_the_plain_field():
 @pytest.mark.parametrize("kwargs, message", [
     ({"teacher": "expert"}, "teacher 'expert' is none of apf, routed"),
     ({"teacher": "routed", "teacher_view_deg": 35.0, "teacher_memory": True}, "reads the map"),
+    ({"goal_input": "carrot"}, "goal_input 'carrot' is none of goal, route"),
 ])
 def test_a_teacher_that_is_not_there_is_refused(kwargs, message):
     with pytest.raises(ValueError, match=message):
@@ -288,6 +289,35 @@ def test_the_goal_vector_is_the_newest_one():
         assert obs["goal"].dtype == np.float32 and env.observation_space["goal"].contains(obs["goal"])
         obs, *_ = env.step([4, 3])
     env.close()
+
+
+def test_the_route_goal_input_points_down_the_route_through_the_layouts_walls_only():
+    """goal_input "route": the goal features are WallRoute's, planned on the layout's obstacles of kind wall (not
+    its furniture), as `fly` plans them; in a room with no wall they are the goal's, exactly."""
+    from tello_npe.observation import goal_features
+    from tello_npe.route import WallRoute, mapped_walls
+
+    env = TelloNPEEnv("halls", image_size=16, goal_input="route")
+    blocked = 0
+    for seed in range(3):
+        obs, _ = env.reset(seed=seed)
+        layout, a = env.twin.layout, env.arena
+        walls = mapped_walls(layout.obstacles)
+        assert walls and len(walls) < len(layout.obstacles)
+        route = WallRoute.plan(a.bounds_min, a.bounds_max, a.collision_clearance, walls, layout.goal.position[:2],
+                               layout.goal.radius, env.altitude)
+        for _ in range(3):
+            xy = env.twin.position[:2]
+            assert np.allclose(obs["goal"], goal_features(*route.goal_vector(xy, env.twin.yaw), env.distance_scale))
+            blocked += route.sight_blocked(xy)
+            obs, *_ = env.step([3, 2])
+    assert blocked  # halls' partitions stand between the start and the goal
+    env.close()
+    by_route, by_goal = (TelloNPEEnv("lab", image_size=16, goal_input=g) for g in ("route", "goal"))
+    for env in (by_route, by_goal):
+        env.obs = [env.reset(seed=4)[0]["goal"]] + [env.step([4, 1])[0]["goal"] for _ in range(3)]
+    assert np.array_equal(np.array(by_route.obs), np.array(by_goal.obs))
+    by_route.close(), by_goal.close()
 
 
 def test_the_teacher_is_the_shipped_apf():

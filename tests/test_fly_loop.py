@@ -202,6 +202,24 @@ def test_a_route_policy_flies_through_the_door_of_a_mapped_wall_to_the_goal(tmp_
     assert any("route planned" in m.data.message for m in data.topic(flog.EVENTS))
     assert data.summary["route_plans_ms"] == [pytest.approx(flight.route_plans[0], abs=0.1)]
 
+    # replay: a goal-input policy is fed the goal itself, rebuilt from each decision's logged pose; the route
+    # policy flown gets the logged vectors back; a log without the pose cannot rebuild another input
+    from tello_npe.flight.reference_policy import build
+    from tello_npe.flight.replay import agreement, goal_input_of, logged_goal_vector
+    from tello_npe.geometry import goal_vector
+    from tello_npe.policy.runtime import Policy
+
+    assert goal_input_of(data, "route") is logged_goal_vector
+    as_goal = goal_input_of(data, "goal")
+    for r in pol:
+        assert as_goal(r) == goal_vector(r["position"][:2], r["yaw"], (-1.5, -2.5))
+    with pytest.raises(ValueError, match="do not record the pose and goal"):
+        as_goal({"distance": 1.0, "bearing": 0.0})
+    seeker = Policy(build(tmp_path / "goal-seeker.onnx", image_size=32))
+    report = agreement(data, seeker)
+    assert report["decisions"] == len(pol)
+    assert report["lateral"] < 0.9  # behind the wall, the goal seeker would have slid the other way
+
 
 @pytest.mark.quiet  # which frames a loaded machine decides on moves the stack's frames off the logged ones
 def test_a_policy_that_stacks_goal_vectors_gets_them_at_its_frames_times(tmp_path):

@@ -394,6 +394,8 @@ class Flight:
         self.log_path = log_path
         self._mono0, self._wall0 = time.perf_counter(), time.time_ns()
 
+        # what the policy's goal vector pointed at (tello_npe.route.GOAL_INPUTS), for replay to feed another policy
+        metadata = {**metadata, "goal_input": getattr(policy, "goal_input", "goal")}
         self.log = FlightLogWriter(log_path, metadata=metadata, flush_interval=settings.log_flush_interval,
                                    camera_width=settings.camera_log_width or None,
                                    jpeg_quality=settings.jpeg_quality)
@@ -1274,8 +1276,7 @@ def run(args: argparse.Namespace) -> int:
         "observation": {} if policy is None else {
             "image_size": policy.image_size, "frame_stack": policy.frame_stack,
             "interval": policy.frame_interval, "goal_stack": policy.goal_stack,
-            "distance_scale": float(policy.goal_features.get("distance_scale", DEFAULT_DISTANCE_SCALE)),
-            "goal_input": policy.goal_input},
+            "distance_scale": float(policy.goal_features.get("distance_scale", DEFAULT_DISTANCE_SCALE))},
         "sim": twin_meta, "seed": args.seed if args.sim else None, "faults": args.faults or "",
         "tello": f"{host}:{port}",
     }

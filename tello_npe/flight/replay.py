@@ -188,7 +188,7 @@ def goal_input_of(data: FlightLogData, goal_input: str):
     from tello_npe.geometry import goal_vector
     from tello_npe.route import REPLAN_DISTANCE, WallRoute, mapped_walls
 
-    flown = (data.meta("flight", "observation", {}) or {}).get("goal_input", "goal")
+    flown = data.meta("flight", "goal_input", "goal") or "goal"  # logs from before the setting: the goal
     if goal_input == flown:
         return logged_goal_vector
     walls = mapped_walls(obstacles_from_json(data.meta("flight", "supervisor_obstacles", []) or []))
