@@ -217,7 +217,7 @@ def test_a_route_policy_flies_through_the_door_of_a_mapped_wall_to_the_goal(tmp_
         as_goal({"distance": 1.0, "bearing": 0.0})
     seeker = Policy(build(tmp_path / "goal-seeker.onnx", image_size=32))
     report = agreement(data, seeker)
-    assert report["decisions"] == len(pol)
+    assert report["decisions"] == len(pol) and "its goal input (goal) rebuilt from the logged poses" in report["observations"]
     assert report["lateral"] < 0.9  # behind the wall, the goal seeker would have slid the other way
 
 

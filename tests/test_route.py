@@ -129,10 +129,14 @@ def _walled(door_y=(4.5, 6.0)):
 
 
 def test_mapped_walls_are_the_obstacles_of_kind_wall_and_a_bad_goal_input_is_refused():
-    from tello_npe.route import check_goal_input
+    from tello_npe.route import check_goal_input, mapped_walls
+
+    from tello_npe.flight.summary import obstacles_from_json, obstacles_to_json
 
     everything, walls = _walled()
     assert len(walls) == 1 and walls[0].kind == "wall" and len(everything) == 2
+    # as `fly --sim` receives the twin's mapped layout, and replay reads a log's: the kind survives
+    assert mapped_walls(obstacles_from_json(obstacles_to_json(everything))) == walls
     for name in ("goal", "route"):
         check_goal_input(name)
     with pytest.raises(ValueError, match="goal_input 'carrot' is none of goal, route"):

@@ -287,8 +287,10 @@ def agreement(data: FlightLogData, policy) -> dict:
         same[2] += f_ok and l_ok
         used += 1
     rate = (lambda k: None if used == 0 else round(same[k] / used, 4))
-    return {"model": str(policy.model_path), "observations": "exact logged inputs" if exact else
-            "rebuilt from camera JPEGs (approximate)", "decisions": used, "skipped": skipped,
+    observations = "exact logged inputs" if exact else "rebuilt from camera JPEGs (approximate)"
+    if not same_goal_input:
+        observations += f"; its goal input ({policy.goal_input}) rebuilt from the logged poses"
+    return {"model": str(policy.model_path), "observations": observations, "decisions": used, "skipped": skipped,
             "forward": rate(0), "lateral": rate(1), "both": rate(2)}
 
 
