@@ -532,3 +532,16 @@ def test_fenced_share_fences_that_share_of_the_episodes_drawn_by_their_seeds():
     with pytest.raises(ValueError, match="fenced"):
         from tello_npe.learn.train import check_settings
         check_settings(small(fenced=1.5), lambda *keys: keys[0])
+
+
+@pytest.mark.parametrize("goal_input", ["goal", "route"])
+def test_the_card_records_the_goal_input_every_environment_was_given(goal_input):
+    from tello_npe.learn.train import env_description, make_env
+
+    s = dataclasses.replace(Settings(), goal_input=goal_input, image_size=16)
+    env = make_env("halls", s)
+    try:
+        assert env.goal_input == goal_input
+        assert env_description(env, s)["goal_features"]["input"] == goal_input
+    finally:
+        env.close()

@@ -753,7 +753,7 @@ def env_description(env, s: Settings) -> dict:
         "distance_scale": float(scale),
         "bearing_scale": 1.0 / math.pi,
         "bearing": "rad from the body x axis, counter-clockwise positive, wrapped to [-pi, pi]",
-        "input": getattr(env.unwrapped, "goal_input", "goal"),  # tello_npe.route.GOAL_INPUTS
+        "input": s.goal_input,  # tello_npe.route.GOAL_INPUTS: make_env gave every environment this one
     }
     u = env.unwrapped
     world = {"randomization": s.randomization, "ranges": u.randomization.to_dict(),
