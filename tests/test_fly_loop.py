@@ -310,3 +310,25 @@ def test_the_status_line_shows_state_goal_action_rate_latency_battery_and_pose_a
     line = lines[len(lines) // 2]
     assert re.search(r"goal \d+\.\d m \| fwd [+-]\d\.\d lat [+-]\d\.\d m/s \| decision \d+\.\d ms \| loop \d+ Hz \| "
                      r"battery 80% \| pose age \d+ ms", line), line
+
+
+def test_a_route_that_cannot_be_planned_refuses_the_flight_before_takeoff(tmp_path, monkeypatch):
+    """Planning the route policy's goal input fails (here: forced): a preflight error, no takeoff, a closed log
+    that says why; a plan that fails in the air is a policy fault, which lands (the supervisor's rule)."""
+    from tello_npe.arena import Box
+    from tello_npe.route import WallRoute
+
+    def broken(*args, **kwargs):
+        raise RuntimeError("geodesic_distance: not converged")
+
+    monkeypatch.setattr(WallRoute, "plan", classmethod(lambda cls, *a, **k: broken()))
+    wall = Box(-2.25, -1.2, (3.5, 0.15, 2.0), kind="wall")
+    flight, drone, stop = _flight(tmp_path, {}, obstacles=(wall,), goal_input="route")
+    try:
+        code = flight.run()
+    finally:
+        stop.set()
+    assert code != 0 and ("takeoff",) not in drone.sent
+    assert any("route to the goal (-1.50, -2.50) not planned" in e for e in flight.preflight_errors)
+    events = [m.data.message for m in read_flight_log(tmp_path / "loop.mcap").topic(flog.EVENTS)]
+    assert any("not converged" in m for m in events)

@@ -395,7 +395,11 @@ class Flight:
         self._mono0, self._wall0 = time.perf_counter(), time.time_ns()
 
         # what the policy's goal vector pointed at (tello_npe.route.GOAL_INPUTS), for replay to feed another policy
-        metadata = {**metadata, "goal_input": getattr(policy, "goal_input", "goal")}
+        # and what the supervisor knew of the room, which a route input is planned on
+        metadata = {**metadata, "goal_input": getattr(policy, "goal_input", "goal"),
+                    "supervisor_obstacles": obstacles_to_json(obstacles),
+                    "arena_bounds": [list(map(float, arena.bounds_min)), list(map(float, arena.bounds_max))],
+                    "collision_clearance": float(arena.collision_clearance), "goal_radius": self.goal_radius}
         self.log = FlightLogWriter(log_path, metadata=metadata, flush_interval=settings.log_flush_interval,
                                    camera_width=settings.camera_log_width or None,
                                    jpeg_quality=settings.jpeg_quality)
@@ -441,9 +445,16 @@ class Flight:
         # position, again when a live goal moves (REPLAN_DISTANCE)
         self._walls = mapped_walls(obstacles) if getattr(policy, "goal_input", "goal") == "route" else None
         self._route: WallRoute | None = None
+        self._route_error: str | None = None  # a plan that failed: the flight lands (policy_fault), no re-plan
         self.route_plans: list[float] = []  # ms each plan took
-        if self._walls is not None and goal.position is not None:
-            self._goal_vector(arena.start_xy, 0.0, goal.position[:2])
+        # before takeoff: the fixed goal, or the arena file's place of a tracked one (a live goal that is not
+        # there is planned again in the loop, once)
+        planned_at = goal.position if goal.position is not None else \
+            getattr(arena.goals.get(goal.body or ""), "position", None)
+        if self._walls is not None and planned_at is not None:
+            self._goal_vector(arena.start_xy, 0.0, planned_at[:2])
+            if self._route_error:
+                self.preflight_errors = (*self.preflight_errors, self._route_error)
 
     def _check_arena_cost(self, arena, settings: FlightSettings, goal: GoalSpec) -> None:
         """Before takeoff: what the arena's obstacles cost one decision (`arena_check_seconds`, at the start pose
@@ -690,12 +701,20 @@ class Flight:
         if self._walls is None:
             return goal_vector(xy, yaw, goal_xy)
         gx, gy = float(goal_xy[0]), float(goal_xy[1])
+        if self._route_error:  # the supervisor lands on the fault; the policy's answers meanwhile are not flown
+            self.policy_fault = self._route_error
+            return goal_vector(xy, yaw, goal_xy)
         r = self._route
         if r is None or math.hypot(gx - r.goal_xy[0], gy - r.goal_xy[1]) > REPLAN_DISTANCE:
             t0 = time.perf_counter()
             a = self.arena
-            r = self._route = WallRoute.plan(a.bounds_min, a.bounds_max, a.collision_clearance, self._walls,
-                                             (gx, gy), self.goal_radius, self.settings.altitude)
+            try:
+                r = self._route = WallRoute.plan(a.bounds_min, a.bounds_max, a.collision_clearance, self._walls,
+                                                 (gx, gy), self.goal_radius, self.settings.altitude)
+            except Exception as e:  # noqa: BLE001 - any failure to plan is the same fault: no goal input
+                self._route_error = self.policy_fault = f"route to the goal ({gx:.2f}, {gy:.2f}) not planned: {e}"
+                self.log.event(self.ns(time.perf_counter()), self._route_error, "ERROR")
+                return goal_vector(xy, yaw, goal_xy)
             self.route_plans.append((time.perf_counter() - t0) * 1e3)
             self.log.event(self.ns(time.perf_counter()),
                            f"route planned to ({gx:.2f}, {gy:.2f}) through {len(self._walls)} mapped walls in "
@@ -1267,9 +1286,7 @@ def run(args: argparse.Namespace) -> int:
         "goal": goal.text, "goal_body": goal.body or "", "goal_position": goal.position, "drone": args.drone,
         "model": args.model or "", "model_card": card or {}, "model_error": model_error or "",
         "config": {"supervisor": sup_cfg.to_dict(), "flight": asdict(settings)}, "versions": _versions(),
-        "obstacles": obstacles_to_json(obstacles), "supervisor_obstacles": obstacles_to_json(known),
-        "arena_bounds": [list(map(float, arena.bounds_min)), list(map(float, arena.bounds_max))],
-        "collision_clearance": float(arena.collision_clearance), "goal_radius": float(sup_cfg.goal_radius if goal.radius is None else goal.radius),
+        "obstacles": obstacles_to_json(obstacles),  # Flight adds the supervisor's (`known`)
         "surprise_obstacles": obstacles_to_json(surprise), "body_radius": body_radius, "dry_run": bool(args.dry_run),
         "camera": {"file": args.camera or "", **asdict(camera_checked), "reprojected": view is not None},
         "camera_warnings": warnings,

@@ -189,17 +189,17 @@ def goal_input_of(data: FlightLogData, goal_input: str):
     from tello_npe.route import REPLAN_DISTANCE, WallRoute, mapped_walls
 
     flown = data.meta("flight", "goal_input", "goal") or "goal"  # logs from before the setting: the goal
-    if goal_input == flown:
-        return logged_goal_vector
     walls = mapped_walls(obstacles_from_json(data.meta("flight", "supervisor_obstacles", []) or []))
+    if goal_input == flown or not walls:  # with no mapped wall the two inputs are the same numbers
+        return logged_goal_vector
     bounds = data.meta("flight", "arena_bounds", None)
-    if goal_input == "route" and walls and bounds is None:
+    if goal_input == "route" and bounds is None:
         raise ValueError("the policy's goal input is route, and this log does not record the arena's bounds "
                          "(metadata flight.arena_bounds) to plan it")
     clearance = float(data.meta("flight", "collision_clearance", 0.0) or 0.0)
     radius = float(data.meta("flight", "goal_radius", 0.0) or 0.0)
     altitude = float((data.meta("flight", "config", {}) or {}).get("flight", {}).get("altitude", 1.0))
-    routes: dict[tuple[float, float], WallRoute] = {}
+    current: list[WallRoute] = []  # the route in force, planned again as `fly` plans it
 
     def rebuilt(record: dict) -> tuple[float, float]:
         if "position" not in record or "goal" not in record:
@@ -208,11 +208,9 @@ def goal_input_of(data: FlightLogData, goal_input: str):
         xy, yaw, goal = record["position"][:2], float(record["yaw"]), tuple(record["goal"][:2])
         if goal_input == "goal":
             return goal_vector(xy, yaw, goal)
-        route = next((r for g, r in routes.items() if math.dist(g, goal) <= REPLAN_DISTANCE), None)
-        if route is None:
-            route = routes[goal] = WallRoute.plan(bounds[0] if bounds else (0, 0), bounds[1] if bounds else (1, 1),
-                                                  clearance, walls, goal, radius, altitude)
-        return route.goal_vector(xy, yaw)
+        if not current or math.dist(current[0].goal_xy, goal) > REPLAN_DISTANCE:
+            current[:] = [WallRoute.plan(bounds[0], bounds[1], clearance, walls, goal, radius, altitude)]
+        return current[0].goal_vector(xy, yaw)
 
     return rebuilt
 
@@ -473,7 +471,10 @@ def run(args: argparse.Namespace) -> int:
             policy = Policy.load(args.model)
         except ModelCardError as e:
             return _fail(str(e))
-        report["agreement"] = agreement(data, policy)
+        try:
+            report["agreement"] = agreement(data, policy)
+        except ValueError as e:  # the log lacks what the policy's own goal input needs
+            return _fail(f"{args.log}: --model {args.model}: {e}")
     twin_result = None
     if args.twin:
         try:
