@@ -169,13 +169,10 @@ def test_the_loop_flies_the_stand_in_to_the_goal(tmp_path, body_yaw, offset):
     assert kinds[0] == "takeoff" and kinds[-1] == "land" and kinds.count("rc") > 20
 
 
-def test_a_route_policy_flies_through_the_door_of_a_mapped_wall_to_the_goal(tmp_path):
-    """Card goal_features.input "route": the goal (-1.5, -2.5) lies behind a mapped wall across the room from the
-    west side to x = -0.5; the flight plans the route through the door (tello_npe.route.WallRoute), feeds the
-    seeker the carrot's bearing, and the seeker, which only steers by that bearing, reaches the goal without
-    coming near the wall. Each decision's logged goal vector is the route's at its logged pose."""
+def _fly_round_a_mapped_wall(tmp_path):
+    """A route seeker's flight in lab to (-1.5, -2.5) behind a mapped wall from the west side to x = -0.5:
+    (flight, drone, exit status, the wall)."""
     from tello_npe.arena import Box
-    from tello_npe.route import WallRoute, obstacle_distance
 
     wall = Box(-2.25, -1.2, (3.5, 0.15, 2.0), kind="wall")
     flight, drone, stop = _flight(tmp_path, {}, obstacles=(wall,), goal_input="route")
@@ -183,6 +180,17 @@ def test_a_route_policy_flies_through_the_door_of_a_mapped_wall_to_the_goal(tmp_
         code = flight.run()
     finally:
         stop.set()
+    return flight, drone, code, wall
+
+
+def test_a_route_policy_flies_through_the_door_of_a_mapped_wall_to_the_goal(tmp_path):
+    """Card goal_features.input "route": the goal (-1.5, -2.5) lies behind a mapped wall across the room from the
+    west side to x = -0.5; the flight plans the route through the door (tello_npe.route.WallRoute), feeds the
+    seeker the carrot's bearing, and the seeker, which only steers by that bearing, reaches the goal without
+    coming near the wall. Each decision's logged goal vector is the route's at its logged pose."""
+    from tello_npe.route import WallRoute, obstacle_distance
+
+    flight, drone, code, wall = _fly_round_a_mapped_wall(tmp_path)
     assert code == 0 and str(flight.supervisor.outcome) == "success"
     assert len(flight.route_plans) == 1  # a fixed goal: planned once, before takeoff
     data = read_flight_log(tmp_path / "loop.mcap")
@@ -315,19 +323,13 @@ def test_the_status_line_shows_state_goal_action_rate_latency_battery_and_pose_a
 def test_a_route_that_cannot_be_planned_refuses_the_flight_before_takeoff(tmp_path, monkeypatch):
     """Planning the route policy's goal input fails (here: forced): a preflight error, no takeoff, a closed log
     that says why; a plan that fails in the air is a policy fault, which lands (the supervisor's rule)."""
-    from tello_npe.arena import Box
     from tello_npe.route import WallRoute
 
     def broken(*args, **kwargs):
         raise RuntimeError("geodesic_distance: not converged")
 
     monkeypatch.setattr(WallRoute, "plan", classmethod(lambda cls, *a, **k: broken()))
-    wall = Box(-2.25, -1.2, (3.5, 0.15, 2.0), kind="wall")
-    flight, drone, stop = _flight(tmp_path, {}, obstacles=(wall,), goal_input="route")
-    try:
-        code = flight.run()
-    finally:
-        stop.set()
+    flight, drone, code, _ = _fly_round_a_mapped_wall(tmp_path)
     assert code != 0 and ("takeoff",) not in drone.sent
     assert any("route to the goal (-1.50, -2.50) not planned" in e for e in flight.preflight_errors)
     events = [m.data.message for m in read_flight_log(tmp_path / "loop.mcap").topic(flog.EVENTS)]
